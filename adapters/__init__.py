@@ -1,0 +1,1 @@
+"""Everything that talks to hardware or a wire: mocap streams, treadmills, capture/replay."""

@@ -1,0 +1,1 @@
+"""Raw recording of datagrams (pcapng) and timed replay."""

@@ -1,0 +1,1 @@
+"""The Treadmill contract, the safety layer and the device drivers."""

@@ -1,0 +1,84 @@
+"""The ``mocapbench`` command. Each command group lives in a module of its own beside this one.
+
+A user error (a ``MocapbenchError``) prints one clear line and exits with status 2; only a bug
+shows a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from mocapbench.daemon.settings import LogLevel, Settings, load_settings
+from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
+from rich.console import Console
+
+app = typer.Typer(
+    name="mocapbench",
+    help="Quality scores for motion-capture systems (Manns, Otto & Mauer 2016), live and offline.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+err_console = Console(stderr=True)
+
+
+class AppState:
+    """What the top-level options decided, for the commands to read."""
+
+    settings: Settings | None = None
+
+
+state = AppState()
+
+
+def current_settings() -> Settings:
+    if state.settings is None:
+        state.settings = load_settings()
+    return state.settings
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"mocapbench {SOFTWARE_VERSION}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_options(
+    config: Annotated[
+        Path | None, typer.Option("--config", help="Lab profile (TOML) over the defaults.")
+    ] = None,
+    log_level: Annotated[
+        LogLevel | None, typer.Option("--log-level", help="Logging level.", case_sensitive=False)
+    ] = None,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show version.")
+    ] = False,
+) -> None:
+    """Options shared by every command."""
+    settings = load_settings(config, log_level=log_level.upper() if log_level else None)
+    state.settings = settings
+    logging.basicConfig(
+        level=settings.log_level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _register_commands() -> None:
+    # Imported here so that each module can import `app`/helpers from this one.
+    from . import bvh_commands  # noqa: F401  (export)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    _register_commands()
+    try:
+        app()
+    except MocapbenchError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise SystemExit(2) from None

@@ -1,0 +1,3 @@
+"""``mocapbench export``: BVH to global joint positions (CSV or NPZ)."""
+
+from __future__ import annotations

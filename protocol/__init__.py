@@ -1,0 +1,1 @@
+"""The measuring principle as data and as a state machine."""
