@@ -74,7 +74,9 @@ class Skeleton:
     ) -> Skeleton:
         """Build from ``(name, parent_name or None, offset)`` rows, parents listed first."""
         index: dict[str, int] = {}
-        names, parents, offsets = [], [], []
+        names: list[str] = []
+        parents: list[int] = []
+        offsets: list[FloatArray] = []
         for name, parent, offset in joints:
             if parent is not None and parent not in index:
                 raise DataModelError(f"parent {parent!r} of {name!r} is not defined before it")
