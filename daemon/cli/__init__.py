@@ -25,6 +25,10 @@ app = typer.Typer(
 )
 err_console = Console(stderr=True)
 
+# Command groups that several modules add to (one module per vendor or concern).
+emulate_app = typer.Typer(help="Run an emulated vendor server speaking the real protocol.")
+app.add_typer(emulate_app, name="emulate")
+
 
 class AppState:
     """What the top-level options decided, for the commands to read."""
