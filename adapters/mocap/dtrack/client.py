@@ -1,0 +1,138 @@
+"""DTrack client: receives the ASCII UDP output (unicast or multicast) and yields Frames of one
+ART-Human body. Registered as the ``dtrack`` source."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from pathlib import Path
+
+from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
+from mocapbench.motion import Frame
+
+from .body import DEFAULT_BODY, BodyDescription, load_body
+from .codec import DTrackDecodeError, DTrackFrame, decode
+from .frames import human_to_frame
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_PORT = 5000
+
+
+def source_time(message: DTrackFrame) -> float:
+    """The frame's own time in seconds: ``ts2`` (Unix epoch) when sent, else ``ts``, else 0."""
+    if message.timestamp2 is not None:
+        return message.timestamp2.seconds + message.timestamp2.microseconds * 1e-6
+    return message.timestamp if message.timestamp is not None else 0.0
+
+
+class _Receiver(asyncio.DatagramProtocol):
+    def __init__(self, source: DTrackSource) -> None:
+        self._source = source
+
+    def datagram_received(self, data: bytes, addr: tuple[str | object, ...]) -> None:
+        self._source._on_datagram(data, time.monotonic_ns())
+
+    def error_received(self, exc: Exception) -> None:
+        logger.warning("DTrack socket error: %s", exc)
+
+
+class DTrackSource(MocapSource):
+    """``async with DTrackSource("udp://0.0.0.0:5000") as src: async for f in src.frames()``.
+
+    ``listen`` is the local address (a 224/4 group joins it on ``interface``); ``body`` a body
+    description name, TOML path or BodyDescription; ``human_id`` the 6dj human to follow.
+    A malformed datagram is counted in ``health.malformed`` and skipped; a datagram without
+    that human counts in ``without_human``.
+    """
+
+    name = "dtrack"
+
+    def __init__(
+        self,
+        listen: str = f"udp://0.0.0.0:{DEFAULT_PORT}",
+        *,
+        interface: str | None = None,
+        body: str | Path | BodyDescription = DEFAULT_BODY,
+        human_id: int = 0,
+        queue_size: int = 4096,
+    ) -> None:
+        super().__init__()
+        self.host, self.port = parse_udp_url(listen)
+        self.interface = interface
+        self.body = body if isinstance(body, BodyDescription) else load_body(body)
+        self.skeleton = self.body.skeleton
+        self.human_id = human_id
+        self.without_human = 0
+        self.queue_overflows = 0
+        self.ignored_line_kinds: set[str] = set()
+        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._warned_malformed = False
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The bound address (useful with port 0)."""
+        if self._transport is None:
+            raise RuntimeError("not connected")
+        host, port = self._transport.get_extra_info("sockname")[:2]
+        return host, port
+
+    async def _connect(self) -> None:
+        sock = open_udp_receiver(self.host, self.port, self.interface)
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=sock)
+        self._transport = transport
+        logger.info("DTrack: listening on udp://%s:%d", *self.local_address)
+
+    async def _close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._queue.full():
+            self._queue.get_nowait()
+        self._queue.put_nowait(None)
+
+    async def _next_frame(self) -> Frame | None:
+        return await self._queue.get()
+
+    def _on_datagram(self, data: bytes, host_time_ns: int) -> None:
+        try:
+            message = decode(data)
+        except DTrackDecodeError as exc:
+            self.health.observe_malformed()
+            if not self._warned_malformed:  # once: a bad sender would flood the log
+                logger.warning("DTrack: malformed datagram skipped (%s); counting the rest", exc)
+                self._warned_malformed = True
+            return
+        self._note_ignored_lines(message)
+        frame = self.frame_from_message(message, host_time_ns)
+        if frame is None:
+            return
+        latency = None
+        if message.timestamp2 is not None:
+            latency = message.timestamp2.latency_us * 1e-6
+        if not self.health.observe_frame(frame.frame_number, host_time_ns, latency):
+            return
+        if self._queue.full():  # the consumer is too slow: keep the newest frames
+            self._queue.get_nowait()
+            self.queue_overflows += 1
+        self._queue.put_nowait(frame)
+
+    def frame_from_message(self, message: DTrackFrame, host_time_ns: int) -> Frame | None:
+        """The Frame of our human in ``message``, or None when it does not carry it."""
+        human = next((h for h in message.humans or () if h.id == self.human_id), None)
+        if human is None or message.frame_counter is None:
+            self.without_human += 1
+            return None
+        return human_to_frame(
+            human, self.body, message.frame_counter, source_time(message), host_time_ns
+        )
+
+    def _note_ignored_lines(self, message: DTrackFrame) -> None:
+        for keyword in message.ignored_lines:
+            if keyword not in self.ignored_line_kinds:
+                self.ignored_line_kinds.add(keyword)
+                logger.info("DTrack: ignoring %r lines (not needed for a body)", keyword)

@@ -1,0 +1,79 @@
+"""DTrack ART-Human joints <-> canonical Frames (millimetres to metres, matrices to quaternions).
+
+DTrack's room frame is right-handed with Z up, as ours, so only units and rotation form change.
+A joint that is absent from the datagram or has quality -1 is not valid in the Frame; its
+position and orientation are NaN rather than a made-up value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mocapbench.motion import Frame
+from scipy.spatial.transform import Rotation
+
+from .body import BodyDescription
+from .codec import Human, HumanJoint, Matrix9
+
+MM_PER_M = 1000.0
+
+
+def matrix_from_columns(values: Matrix9 | np.ndarray) -> np.ndarray:
+    """The 3x3 matrix of DTrack's column-wise ``b0..b8`` (``b0 b1 b2`` is the first column)."""
+    return np.asarray(values, dtype=np.float64).reshape(3, 3).T
+
+
+def columns_from_matrix(matrix: np.ndarray) -> Matrix9:
+    b = [float(v) for v in np.asarray(matrix, dtype=np.float64).T.ravel()]
+    return (b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8])
+
+
+def human_to_frame(
+    human: Human,
+    body: BodyDescription,
+    frame_number: int,
+    source_time: float,
+    host_time_ns: int,
+) -> Frame:
+    """One 6dj human as a Frame of ``body.skeleton`` (joints it does not know are ignored)."""
+    n_joints = body.skeleton.n_joints
+    position = np.full((n_joints, 3), np.nan)
+    orientation = np.full((n_joints, 4), np.nan)
+    valid = np.zeros(n_joints, dtype=bool)
+    index_of = body.index_of_id()
+    rows, matrices = [], []
+    for joint in human.joints:
+        index = index_of.get(joint.id)
+        if index is None or not joint.quality >= 0:
+            continue
+        rows.append(index)
+        position[index] = joint.position
+        matrices.append(matrix_from_columns(joint.rotation))
+    if rows:
+        position[rows] /= MM_PER_M
+        # DTrack sends matrices with 6 decimals: not exactly orthonormal, scipy projects them.
+        orientation[rows] = Rotation.from_matrix(np.stack(matrices)).as_quat()
+        valid[rows] = True
+    return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)
+
+
+def frame_to_human(frame: Frame, body: BodyDescription, human_id: int = 0) -> Human:
+    """The 6dj human DTrack would send for ``frame`` (invalid joints with quality -1)."""
+    quat = np.array(frame.orientation, dtype=np.float64)
+    usable = np.all(np.isfinite(quat), axis=1) & (np.linalg.norm(quat, axis=1) > 0)
+    usable &= np.all(np.isfinite(frame.position), axis=1) & np.asarray(frame.valid, dtype=bool)
+    quat[~usable] = (0.0, 0.0, 0.0, 1.0)
+    matrices = Rotation.from_quat(quat).as_matrix()
+    position_mm = np.where(usable[:, None], frame.position, 0.0) * MM_PER_M
+    joints = []
+    for index, joint_id in enumerate(body.joint_ids):
+        x, y, z = (float(v) for v in position_mm[index])
+        joints.append(
+            HumanJoint(
+                id=joint_id,
+                quality=1.0 if usable[index] else -1.0,
+                position=(x, y, z),
+                angles=(0.0, 0.0, 0.0),  # deprecated by A.R.T.; not computed
+                rotation=columns_from_matrix(matrices[index]),
+            )
+        )
+    return Human(human_id, tuple(joints))
