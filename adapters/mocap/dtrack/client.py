@@ -7,6 +7,7 @@ import asyncio
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 from mocapbench.adapters.mocap.source import MocapSource
 from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
@@ -32,7 +33,7 @@ class _Receiver(asyncio.DatagramProtocol):
     def __init__(self, source: DTrackSource) -> None:
         self._source = source
 
-    def datagram_received(self, data: bytes, addr: tuple[str | object, ...]) -> None:
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
         self._source._on_datagram(data, time.monotonic_ns())
 
     def error_received(self, exc: Exception) -> None:
@@ -133,6 +134,7 @@ class DTrackSource(MocapSource):
 
     def _note_ignored_lines(self, message: DTrackFrame) -> None:
         for keyword in message.ignored_lines:
-            if keyword not in self.ignored_line_kinds:
+            # bounded: a broken sender must not grow this set without end
+            if keyword not in self.ignored_line_kinds and len(self.ignored_line_kinds) < 64:
                 self.ignored_line_kinds.add(keyword)
                 logger.info("DTrack: ignoring %r lines (not needed for a body)", keyword)

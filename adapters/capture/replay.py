@@ -1,0 +1,89 @@
+"""Timed replay: re-sends captured UDP payloads to an address with their original spacing
+(divided by a speed factor), like python-can's ``MessageSync``.
+
+Runs on a thread of its own, not on the event loop: ``time.sleep`` wakes with about 0.1 ms
+accuracy on Linux and the last 0.2 ms are waited out on the clock, which keeps the timing
+error well below a millisecond where asyncio's timer would not.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .packets import Address, UdpDatagram
+
+logger = logging.getLogger(__name__)
+
+SPIN_NS = 200_000
+
+
+@dataclass
+class ReplayReport:
+    """What a replay sent and how far each send was from its schedule (ns, late positive)."""
+
+    sent: int = 0
+    loops: int = 0
+    timing_errors_ns: list[int] = field(default_factory=list)
+
+    def error_percentile_ms(self, q: float) -> float:
+        if not self.timing_errors_ns:
+            return 0.0
+        return float(np.percentile(np.abs(self.timing_errors_ns), q)) / 1e6
+
+
+def wait_until(deadline_ns: int) -> int:
+    """Sleep, then spin, until the monotonic clock reaches ``deadline_ns``; returns the time."""
+    now = time.monotonic_ns()
+    if deadline_ns - now > SPIN_NS:
+        time.sleep((deadline_ns - now - SPIN_NS) * 1e-9)
+    while (now := time.monotonic_ns()) < deadline_ns:
+        pass
+    return now
+
+
+def replay(
+    datagrams: Sequence[UdpDatagram],
+    target: Address,
+    *,
+    speed: float = 1.0,
+    loop: bool = False,
+    max_loops: int | None = None,
+    stop: threading.Event | None = None,
+) -> ReplayReport:
+    """Send every payload of ``datagrams`` to ``target`` at its capture time / ``speed``.
+
+    With ``loop`` the capture starts again one mean packet interval after its last packet,
+    until ``stop`` is set (or ``max_loops`` passes were made).
+    """
+    if speed <= 0:
+        raise ValueError("speed must be positive")
+    report = ReplayReport()
+    if not datagrams:
+        return report
+    offsets = [d.timestamp_ns - datagrams[0].timestamp_ns for d in datagrams]
+    gap = offsets[-1] // (len(offsets) - 1) if len(offsets) > 1 else 0
+    loop_ns = offsets[-1] + gap
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        if target[0] == "255.255.255.255":
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        start = time.monotonic_ns()
+        while True:
+            base = start + round(report.loops * loop_ns / speed)
+            for offset, datagram in zip(offsets, datagrams, strict=True):
+                if stop is not None and stop.is_set():
+                    return report
+                scheduled = base + round(offset / speed)
+                sent_at = wait_until(scheduled)
+                sock.sendto(datagram.payload, target)
+                report.timing_errors_ns.append(sent_at - scheduled)
+                report.sent += 1
+            report.loops += 1
+            if not loop or (max_loops is not None and report.loops >= max_loops):
+                return report
