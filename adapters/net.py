@@ -56,3 +56,22 @@ def open_udp_receiver(host: str, port: int, interface: str | None = None) -> soc
         raise EndpointError(f"cannot listen on udp://{host}:{port}: {exc}") from None
     sock.setblocking(False)
     return sock
+
+
+def open_udp_sender(target: tuple[str, int], interface: str | None = None) -> socket.socket:
+    """A non-blocking UDP socket for sending to ``target``: multicast leaves through
+    ``interface`` (a local address) with TTL 1 (one lab network); broadcast is allowed."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        if is_multicast(target[0]):
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+            if interface:
+                sock.setsockopt(
+                    socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(interface)
+                )
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    except OSError as exc:
+        sock.close()
+        raise EndpointError(f"cannot send to udp://{target[0]}:{target[1]}: {exc}") from None
+    sock.setblocking(False)
+    return sock

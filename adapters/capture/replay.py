@@ -9,13 +9,13 @@ error well below a millisecond where asyncio's timer would not.
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from mocapbench.adapters.net import open_udp_sender
 
 from .packets import Address, UdpDatagram
 
@@ -56,11 +56,13 @@ def replay(
     loop: bool = False,
     max_loops: int | None = None,
     stop: threading.Event | None = None,
+    interface: str | None = None,
 ) -> ReplayReport:
     """Send every payload of ``datagrams`` to ``target`` at its capture time / ``speed``.
 
     With ``loop`` the capture starts again one mean packet interval after its last packet,
-    until ``stop`` is set (or ``max_loops`` passes were made).
+    until ``stop`` is set (or ``max_loops`` passes were made). A multicast ``target`` leaves
+    through ``interface`` (a local address).
     """
     if speed <= 0:
         raise ValueError("speed must be positive")
@@ -70,9 +72,8 @@ def replay(
     offsets = [d.timestamp_ns - datagrams[0].timestamp_ns for d in datagrams]
     gap = offsets[-1] // (len(offsets) - 1) if len(offsets) > 1 else 0
     loop_ns = offsets[-1] + gap
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        if target[0] == "255.255.255.255":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    with open_udp_sender(target, interface) as sock:
+        sock.setblocking(True)
         start = time.monotonic_ns()
         while True:
             base = start + round(report.loops * loop_ns / speed)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import logging
-import socket
 import time
 from collections.abc import Iterator
 
+from mocapbench.adapters.net import open_udp_sender
 from mocapbench.motion import Frame
 
 from .body import BodyDescription
@@ -67,6 +67,7 @@ class DTrackEmulator:
         rate_hz: float = 60.0,
         human_id: int = 0,
         first_frame_counter: int = 1,
+        interface: str | None = None,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
@@ -75,6 +76,7 @@ class DTrackEmulator:
         self.frames = frames
         self.rate_hz = rate_hz
         self.human_id = human_id
+        self.interface = interface
         self.frame_counter = first_frame_counter
         self.sent = 0
 
@@ -91,9 +93,8 @@ class DTrackEmulator:
     async def run(self, max_frames: int | None = None) -> int:
         """Stream until ``frames`` ends, ``max_frames`` were sent or the task is cancelled."""
         loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(
-            asyncio.DatagramProtocol, family=socket.AF_INET
-        )
+        sock = open_udp_sender(self.target, self.interface)
+        transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, sock=sock)
         period_ns = round(1e9 / self.rate_hz)
         start = time.monotonic_ns()
         logger.info("DTrack emulator: %.0f Hz to udp://%s:%d", self.rate_hz, *self.target)

@@ -1,0 +1,120 @@
+"""Emulator -> client on real loopback sockets; bad datagrams, health, multicast, registry."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import socket
+
+import numpy as np
+import pytest
+from dtrack_motion import swinging_frames
+from mocapbench.adapters.mocap.dtrack import DTrackEmulator, DTrackSource, load_body
+from mocapbench.adapters.mocap.dtrack.codec import DTrackFrame, encode
+from mocapbench.adapters.mocap.dtrack.emulator import dtrack_message
+from mocapbench.adapters.mocap.source import open_source
+from mocapbench.motion import Frame
+
+BODY = load_body()
+
+
+async def collect(source: DTrackSource, n: int, timeout: float = 5.0) -> list[Frame]:
+    async def take() -> list[Frame]:
+        return [f async for f in _first(source, n)]
+
+    return await asyncio.wait_for(take(), timeout)
+
+
+async def _first(source: DTrackSource, n: int):  # type: ignore[no-untyped-def]
+    count = 0
+    async for frame in source.frames():
+        yield frame
+        count += 1
+        if count == n:
+            return
+
+
+def test_emulator_to_client_on_loopback_delivers_every_frame() -> None:
+    sent = list(itertools.islice(swinging_frames(BODY.skeleton), 60))
+
+    async def main() -> tuple[list[Frame], DTrackSource]:
+        async with DTrackSource("udp://127.0.0.1:0") as source:
+            emulator = DTrackEmulator(source.local_address, BODY, iter(sent), rate_hz=300)
+            sender = asyncio.create_task(emulator.run())
+            frames = await collect(source, len(sent))
+            await sender
+            return frames, source
+
+    frames, source = asyncio.run(main())
+    assert [f.frame_number for f in frames] == list(range(1, 61))
+    for original, got in zip(sent, frames, strict=True):
+        np.testing.assert_allclose(got.position, original.position, atol=2e-6)
+        assert got.valid.all()
+    times = np.array([f.source_time for f in frames])
+    assert np.all(np.diff(times) > 0)  # ts2 (epoch seconds) is used as the source time
+    health = source.health.snapshot()
+    assert (health.frames, health.dropped, health.malformed) == (60, 0, 0)
+    assert health.rate_hz == pytest.approx(300, rel=0.3)
+
+
+def send_all(address: tuple[str, int], datagrams: list[bytes]) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        for datagram in datagrams:
+            sock.sendto(datagram, address)
+
+
+def wire(counter: int) -> bytes:
+    frame = next(swinging_frames(BODY.skeleton))
+    return encode(dtrack_message(frame, BODY, counter, 1_765_000_000.0 + counter))
+
+
+def test_malformed_duplicate_and_out_of_order_datagrams_are_counted_and_skipped() -> None:
+    datagrams = [
+        wire(1),
+        b"6d 1 [0 1.0][oops",  # malformed
+        wire(2),
+        wire(2),  # duplicate
+        wire(5),  # 3 and 4 dropped
+        wire(4),  # out of order
+        encode(DTrackFrame(frame_counter=6, markers=())),  # no human: not a Frame
+        wire(7),
+    ]
+
+    async def main() -> tuple[list[int], DTrackSource]:
+        async with DTrackSource("udp://127.0.0.1:0") as source:
+            send_all(source.local_address, datagrams)
+            frames = await collect(source, 4)
+            return [f.frame_number for f in frames], source
+
+    numbers, source = asyncio.run(main())
+    assert numbers == [1, 2, 5, 7]
+    h = source.health.snapshot()
+    assert (h.malformed, h.duplicates, h.out_of_order, h.dropped) == (1, 1, 1, 3)
+    assert source.without_human == 1
+
+
+def test_multicast_group_on_the_loopback_interface() -> None:
+    group = "239.255.42.77"
+    sent = list(itertools.islice(swinging_frames(BODY.skeleton), 10))
+
+    async def main() -> list[Frame]:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        async with DTrackSource(f"udp://{group}:{port}", interface="127.0.0.1") as source:
+            emulator = DTrackEmulator(
+                (group, port), BODY, iter(sent), rate_hz=200, interface="127.0.0.1"
+            )
+            sender = asyncio.create_task(emulator.run())
+            frames = await collect(source, len(sent))
+            await sender
+            return frames
+
+    assert len(asyncio.run(main())) == 10
+
+
+def test_registry_opens_the_dtrack_source() -> None:
+    source = open_source("dtrack", listen="udp://127.0.0.1:0")
+    assert isinstance(source, DTrackSource)
+    assert source.skeleton is BODY.skeleton or source.skeleton == BODY.skeleton
