@@ -75,7 +75,11 @@ def main_options(
 
 def _register_commands() -> None:
     # Imported here so that each module can import `app`/helpers from this one.
-    from . import bvh_commands  # noqa: F401  (export)
+    from . import (  # noqa: F401  (record/replay/decode, DTrack)
+        bvh_commands,
+        capture_commands,
+        dtrack_commands,
+    )
 
 
 def main() -> None:

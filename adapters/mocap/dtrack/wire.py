@@ -26,12 +26,19 @@ def split_frames(data: bytes) -> list[bytes]:
     return frames
 
 
+# counts sent on the line of another field: absent when that line is
+_SAME_LINE = {"flysticks_calibrated": "flysticks", "humans_calibrated": "humans"}
+
+
 def to_wire_dict(message: DTrackFrame) -> dict[str, Any]:
     """``message`` as plain JSON types; lines that were absent are left out."""
+    fields = dataclasses.asdict(message)
     return {
         key: value
-        for key, value in dataclasses.asdict(message).items()
-        if value is not None and not (key == "ignored_lines" and not value)
+        for key, value in fields.items()
+        if value is not None
+        and not (key == "ignored_lines" and not value)
+        and fields.get(_SAME_LINE.get(key, key)) is not None
     }
 
 

@@ -1,0 +1,67 @@
+"""``mocapbench emulate dtrack``: an emulated A.R.T. DTrack streaming the synthetic walker."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from typing import Annotated
+
+import typer
+from mocapbench.adapters.mocap.dtrack import DTrackEmulator, load_body
+from mocapbench.adapters.mocap.dtrack.body import BodyDescription
+from mocapbench.adapters.net import parse_udp_url
+from mocapbench.daemon.cli import emulate_app, err_console
+from mocapbench.motion import MocapbenchError, Skeleton
+
+logger = logging.getLogger(__name__)
+
+
+def body_for(skeleton: Skeleton) -> BodyDescription:
+    """The shipped ART-Human ids when the skeleton has its joints, else ids in joint order."""
+    shipped = load_body()
+    if shipped.skeleton.same_structure(skeleton):
+        return BodyDescription(shipped.name, skeleton, shipped.joint_ids)
+    logger.info("skeleton differs from the ART-Human description; joint ids in joint order")
+    return BodyDescription.from_skeleton(skeleton)
+
+
+@emulate_app.command("dtrack")
+def emulate_dtrack(
+    to: Annotated[
+        str, typer.Option("--to", help="udp://HOST:PORT of the receiver (or a multicast group).")
+    ] = "udp://127.0.0.1:5000",
+    rate: Annotated[float, typer.Option("--rate", help="Frames per second.")] = 60.0,
+    skeleton: Annotated[str, typer.Option("--skeleton", help="Walker skeleton template.")] = "art",
+    profile: Annotated[
+        str, typer.Option("--profile", help="Walker degradation profile.")
+    ] = "ideal",
+    speed: Annotated[float, typer.Option("--speed", help="Walking speed in km/h.")] = 4.0,
+    seed: Annotated[int, typer.Option("--seed", help="Walker random seed.")] = 0,
+    interface: Annotated[
+        str | None, typer.Option("--interface", help="Local address for multicast sending.")
+    ] = None,
+    count: Annotated[int | None, typer.Option("--count", help="Stop after N frames.")] = None,
+) -> None:
+    """Stream the synthetic walker as DTrack ASCII output (6dj ART-Human) until Ctrl-C."""
+    if rate <= 0:
+        raise MocapbenchError("--rate must be positive")
+    target = parse_udp_url(to)
+    try:
+        from mocapbench.motion.walker import skeleton_template, stream_frames
+    except ImportError:
+        raise MocapbenchError(
+            "the synthetic walker (mocapbench.motion.walker) is missing"
+        ) from None
+    try:
+        template = skeleton_template(skeleton)
+        frames = stream_frames(speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile)
+    except (KeyError, ValueError) as exc:
+        raise MocapbenchError(f"walker: {exc}") from None
+    emulator = DTrackEmulator(target, body_for(template), frames, rate_hz=rate, interface=interface)
+    err_console.print(
+        f"DTrack emulator: {rate:g} Hz to udp://{target[0]}:{target[1]} (Ctrl-C stops)"
+    )
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(emulator.run(count))
+    err_console.print(f"sent {emulator.sent} frames")
