@@ -11,6 +11,7 @@ so newer DTrack versions still decode. Anything else that does not fit raises
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -161,6 +162,11 @@ class DTrackFrame:
 # -- decoding -----------------------------------------------------------------------------------
 
 
+_BLOCK_CONTENT = re.compile(r"\[([^\[\]]*)\]")
+# possessive quantifiers: no backtracking, so a hostile datagram cannot make this quadratic
+_WELL_FORMED_BLOCKS = re.compile(r"(?:\s*+\[[^\[\]]*+\])*+\s*+")
+
+
 class _Blocks:
     """The ``[...]`` blocks of one line, taken in order, each as its list of number strings."""
 
@@ -170,16 +176,9 @@ class _Blocks:
         self._next = 0
 
     def _split(self, text: str) -> list[list[str]]:
-        pieces = text.split("]")
-        blocks: list[list[str]] = []
-        for piece in pieces[:-1]:
-            opener = piece.find("[")
-            if opener < 0 or piece[:opener].strip() or "[" in piece[opener + 1 :]:
-                raise DTrackDecodeError(f"{self._keyword}: unbalanced brackets")
-            blocks.append(piece[opener + 1 :].split())
-        if pieces[-1].strip():
-            raise DTrackDecodeError(f"{self._keyword}: text outside a block: {pieces[-1]!r:.40}")
-        return blocks
+        if _WELL_FORMED_BLOCKS.fullmatch(text) is None:
+            raise DTrackDecodeError(f"{self._keyword}: unbalanced brackets or text outside a block")
+        return [block.split() for block in _BLOCK_CONTENT.findall(text)]
 
     def take(self, n_values: int) -> list[str]:
         """The next block, which must hold at least ``n_values`` numbers (extra ones ignored)."""
@@ -194,15 +193,31 @@ class _Blocks:
         return block
 
     def floats(self, n_values: int) -> tuple[float, ...]:
-        return tuple(_float(v) for v in self.take(n_values)[:n_values])
+        return _floats(self.take(n_values)[:n_values])
 
     def vec3(self) -> Vec3:
-        x, y, z = self.take(3)[:3]
-        return (_float(x), _float(y), _float(z))
+        x, y, z = _floats(self.take(3)[:3])
+        return (x, y, z)
 
     def matrix(self) -> Matrix9:
-        b = [_float(v) for v in self.take(9)[:9]]
-        return (b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8])
+        b0, b1, b2, b3, b4, b5, b6, b7, b8 = _floats(self.take(9)[:9])
+        return (b0, b1, b2, b3, b4, b5, b6, b7, b8)
+
+
+def _floats(texts: list[str]) -> tuple[float, ...]:
+    try:
+        return tuple(map(float, texts))
+    except ValueError:
+        bad = next(t for t in texts if not _is_float(t))
+        raise DTrackDecodeError(f"not a number: {bad!r:.30}") from None
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _int(text: str) -> int:
@@ -241,11 +256,9 @@ def _parse_6d(rest: str) -> tuple[Body6D, ...]:
     bodies = []
     for _ in range(n):
         ident, quality = blocks.take(2)[:2]
-        location = blocks.take(3)
-        angles = None
-        if len(location) >= 6:
-            angles = (_float(location[3]), _float(location[4]), _float(location[5]))
-        position = (_float(location[0]), _float(location[1]), _float(location[2]))
+        location = _floats(blocks.take(3)[:6])
+        angles = (location[3], location[4], location[5]) if len(location) == 6 else None
+        position = (location[0], location[1], location[2])
         bodies.append(Body6D(_int(ident), _float(quality), position, blocks.matrix(), angles))
     return tuple(bodies)
 

@@ -1,8 +1,9 @@
 """DTrack ART-Human joints <-> canonical Frames (millimetres to metres, matrices to quaternions).
 
 DTrack's room frame is right-handed with Z up, as ours, so only units and rotation form change.
-A joint that is absent from the datagram or has quality -1 is not valid in the Frame; its
-position and orientation are NaN rather than a made-up value.
+A joint that is absent from the datagram, has quality -1, or whose values are not a pose (a
+non-finite number, a matrix that is not a rotation) is not valid in the Frame; its position and
+orientation are NaN rather than a made-up value.
 """
 
 from __future__ import annotations
@@ -15,6 +16,18 @@ from .body import BodyDescription
 from .codec import Human, HumanJoint, Matrix9
 
 MM_PER_M = 1000.0
+# DTrack prints 6 decimals: a true rotation matrix is orthonormal to ~1e-6 on the wire.
+ORTHONORMAL_TOLERANCE = 1e-3
+
+
+def are_rotations(matrices: np.ndarray) -> np.ndarray:
+    """Per ``(N, 3, 3)`` matrix: finite, orthonormal within DTrack's print precision, and
+    right-handed."""
+    finite = np.isfinite(matrices).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], matrices, 0.0)
+    gram = np.einsum("nki,nkj->nij", safe, safe)
+    orthonormal = np.abs(gram - np.eye(3)).max(axis=(1, 2)) < ORTHONORMAL_TOLERANCE
+    return finite & orthonormal & (np.linalg.det(safe) > 0)
 
 
 def matrix_from_columns(values: Matrix9 | np.ndarray) -> np.ndarray:
@@ -40,18 +53,21 @@ def human_to_frame(
     orientation = np.full((n_joints, 4), np.nan)
     valid = np.zeros(n_joints, dtype=bool)
     index_of = body.index_of_id()
-    rows, matrices = [], []
-    for joint in human.joints:
-        index = index_of.get(joint.id)
-        if index is None or not joint.quality >= 0:
-            continue
-        rows.append(index)
-        position[index] = joint.position
-        matrices.append(matrix_from_columns(joint.rotation))
-    if rows:
-        position[rows] /= MM_PER_M
+    known = [(index_of[j.id], j) for j in human.joints if j.id in index_of]
+    if not known:
+        return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)
+    rows = np.array([index for index, _ in known])
+    quality = np.array([j.quality for _, j in known])
+    where = np.array([j.position for _, j in known], dtype=np.float64)
+    # column-wise b0..b8: reshaped row-wise it is the transpose
+    matrices = np.array([j.rotation for _, j in known], dtype=np.float64).reshape(-1, 3, 3)
+    matrices = matrices.transpose(0, 2, 1)
+    usable = (quality >= 0) & np.isfinite(where).all(axis=1) & are_rotations(matrices)
+    rows, where, matrices = rows[usable], where[usable], matrices[usable]
+    if len(rows):
+        position[rows] = where / MM_PER_M
         # DTrack sends matrices with 6 decimals: not exactly orthonormal, scipy projects them.
-        orientation[rows] = Rotation.from_matrix(np.stack(matrices)).as_quat()
+        orientation[rows] = Rotation.from_matrix(matrices).as_quat()
         valid[rows] = True
     return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)
 

@@ -115,7 +115,7 @@ def test_dtrack_precision_round_trip_is_close_and_stable(message: DTrackFrame) -
         (b"fr\n", "expected 1 value"),
         (b"6d 2 [0 1.0][1 2 3][1 0 0 0 1 0 0 0 1]\n", "fewer blocks"),
         (b"6d 1 [0 1.0][1 2][1 0 0 0 1 0 0 0 1]\n", "has 2 values, needs 3"),
-        (b"6d 1 [0 1.0][1 2 3][1 0 0 0 1 0 0 0 1\n", "outside a block"),
+        (b"6d 1 [0 1.0][1 2 3][1 0 0 0 1 0 0 0 1\n", "unbalanced brackets"),
         (b"6d 1 [0 1.0 [1 2 3]]\n", "unbalanced"),
         (b"3d 1 [0 q][1 2 3]\n", "not a number"),
         (b"fr 1\nfr 2\n", "twice"),
@@ -168,3 +168,13 @@ def test_mutation_fuzz_only_the_codec_error_escapes() -> None:
 def test_arbitrary_bytes_raise_only_the_codec_error(payload: bytes) -> None:
     with contextlib.suppress(DTrackDecodeError):
         decode(payload)
+
+
+def test_hostile_whitespace_is_rejected_in_linear_time() -> None:
+    import time
+
+    payload = b"3d 1 [0 1][1 2 3]" + b" " * 60_000 + b"x"
+    started = time.perf_counter()
+    with pytest.raises(DTrackDecodeError):
+        decode(payload)
+    assert time.perf_counter() - started < 0.5

@@ -77,3 +77,12 @@ def test_body_description_errors_name_the_file(tmp_path: Path) -> None:
         load_body(bad)
     with pytest.raises(BodyDescriptionError, match="no body description"):
         load_body("no_such_body")
+
+
+def test_values_that_are_not_a_pose_make_the_joint_invalid() -> None:
+    not_a_rotation = (0.09, 0.39, 0.92, 1.0, 0.0, -0.33, 0.64, 0.37, 9e4)  # found by the fuzzer
+    mirrored = (-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # det -1
+    nan_position = HumanJoint(3, 1.0, (float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0), IDENTITY)  # type: ignore[arg-type]
+    human = Human(0, (joint(0, not_a_rotation), joint(1, mirrored), joint(2), nan_position))
+    frame = human_to_frame(human, BODY, 1, 0.0, 0)
+    assert frame.valid.tolist()[:4] == [False, False, True, False]
