@@ -111,10 +111,10 @@ def test_kill_9_of_the_recorder_loses_nothing_that_had_arrived(tmp_path: Path) -
     capture = read_udp(output)
     assert not capture.truncated
     assert [d.payload for d in capture.datagrams] == [dtrack_payload(k) for k in range(200)]
-    shown = subprocess.run(
-        ["tshark", "-r", str(output)], capture_output=True, text=True, timeout=60
-    )
-    if shown.returncode == 0:  # tshark reads the file a kill -9 left behind
+    if shutil.which("tshark"):  # tshark reads the file a kill -9 left behind
+        shown = subprocess.run(
+            ["tshark", "-r", str(output)], capture_output=True, text=True, timeout=60, check=True
+        )
         assert len(shown.stdout.splitlines()) == 200
 
 
