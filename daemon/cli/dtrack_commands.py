@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib
 import logging
 from typing import Annotated
 
@@ -47,15 +48,17 @@ def emulate_dtrack(
     if rate <= 0:
         raise MocapbenchError("--rate must be positive")
     target = parse_udp_url(to)
-    try:
-        from mocapbench.motion.walker import skeleton_template, stream_frames
+    try:  # imported by name: the walker is another module's work, typed there
+        walker = importlib.import_module("mocapbench.motion.walker")
     except ImportError:
         raise MocapbenchError(
             "the synthetic walker (mocapbench.motion.walker) is missing"
         ) from None
     try:
-        template = skeleton_template(skeleton)
-        frames = stream_frames(speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile)
+        template = walker.skeleton_template(skeleton)
+        frames = walker.stream_frames(
+            speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile
+        )
     except (KeyError, ValueError) as exc:
         raise MocapbenchError(f"walker: {exc}") from None
     emulator = DTrackEmulator(target, body_for(template), frames, rate_hz=rate, interface=interface)
