@@ -123,6 +123,7 @@ async def stream(seconds: float, rate_hz: float = 1000.0) -> None:
     send time the emulator wrote into ``ts2`` (both from the system's wall clock)."""
     n = round(seconds * rate_hz)
     latencies_us: list[int] = []
+    in_client_ns: list[int] = []
     async with DTrackSource("udp://127.0.0.1:0") as source:
         sender = await asyncio.create_subprocess_exec(
             sys.executable, "-c", SENDER, str(source.local_address[1]), str(n), str(rate_hz),
@@ -132,6 +133,7 @@ async def stream(seconds: float, rate_hz: float = 1000.0) -> None:
         async def consume() -> None:
             async for frame in source.frames():
                 latencies_us.append(time.time_ns() // 1000 - round(frame.source_time * 1e6))
+                in_client_ns.append(time.monotonic_ns() - frame.host_time_ns)
                 if frame.frame_number >= n:
                     return
 
@@ -144,10 +146,13 @@ async def stream(seconds: float, rate_hz: float = 1000.0) -> None:
             consumer.cancel()
         elapsed = time.perf_counter() - started
         health = source.health.snapshot()
-    lat = np.array(latencies_us) / 1e3
+    lat, inside = np.array(latencies_us) / 1e3, np.array(in_client_ns) / 1e6
     print(f"stream: {n} frames at {rate_hz:g} Hz over {elapsed:.1f} s: received {health.frames}, "
-          f"dropped {health.dropped}, lost {n - health.frames}; send-to-Frame latency p50 "
-          f"{np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms")  # fmt: skip
+          f"dropped {health.dropped}, lost {n - health.frames}\n"
+          f"  ts2 stamp to Frame: p50 {np.percentile(lat, 50):.3f} ms, p99 "
+          f"{np.percentile(lat, 99):.3f} ms\n"
+          f"  datagram received to Frame: p50 {np.percentile(inside, 50):.3f} ms, p99 "
+          f"{np.percentile(inside, 99):.3f} ms")  # fmt: skip
 
 
 def main(argv: list[str]) -> None:

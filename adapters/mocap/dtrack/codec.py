@@ -462,6 +462,11 @@ _LINE_PARSERS: dict[str, Callable[[str, dict[str, object]], None]] = {
 # -- encoding -----------------------------------------------------------------------------------
 
 
+_FIXED = {decimals: f"{{:.{decimals}f}}".format for decimals in (3, 6)}
+# "-0.000" after rounding: DTrack never prints a negative zero
+_NEGATIVE_ZERO = re.compile(r"(?<![\d.])-(0\.0+)(?![\d.])")
+
+
 class _Format:
     """Number text: DTrack's fixed decimals by default; ``exact`` keeps every float bit."""
 
@@ -471,16 +476,17 @@ class _Format:
     def num(self, value: float, decimals: int) -> str:
         if self.exact:
             return repr(float(value))
-        text = f"{value:.{decimals}f}"
-        if text.startswith("-") and float(text) == 0:
-            return text[1:]  # DTrack never prints -0.000
-        return text
+        return _FIXED[decimals](value)
 
     def block(self, values: tuple[float, ...], decimals: int) -> str:
-        return "[" + " ".join(self.num(v, decimals) for v in values) + "]"
+        text = map(repr, map(float, values)) if self.exact else map(_FIXED[decimals], values)
+        return "[" + " ".join(text) + "]"
 
     def pose(self, position: tuple[float, ...], rotation: Matrix9) -> str:
         return self.block(position, 3) + self.block(rotation, 6)
+
+    def finish(self, line: str) -> str:
+        return line if self.exact else _NEGATIVE_ZERO.sub(r"\1", line)
 
 
 def _encode_6d(f: _Format, bodies: tuple[Body6D, ...]) -> str:
@@ -591,4 +597,4 @@ def encode(frame: DTrackFrame, *, exact: bool = False) -> bytes:
         lines.append(_encode_6di(f, frame.inertial))
     if frame.markers is not None:
         lines.append(_encode_3d(f, frame.markers))
-    return ("\r\n".join(lines) + "\r\n").encode("ascii") + b"\0"
+    return (f.finish("\r\n".join(lines)) + "\r\n").encode("ascii") + b"\0"

@@ -14,6 +14,7 @@ from mocapbench.adapters.capture.pcap import read_udp
 from mocapbench.adapters.capture.recorder import UdpRecorder
 from mocapbench.adapters.capture.replay import replay
 from mocapbench.adapters.mocap.dtrack import DTrackEmulator, DTrackSource, load_body
+from mocapbench.adapters.net import open_udp_sender
 from mocapbench.motion import Frame
 
 BODY = load_body()
@@ -103,3 +104,24 @@ def test_loop_replays_the_capture_again_until_stopped() -> None:
         received = [sink.recv(10) for _ in range(15)]
     assert (report.sent, report.loops) == (15, 3)
     assert received == [bytes([k]) for k in range(5)] * 3
+
+
+def test_recorder_joins_a_multicast_group_and_keeps_the_group_as_destination(
+    tmp_path: Path,
+) -> None:
+    group = "239.255.42.78"
+    path = tmp_path / "group.pcapng"
+
+    async def record() -> int:
+        async with UdpRecorder(path, (group, 0), interface="127.0.0.1") as recorder:
+            port = recorder.local_address[1]
+            with open_udp_sender((group, port), "127.0.0.1") as sender:
+                for k in range(5):
+                    sender.sendto(bytes([k]), (group, port))
+            await recorder.run(duration_s=3, max_packets=5)
+            return port
+
+    port = asyncio.run(record())
+    capture = read_udp(path)
+    assert [d.payload for d in capture.datagrams] == [bytes([k]) for k in range(5)]
+    assert {d.destination for d in capture.datagrams} == {(group, port)}
