@@ -33,10 +33,12 @@ def forward_kinematics(
     orientations[:, 0] = as_quat(local[0], (n_frames,))
     for j in range(1, n_joints):
         parent = skeleton.parents[j]
-        offset = skeleton.offsets[j] if local_translation is None else local_translation[:, j]
-        positions[:, j] = positions[:, parent] + global_rot[parent].apply(
-            np.broadcast_to(offset, (n_frames, 3))
+        # scipy wants writable buffers; the skeleton keeps its offsets read-only
+        offset = (
+            skeleton.offsets[j].copy() if local_translation is None else local_translation[:, j]
         )
+        # a single (3,) offset is applied by every rotation of the (T,) stack
+        positions[:, j] = positions[:, parent] + global_rot[parent].apply(offset)
         global_rot.append(global_rot[parent] * local[j])
         orientations[:, j] = as_quat(global_rot[j], (n_frames,))
     return positions, orientations
@@ -50,9 +52,7 @@ def end_site_positions(
     out = np.empty((n_frames, len(skeleton.end_site_parents), 3))
     for e, joint in enumerate(skeleton.end_site_parents):
         rot = rotations(orientations[:, joint])
-        out[:, e] = positions[:, joint] + rot.apply(
-            np.broadcast_to(skeleton.end_site_offsets[e], (n_frames, 3))
-        )
+        out[:, e] = positions[:, joint] + rot.apply(skeleton.end_site_offsets[e].copy())
     return out
 
 
