@@ -6,8 +6,6 @@ import tomllib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from mocapbench.config import config_path
-from mocapbench.motion.errors import MocapbenchError
 from pydantic import BaseModel, Field, ValidationError
 from pydantic_settings import (
     BaseSettings,
@@ -15,6 +13,9 @@ from pydantic_settings import (
     SettingsConfigDict,
     TomlConfigSettingsSource,
 )
+
+from mocapbench.config import config_path
+from mocapbench.motion.errors import MocapbenchError
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
 

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from .errors import MocapbenchError
 from .kinematics import forward_kinematics
-from .rotations import Y_UP_TO_Z_UP, as_quat, conjugate_by, rotations
+from .rotations import Y_UP_TO_Z_UP, conjugate_by, euler_to_quat, rotations
 from .skeleton import Skeleton
 from .take import Take, TakeMeta
 
@@ -452,10 +452,7 @@ def _to_take(
         if not order:
             local[:, members] = (0.0, 0.0, 0.0, 1.0)
             continue
-        angles = euler_angles[:, members, : len(order)].reshape(-1, len(order))
-        local[:, members] = as_quat(
-            Rotation.from_euler(order, angles, degrees=True), (n_frames, len(members))
-        )
+        local[:, members] = euler_to_quat(order, euler_angles[:, members, : len(order)])
 
     matrix = change.as_matrix() * scale
     offsets = np.asarray([j.offset for j in hierarchy.joints], dtype=np.float64) @ matrix.T

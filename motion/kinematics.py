@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
-from .rotations import as_quat, rotations
+from .rotations import quat_apply, quat_conjugate, quat_multiply
 from .skeleton import Skeleton
 
 FloatArray = NDArray[np.float64]
@@ -25,22 +24,20 @@ def forward_kinematics(
     non-root joints (BVH position channels), otherwise the skeleton's rest offsets are used.
     """
     n_frames, n_joints = rotation.shape[0], skeleton.n_joints
-    local = [rotations(rotation[:, j]) for j in range(n_joints)]
-    global_rot: list[Rotation] = [local[0]]
     positions = np.empty((n_frames, n_joints, 3))
     positions[:, 0] = root_position
     orientations = np.empty((n_frames, n_joints, 4))
-    orientations[:, 0] = as_quat(local[0], (n_frames,))
+    # normalised once so every composed rotation stays unit length
+    local = rotation / np.linalg.norm(rotation, axis=-1, keepdims=True)
+    orientations[:, 0] = local[:, 0]
     for j in range(1, n_joints):
         parent = skeleton.parents[j]
-        # scipy wants writable buffers; the skeleton keeps its offsets read-only
-        offset = (
-            skeleton.offsets[j].copy() if local_translation is None else local_translation[:, j]
+        offset = skeleton.offsets[j] if local_translation is None else local_translation[:, j]
+        parent_rotation = orientations[:, parent]
+        positions[:, j] = positions[:, parent] + quat_apply(
+            parent_rotation, np.broadcast_to(offset, (n_frames, 3))
         )
-        # a single (3,) offset is applied by every rotation of the (T,) stack
-        positions[:, j] = positions[:, parent] + global_rot[parent].apply(offset)
-        global_rot.append(global_rot[parent] * local[j])
-        orientations[:, j] = as_quat(global_rot[j], (n_frames,))
+        orientations[:, j] = quat_multiply(parent_rotation, local[:, j])
     return positions, orientations
 
 
@@ -51,17 +48,17 @@ def end_site_positions(
     n_frames = positions.shape[0]
     out = np.empty((n_frames, len(skeleton.end_site_parents), 3))
     for e, joint in enumerate(skeleton.end_site_parents):
-        rot = rotations(orientations[:, joint])
-        out[:, e] = positions[:, joint] + rot.apply(skeleton.end_site_offsets[e].copy())
+        offset = np.broadcast_to(skeleton.end_site_offsets[e], (n_frames, 3))
+        out[:, e] = positions[:, joint] + quat_apply(orientations[:, joint], offset)
     return out
 
 
 def local_rotations(skeleton: Skeleton, orientations: FloatArray) -> FloatArray:
     """Local joint rotations from global ones: ``q_local = q_parent^-1 * q_global``."""
-    shape = orientations.shape[:-1]
     out = np.empty_like(orientations, dtype=np.float64)
     out[..., 0, :] = orientations[..., 0, :]
-    for j in range(1, skeleton.n_joints):
-        parent = rotations(orientations[..., skeleton.parents[j], :])
-        out[..., j, :] = as_quat(parent.inv() * rotations(orientations[..., j, :]), shape[:-1])
+    parents = np.asarray(skeleton.parents[1:])
+    out[..., 1:, :] = quat_multiply(
+        quat_conjugate(orientations[..., parents, :]), orientations[..., 1:, :]
+    )
     return out

@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
+
 from mocapbench.daemon.settings import LogLevel, Settings, load_settings
 from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
-from rich.console import Console
 
 app = typer.Typer(
     name="mocapbench",
@@ -23,7 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # one error, one line
 
 # Command groups that several modules add to (one module per vendor or concern).
 emulate_app = typer.Typer(help="Run an emulated vendor server speaking the real protocol.")

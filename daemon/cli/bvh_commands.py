@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from mocapbench.daemon.cli import app, current_settings
 from mocapbench.motion import MocapbenchError
 from mocapbench.motion.bvh import read_bvh_positions

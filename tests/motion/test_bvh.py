@@ -11,9 +11,10 @@ import pytest
 from fixture_paths import BANDAI, bandai_files, require_fixtures
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
 from mocapbench.motion import Skeleton, Take, TakeMeta
 from mocapbench.motion.bvh import BVHError, format_bvh, parse_bvh, read_bvh, read_bvh_positions
-from scipy.spatial.transform import Rotation
 
 CHANNELS_6 = "Xposition Yposition Zposition Zrotation Xrotation Yrotation"
 
