@@ -75,8 +75,10 @@ def main(argv: list[str]) -> None:
     take = read_bvh(FIXTURE)
     t_ours = best_of(10, lambda: ours(FIXTURE))
     t_bvhio = best_of(2, lambda: bvhio_positions(FIXTURE))
-    print(f"file: {FIXTURE.name} ({size_mb:.2f} MB, {take.n_frames} frames, "
-          f"{take.skeleton.n_joints} joints, 6 channels each)")  # fmt: skip
+    print(
+        f"file: {FIXTURE.name} ({size_mb:.2f} MB, {take.n_frames} frames, "
+        f"{take.skeleton.n_joints} joints, 6 channels each)"
+    )
     print("| reader + FK of all frames | wall (best) | frames/s |")
     print("|---|---|---|")
     print(f"| mocapbench | {t_ours * 1e3:.1f} ms | {take.n_frames / t_ours:,.0f} |")
@@ -89,5 +91,7 @@ def main(argv: list[str]) -> None:
         big_mb = big.stat().st_size / 1e6
         t_big = best_of(3, lambda: ours(big))
         frames = take.n_frames * 160
-        print(f"\nlarge synthetic file: {big_mb:.0f} MB, {frames:,} frames: "
-              f"read + FK {t_big:.2f} s = **{big_mb / t_big:.0f} MB/s**")  # fmt: skip
+        print(
+            f"\nlarge synthetic file: {big_mb:.0f} MB, {frames:,} frames: "
+            f"read + FK {t_big:.2f} s = **{big_mb / t_big:.0f} MB/s**"
+        )

@@ -400,10 +400,19 @@ def parse_bvh(
     if file_units not in METRES_PER_UNIT:
         raise BVHError(f"unknown units {file_units!r}; use m, cm or mm", None, source)
     return _to_take(
-        hierarchy, values, frame_time, METRES_PER_UNIT[file_units], _axis_change(file_up),
-        TakeMeta(system=system, source=source or "", rate_hz=_rate(frame_time),
-                 units=file_units, up=file_up),
-    )  # fmt: skip
+        hierarchy,
+        values,
+        frame_time,
+        METRES_PER_UNIT[file_units],
+        _axis_change(file_up),
+        TakeMeta(
+            system=system,
+            source=source or "",
+            rate_hz=_rate(frame_time),
+            units=file_units,
+            up=file_up,
+        ),
+    )
 
 
 def _rate(frame_time: float) -> float:
@@ -529,8 +538,13 @@ def format_bvh(
     matrix = back.as_matrix() / METRES_PER_UNIT[units]
     with_translation = take.local_translation is not None
     out = ["HIERARCHY"]
-    _write_joints(out, skeleton, skeleton.offsets @ matrix.T,
-                  skeleton.end_site_offsets @ matrix.T, with_translation)  # fmt: skip
+    _write_joints(
+        out,
+        skeleton,
+        skeleton.offsets @ matrix.T,
+        skeleton.end_site_offsets @ matrix.T,
+        with_translation,
+    )
     out += ["MOTION", f"Frames: {take.n_frames}", f"Frame Time: {_frame_time(take):.9g}"]
     columns = _motion_columns(take, back, matrix, with_translation)
     fmt = f"%.{DECIMALS[units] if precision is None else precision}f"

@@ -69,8 +69,10 @@ def test_user_errors_are_one_line_without_traceback(
 
 def test_malformed_bvh_names_the_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.bvh"
-    bad.write_text("HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Xposition\n}\nMOTION\n"
-                   "Frames: 2\nFrame Time: 0.1\n1\nfoo\n")  # fmt: skip
+    bad.write_text(
+        "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS 1 Xposition\n}\nMOTION\n"
+        "Frames: 2\nFrame Time: 0.1\n1\nfoo\n"
+    )
     result = run_cli("export", str(bad), "-o", str(tmp_path / "x.csv"))
     assert result.returncode == 2
     assert "bad.bvh:11: value 1 is not a number: 'foo'" in result.stderr

@@ -1,0 +1,195 @@
+"""Time warping of the steps of one side onto one canonical timeline.
+
+Procedure (documented in README, "Scoring"):
+1. Every step is resampled linearly to the median length; the **medoid** (least summed squared
+   distance to all others) is the first reference.
+2. Each step is rigidly aligned to the reference (one rotation about Z plus a floor translation,
+   over all joints and frames; see scoring.align) and warped onto it by **DTW** on the joint
+   positions: endpoints fixed (steps are cut at matching events), a Sakoe-Chiba band of
+   ``warp_band`` of the reference length, and a penalty on every non-diagonal move (the slope
+   constraint). For each reference frame the mean of the step frames matched to it gives a
+   strictly increasing map; the step is resampled there (lerp for positions, slerp for
+   quaternions).
+3. The reference becomes the mean of the warped steps, and step 2 is repeated
+   ``reference_iterations`` times, each time re-aligning on the warped correspondences.
+DTW is dtaidistance's C implementation (Apache-2.0); its absence is an error, never a silent
+fall-back to its pure-Python path (about 200x slower).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mocapbench.motion import MocapbenchError
+
+from .align import StepData, apply_floor_transform, rigid_floor_alignment
+from .params import ScoringParameters
+
+FloatArray = NDArray[np.float64]
+
+
+class WarpError(MocapbenchError):
+    """Time warping cannot run (a missing C core, or steps that cannot be registered)."""
+
+
+def _dtw_module():  # type: ignore[no-untyped-def]
+    try:
+        from dtaidistance import dtw_cc, dtw_ndim  # noqa: F401  (dtw_cc: the C core)
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise WarpError(
+            "dtaidistance's C core is not available (reinstall dtaidistance with a compiler); "
+            f"refusing the pure-Python fallback: {exc}"
+        ) from None
+    return dtw_ndim
+
+
+# -- resampling ---------------------------------------------------------------------------------
+
+
+def slerp(q0: FloatArray, q1: FloatArray, t: FloatArray) -> FloatArray:
+    """Spherical interpolation between unit quaternions (..., 4) at fractions ``t`` (...,)."""
+    dot = np.einsum("...i,...i->...", q0, q1)
+    q1 = np.where(dot[..., None] < 0, -q1, q1)  # the short way round
+    dot = np.abs(dot)
+    omega = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_omega = np.sin(omega)
+    near = sin_omega < 1e-9
+    safe = np.where(near, 1.0, sin_omega)
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * omega) / safe)
+    w1 = np.where(near, t, np.sin(t * omega) / safe)
+    out = w0[..., None] * q0 + w1[..., None] * q1
+    return np.asarray(out / np.linalg.norm(out, axis=-1, keepdims=True), dtype=np.float64)
+
+
+def resample_step(step: StepData, at: FloatArray) -> StepData:
+    """``step`` at fractional frame indices ``at`` (lerp positions and time, slerp rotations)."""
+    at = np.clip(np.asarray(at, dtype=np.float64), 0, step.n_frames - 1)
+    low = np.minimum(np.floor(at).astype(int), step.n_frames - 2) if step.n_frames > 1 else at * 0
+    low = low.astype(int)
+    high = np.minimum(low + 1, step.n_frames - 1)
+    frac = at - low
+    pos = step.positions[low] + frac[:, None, None] * (step.positions[high] - step.positions[low])
+    joints = step.rotations.shape[1]
+    rot = slerp(step.rotations[low], step.rotations[high], np.repeat(frac[:, None], joints, 1))
+    time = step.time[low] + frac * (step.time[high] - step.time[low])
+    return replace(step, positions=pos, rotations=rot, time=time)
+
+
+def linear_indices(n_from: int, n_to: int) -> FloatArray:
+    return np.linspace(0.0, n_from - 1, n_to)
+
+
+# -- DTW ----------------------------------------------------------------------------------------
+
+
+def frame_features(step: StepData) -> FloatArray:
+    """Per-frame DTW features: the point cloud of joint positions, flattened (n, J'*3)."""
+    return np.ascontiguousarray(step.positions.reshape(step.n_frames, -1), dtype=np.float64)
+
+
+def dtw_path(
+    step: FloatArray, reference: FloatArray, band: float, penalty: float
+) -> NDArray[np.int64]:
+    """DTW path (K, 2) of (step frame, reference frame) pairs, from (0, 0) to the ends."""
+    dtw_ndim = _dtw_module()
+    window = int(np.ceil(band * len(reference))) + abs(len(step) - len(reference)) + 1
+    path = dtw_ndim.warping_path(step, reference, use_c=True, window=window, penalty=penalty)
+    return np.asarray(path, dtype=np.int64)
+
+
+def canonical_map(path: NDArray[np.int64], n_step: int, n_reference: int) -> FloatArray:
+    """Fractional step index for every reference frame: the mean of the step frames DTW
+    matched to it, forced strictly increasing with both endpoints fixed."""
+    sums = np.bincount(path[:, 1], weights=path[:, 0], minlength=n_reference)
+    counts = np.bincount(path[:, 1], minlength=n_reference)
+    mapping = sums / np.maximum(counts, 1)
+    mapping = np.maximum.accumulate(mapping)
+    # strictly increasing: a tiny ramp breaks ties without moving anything measurably
+    mapping = mapping + np.linspace(0.0, 1e-6, n_reference)
+    mapping[0], mapping[-1] = 0.0, n_step - 1.0
+    return np.clip(mapping, 0.0, n_step - 1.0)
+
+
+# -- registration -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The steps of one side on the canonical timeline, and how they got there."""
+
+    steps: tuple[StepData, ...]  # aligned and warped, all of one length
+    reference: StepData
+    medoid: int
+    alignment_angles: FloatArray  # (n_steps,) radians of the last rigid alignment
+    mean_warp_cost: float
+
+
+def medoid_index(steps: list[StepData]) -> int:
+    """The step with the least summed squared distance to all others (linear time-normalised)."""
+    length = int(np.median([s.n_frames for s in steps]))
+    flat = np.array(
+        [
+            frame_features(resample_step(s, linear_indices(s.n_frames, length))).ravel()
+            for s in steps
+        ]
+    )
+    squared = np.sum(flat**2, axis=1)
+    distances = squared[:, None] + squared[None, :] - 2.0 * flat @ flat.T
+    return int(np.argmin(distances.sum(axis=1)))
+
+
+def mean_step(steps: list[StepData], like: StepData) -> StepData:
+    """Average of equal-length steps (positions: mean; quaternions: normalised mean)."""
+    positions = np.mean([s.positions for s in steps], axis=0)
+    rotations = np.sum([s.rotations for s in steps], axis=0)
+    rotations /= np.linalg.norm(rotations, axis=-1, keepdims=True)
+    return replace(like, positions=positions, rotations=rotations)
+
+
+def register_steps(steps: list[StepData], params: ScoringParameters) -> Registration:
+    """Align and warp ``steps`` (one side, signs already aligned) onto one timeline."""
+    if len(steps) < 2:
+        raise WarpError(f"time warping needs at least 2 steps, got {len(steps)}")
+    medoid = medoid_index(steps)
+    reference = steps[medoid]
+    n_ref = reference.n_frames
+    maps = [linear_indices(s.n_frames, n_ref) for s in steps]
+    angles = np.zeros(len(steps))
+    costs: list[float] = []
+    for _ in range(1 + params.reference_iterations):
+        ref_features = frame_features(reference)
+        aligned, warped, costs = [], [], []
+        for k, step in enumerate(steps):
+            # rigid alignment on the current correspondences, then DTW on the aligned step
+            corresponding = resample_step(step, maps[k])
+            angle, shift = rigid_floor_alignment(
+                corresponding.positions.reshape(-1, 3), reference.positions.reshape(-1, 3)
+            )
+            angles[k] = angle
+            moved = apply_floor_transform(step, angle, shift)
+            features = frame_features(moved)
+            penalty = params.warp_penalty * _median_frame_distance(features, ref_features, maps[k])
+            path = dtw_path(features, ref_features, params.warp_band, penalty)
+            maps[k] = canonical_map(path, moved.n_frames, n_ref)
+            aligned.append(moved)
+            warped_step = resample_step(moved, maps[k])
+            warped.append(warped_step)
+            costs.append(
+                float(np.mean(np.sum((frame_features(warped_step) - ref_features) ** 2, 1)))
+            )
+        reference = mean_step(warped, reference)
+    if params.canonical_frames:
+        warped = [resample_step(w, linear_indices(n_ref, params.canonical_frames)) for w in warped]
+        reference = resample_step(reference, linear_indices(n_ref, params.canonical_frames))
+    return Registration(tuple(warped), reference, medoid, angles, float(np.mean(costs)))
+
+
+def _median_frame_distance(
+    features: FloatArray, reference: FloatArray, mapping: FloatArray
+) -> float:
+    """Median squared distance between matched frames (scale of the DTW move penalty)."""
+    matched = features[np.clip(np.rint(mapping).astype(int), 0, len(features) - 1)]
+    return float(np.median(np.sum((matched - reference) ** 2, axis=1)))
