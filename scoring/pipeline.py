@@ -153,7 +153,7 @@ def score_system(
             progress(label)
     for side in SIDES:
         found = len(per_side[side])
-    sides: dict[str, SideScore] = {s: _score_side(s, per_side[s], params) for s in SIDES}
+        if found < params.min_steps_per_side:
             raise ScoringError(
                 f"system {system!r}: found {found} usable {side}-stance steps "
                 f"(and {len(rejected)} rejected) in {len(takes)} take(s); at least "
