@@ -52,6 +52,14 @@ def heading_quaternion(angle: float) -> FloatArray:
     return np.array([0.0, 0.0, np.sin(angle / 2), np.cos(angle / 2)])
 
 
+def floor_height(positions: FloatArray, cut: StepCut) -> float:
+    """The take's floor level: the median over frames of the lowest foot or toe joint (one
+    foot stands on the floor most of the time), so a take's height offset does not count."""
+    feet = [cut.joints.foot[s] for s in ("left", "right")]
+    feet += [cut.joints.toe[s] for s in ("left", "right") if not cut.joints.toe_is_end[s]]
+    return float(np.nanmedian(np.nanmin(positions[:, feet, 2], axis=1)))
+
+
 def extract_steps(take: Take, cut: StepCut, label: str) -> list[StepData]:
     """The cut steps of ``take`` turned so that walking is +X, each starting at the origin."""
     positions, orientations = take.global_poses()
@@ -61,6 +69,7 @@ def extract_steps(take: Take, cut: StepCut, label: str) -> list[StepData]:
     rotation_source = take.rotation.copy()
     rotation_source[:, pelvis] = orientations[:, pelvis]
     turn = heading_quaternion(-float(np.arctan2(cut.progression_axis[1], cut.progression_axis[0])))
+    floor = floor_height(positions, cut)
     steps = []
     for step in cut.steps:
         frames = slice(step.start, step.stop + 1)
@@ -68,7 +77,7 @@ def extract_steps(take: Take, cut: StepCut, label: str) -> list[StepData]:
         rot = rotation_source[frames][:, joints].copy()
         rot[:, 0] = quat_multiply(turn, rot[:, 0])
         start = pos[0, 0].copy()
-        start[2] = 0.0  # to the origin of the floor; heights are kept
+        start[2] = floor  # to the origin of the floor; heights above the floor are kept
         swing = cut.joints.foot["left" if step.side == "right" else "right"]
         steps.append(
             StepData(

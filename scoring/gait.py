@@ -162,10 +162,15 @@ def toe_offs_oconnor(
 
 
 def _extrema(signal: FloatArray, rate_hz: float) -> NDArray[np.int64]:
-    """Peaks at least 0.5 s apart (one per stride) standing out from the signal's range."""
+    """Peaks at least 0.5 s apart (one per stride) standing out from the signal's range by a
+    quarter of it; within 0.3 s of either end of the take a tenth is enough, because the
+    signal there is cut before it can rise again on the far side of a true toe-off."""
     spread = float(np.percentile(signal, 95) - np.percentile(signal, 5))
-    peaks, _ = find_peaks(signal, distance=max(1, int(0.5 * rate_hz)), prominence=0.25 * spread)
-    return peaks.astype(np.int64)
+    peaks, found = find_peaks(signal, distance=max(1, int(0.5 * rate_hz)), prominence=0.1 * spread)
+    edge = int(0.3 * rate_hz)
+    near_end = (peaks < edge) | (peaks >= len(signal) - edge)
+    keep = (found["prominences"] >= 0.25 * spread) | near_end
+    return peaks[keep].astype(np.int64)
 
 
 # -- steps --------------------------------------------------------------------------------------

@@ -37,7 +37,8 @@ class ScoringParameters:
       ``sign_iterations``: passes of the per-joint quaternion hemisphere alignment.
       ``warp_band``: Sakoe-Chiba band as a fraction of the reference length; ``warp_penalty``:
       cost added to each non-diagonal DTW move (the slope constraint, relative to the median
-      frame distance); ``reference_iterations``: refinements of the medoid reference.
+      frame distance); ``warp_smoothing``: Gaussian width (frames) of the smoothing of the
+      DTW correspondences before the slope limits (1/2 to 2) apply; ``reference_iterations``: refinements of the medoid reference.
       ``canonical_frames``: length of the canonical timeline (``None`` = the reference step's
       own length at the take's native rate, as in the paper).
     Measures
@@ -61,6 +62,7 @@ class ScoringParameters:
     sign_iterations: int = 3
     warp_band: float = 0.2
     warp_penalty: float = 0.1
+    warp_smoothing: float = 1.0
     reference_iterations: int = 2
     canonical_frames: int | None = None
 

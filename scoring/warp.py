@@ -2,14 +2,14 @@
 
 Procedure (documented in README, "Scoring"):
 1. Every step is resampled linearly to the median length; the **medoid** (least summed squared
-   distance to all others) is the first reference.
+   distance to all others), resampled to that median length, is the first reference.
 2. Each step is rigidly aligned to the reference (one rotation about Z plus a floor translation,
    over all joints and frames; see scoring.align) and warped onto it by **DTW** on the joint
    positions: endpoints fixed (steps are cut at matching events), a Sakoe-Chiba band of
    ``warp_band`` of the reference length, and a penalty on every non-diagonal move (the slope
-   constraint). For each reference frame the mean of the step frames matched to it gives a
-   strictly increasing map; the step is resampled there (lerp for positions, slerp for
-   quaternions).
+   constraint). For each reference frame the mean of the step frames matched to it, smoothed
+   and held to slopes between 1/2 and 2, gives a strictly increasing map; the step is
+   resampled there (lerp for positions, slerp for quaternions).
 3. The reference becomes the mean of the warped steps, and step 2 is repeated
    ``reference_iterations`` times, each time re-aligning on the warped correspondences.
 DTW is dtaidistance's C implementation (Apache-2.0); its absence is an error, never a silent
@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import gaussian_filter1d
 
 from mocapbench.motion import MocapbenchError
 
@@ -100,17 +101,29 @@ def dtw_path(
     return np.asarray(path, dtype=np.int64)
 
 
-def canonical_map(path: NDArray[np.int64], n_step: int, n_reference: int) -> FloatArray:
-    """Fractional step index for every reference frame: the mean of the step frames DTW
-    matched to it, forced strictly increasing with both endpoints fixed."""
+def canonical_map(
+    path: NDArray[np.int64], n_step: int, n_reference: int, smoothing: float = 1.0
+) -> FloatArray:
+    """Fractional step index for every reference frame, from a DTW path.
+
+    The mean of the step frames matched to each reference frame, smoothed (Gaussian,
+    ``smoothing`` frames) as Kovar & Gleicher fit a smooth curve to the correspondences, with
+    every increment held between half and twice the average slope (the slope constraint: no
+    part of a step is frozen or skipped), then scaled so that both endpoints are fixed.
+    """
     sums = np.bincount(path[:, 1], weights=path[:, 0], minlength=n_reference)
     counts = np.bincount(path[:, 1], minlength=n_reference)
     mapping = sums / np.maximum(counts, 1)
-    mapping = np.maximum.accumulate(mapping)
-    # strictly increasing: a tiny ramp breaks ties without moving anything measurably
-    mapping = mapping + np.linspace(0.0, 1e-6, n_reference)
-    mapping[0], mapping[-1] = 0.0, n_step - 1.0
-    return np.clip(mapping, 0.0, n_step - 1.0)
+    if smoothing > 0 and n_reference > 2:
+        mapping = gaussian_filter1d(mapping, smoothing, mode="nearest")
+    slope = (n_step - 1.0) / max(n_reference - 1, 1)
+    increments = np.clip(np.diff(mapping), 0.5 * slope, 2.0 * slope)
+    total = n_step - 1.0
+    for _ in range(50):  # rescale to the fixed end and re-clip until both hold
+        if abs(increments.sum() - total) <= 1e-9 * max(total, 1.0):
+            break
+        increments = np.clip(increments * (total / increments.sum()), 0.5 * slope, 2.0 * slope)
+    return np.concatenate([[0.0], np.cumsum(increments)])
 
 
 # -- registration -------------------------------------------------------------------------------
@@ -154,8 +167,10 @@ def register_steps(steps: list[StepData], params: ScoringParameters) -> Registra
     if len(steps) < 2:
         raise WarpError(f"time warping needs at least 2 steps, got {len(steps)}")
     medoid = medoid_index(steps)
-    reference = steps[medoid]
-    n_ref = reference.n_frames
+    # the medoid gives the shape, the median step length the timeline: a length that does not
+    # jump with the choice of medoid keeps the sample count (and so entropy's bound) stable
+    n_ref = int(np.median([s.n_frames for s in steps]))
+    reference = resample_step(steps[medoid], linear_indices(steps[medoid].n_frames, n_ref))
     maps = [linear_indices(s.n_frames, n_ref) for s in steps]
     angles = np.zeros(len(steps))
     costs: list[float] = []
@@ -173,7 +188,7 @@ def register_steps(steps: list[StepData], params: ScoringParameters) -> Registra
             features = frame_features(moved)
             penalty = params.warp_penalty * _median_frame_distance(features, ref_features, maps[k])
             path = dtw_path(features, ref_features, params.warp_band, penalty)
-            maps[k] = canonical_map(path, moved.n_frames, n_ref)
+            maps[k] = canonical_map(path, moved.n_frames, n_ref, params.warp_smoothing)
             aligned.append(moved)
             warped_step = resample_step(moved, maps[k])
             warped.append(warped_step)
