@@ -38,9 +38,10 @@ class ScoringParameters:
       ``warp_band``: Sakoe-Chiba band as a fraction of the reference length; ``warp_penalty``:
       cost added to each non-diagonal DTW move (the slope constraint, relative to the median
       frame distance); ``warp_smoothing``: Gaussian width (frames) of the smoothing of the
-      DTW correspondences before the slope limits (1/2 to 2) apply; ``reference_iterations``: refinements of the medoid reference.
-      ``canonical_frames``: length of the canonical timeline (``None`` = the reference step's
-      own length at the take's native rate, as in the paper).
+      DTW correspondences before the slope limits (1/2 to 2) apply;
+      ``reference_iterations``: refinements of the medoid reference.
+      ``canonical_frames``: length of the canonical timeline (``None`` = the median step
+      length of the side at the take's native rate, as in the paper).
     Measures
       ``features``: what a step vector holds for PCA — ``rotations`` (the paper: root position
       plus every joint's sign-aligned local quaternion) or ``positions`` (global joint positions).
