@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
+
 from mocapbench.daemon.settings import LogLevel, Settings, load_settings
 from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
-from rich.console import Console
 
 app = typer.Typer(
     name="mocapbench",
@@ -23,7 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # one error, one line
 
 # Command groups that several modules add to (one module per vendor or concern).
 emulate_app = typer.Typer(help="Run an emulated vendor server speaking the real protocol.")
@@ -75,11 +76,9 @@ def main_options(
 
 def _register_commands() -> None:
     # Imported here so that each module can import `app`/helpers from this one.
-    from . import (  # noqa: F401  (record/replay/decode, DTrack)
-        bvh_commands,
-        capture_commands,
-        dtrack_commands,
-    )
+    from . import bvh_commands, synth_commands  # noqa: F401  (export, synth)
+    from .capture_commands import record  # noqa: F401  (record, replay, decode)
+    from .dtrack_commands import emulate_dtrack  # noqa: F401  (emulate dtrack)
 
 
 def main() -> None:
