@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
 from mocapbench.adapters.capture.packets import Address, UdpDatagram
 from mocapbench.adapters.capture.replay import replay
 from mocapbench.adapters.mocap.dtrack import load_body

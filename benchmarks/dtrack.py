@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from mocapbench.adapters.mocap.dtrack import DTrackSource, load_body
 from mocapbench.adapters.mocap.dtrack.codec import DTrackDecodeError, decode, encode
 from mocapbench.adapters.mocap.dtrack.emulator import dtrack_message

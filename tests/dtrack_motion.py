@@ -5,8 +5,9 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
-from mocapbench.motion import Frame, Skeleton
 from scipy.spatial.transform import Rotation
+
+from mocapbench.motion import Frame, Skeleton
 
 
 def swinging_frames(skeleton: Skeleton, rate_hz: float = 100.0) -> Iterator[Frame]:

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from mocapbench.adapters.net import open_udp_sender
 
 from .packets import Address, UdpDatagram

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+
 from mocapbench.adapters.capture.pcap import (
     PCAP_MAGIC_NS,
     PCAP_MAGIC_US,

@@ -9,6 +9,7 @@ import logging
 from typing import Annotated
 
 import typer
+
 from mocapbench.adapters.mocap.dtrack import DTrackEmulator, load_body
 from mocapbench.adapters.mocap.dtrack.body import BodyDescription
 from mocapbench.adapters.net import parse_udp_url

@@ -9,8 +9,9 @@ orientation are NaN rather than a made-up value.
 from __future__ import annotations
 
 import numpy as np
-from mocapbench.motion import Frame
 from scipy.spatial.transform import Rotation
+
+from mocapbench.motion import Frame
 
 from .body import BodyDescription
 from .codec import Human, HumanJoint, Matrix9

@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
 from mocapbench.adapters.capture.packets import (
     LINKTYPE_ETHERNET,
     LINKTYPE_NULL,

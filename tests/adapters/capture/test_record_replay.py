@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from mocapbench.adapters.capture.packets import UdpDatagram
 from mocapbench.adapters.capture.pcap import read_udp
 from mocapbench.adapters.capture.recorder import UdpRecorder

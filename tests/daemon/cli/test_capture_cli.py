@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from mocapbench.adapters.capture.pcap import PcapngWriter, read_udp
 from mocapbench.adapters.mocap.dtrack.codec import DTrackFrame, Marker, encode
 

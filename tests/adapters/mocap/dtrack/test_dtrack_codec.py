@@ -10,6 +10,7 @@ import pytest
 from dtrack_strategies import frames
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from mocapbench.adapters.mocap.dtrack.codec import (
     DTrackDecodeError,
     DTrackFrame,

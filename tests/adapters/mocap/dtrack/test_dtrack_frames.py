@@ -7,10 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from dtrack_motion import swinging_frames
+from scipy.spatial.transform import Rotation
+
 from mocapbench.adapters.mocap.dtrack.body import BodyDescriptionError, load_body
 from mocapbench.adapters.mocap.dtrack.codec import DTrackFrame, Human, HumanJoint, decode, encode
 from mocapbench.adapters.mocap.dtrack.frames import frame_to_human, human_to_frame
-from scipy.spatial.transform import Rotation
 
 BODY = load_body()
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)

@@ -9,6 +9,7 @@ import socket
 import numpy as np
 import pytest
 from dtrack_motion import swinging_frames
+
 from mocapbench.adapters.mocap.dtrack import DTrackEmulator, DTrackSource, load_body
 from mocapbench.adapters.mocap.dtrack.codec import DTrackFrame, encode
 from mocapbench.adapters.mocap.dtrack.emulator import dtrack_message
@@ -118,3 +119,25 @@ def test_registry_opens_the_dtrack_source() -> None:
     source = open_source("dtrack", listen="udp://127.0.0.1:0")
     assert isinstance(source, DTrackSource)
     assert source.skeleton is BODY.skeleton or source.skeleton == BODY.skeleton
+
+
+def test_the_synthetic_walker_arrives_as_sent() -> None:
+    from mocapbench.motion.walker import skeleton_template, stream_frames
+
+    assert BODY.skeleton.same_structure(skeleton_template("art"))
+    sent = list(itertools.islice(stream_frames(4.0, skeleton="art", rate_hz=120, seed=3), 48))
+
+    async def main() -> list[Frame]:
+        async with DTrackSource("udp://127.0.0.1:0") as source:
+            emulator = DTrackEmulator(source.local_address, BODY, iter(sent), rate_hz=240)
+            sender = asyncio.create_task(emulator.run())
+            frames = await collect(source, len(sent))
+            await sender
+            return frames
+
+    frames = asyncio.run(main())
+    for original, got in zip(sent, frames, strict=True):
+        assert np.array_equal(got.valid, original.valid)
+        np.testing.assert_allclose(got.position[got.valid], original.position[got.valid], atol=2e-6)
+        dots = np.abs(np.sum(got.orientation[got.valid] * original.orientation[got.valid], axis=1))
+        assert dots.min() > 1 - 1e-9  # the same rotation (q and -q alike)
