@@ -6,11 +6,13 @@ scheduled time (capture offset from the first packet, from the replay start), me
 same monotonic clock; a receiver thread checks every datagram arrived. The peer is the pattern
 of most pcap replay scripts (and of python-can's player before MessageSync): ``time.sleep`` of
 each inter-packet gap, whose errors add up; a fairer second peer sleeps to each absolute
-deadline without our final spin. Run: ``python -m benchmarks capture [--seconds S]``.
+deadline without our final spin. The replayers take turns over several rounds so that each
+sees the same machine load. Run: ``python -m benchmarks capture [--seconds=S] [--rounds=N]``.
 """
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -73,11 +75,14 @@ def ours(datagrams: Sequence[UdpDatagram], target: Address) -> list[int]:
     return replay(datagrams, target).timing_errors_ns
 
 
-def measure(name: str, run: Callable[[Sequence[UdpDatagram], Address], list[int]],
-            datagrams: list[UdpDatagram]) -> dict[str, float]:  # fmt: skip
+def measure(
+    run: Callable[[Sequence[UdpDatagram], Address], list[int]], datagrams: list[UdpDatagram]
+) -> tuple[list[int], int]:
+    """Timing errors (ns) of one replay, and how many datagrams did not arrive."""
     received = []
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink:
         sink.bind(("127.0.0.1", 0))
+        sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
         sink.settimeout(2.0)
 
         def receive() -> None:
@@ -89,36 +94,47 @@ def measure(name: str, run: Callable[[Sequence[UdpDatagram], Address], list[int]
 
         receiver = threading.Thread(target=receive)
         receiver.start()
-        errors = np.abs(np.array(run(datagrams, sink.getsockname()))) / 1e6
+        errors = run(datagrams, sink.getsockname())
         receiver.join()
-    return {
-        "name": name,  # type: ignore[dict-item]
-        "p50": float(np.percentile(errors, 50)),
-        "p99": float(np.percentile(errors, 99)),
-        "max": float(errors.max()),
-        "lost": len(datagrams) - len(received),
-    }
+    return errors, len(datagrams) - len(received)
+
+
+REPLAYERS: dict[str, Callable[[Sequence[UdpDatagram], Address], list[int]]] = {
+    "mocapbench replay": ours,
+    "peer: sleep per gap": sleep_per_gap,
+    "peer: sleep to deadline": sleep_to_deadline,
+}
 
 
 def main(argv: list[str]) -> None:
-    seconds = 10.0
+    seconds, rounds = 10.0, 3
     for arg in argv:
         if arg.startswith("--seconds="):
             seconds = float(arg.split("=", 1)[1])
-    datagrams = capture(seconds)
-    print(f"replay at 1x of {len(datagrams)} DTrack datagrams (200 Hz, {seconds:g} s), loopback")
-    rows = [measure("mocapbench replay", ours, datagrams),
-            measure("peer: sleep per gap", sleep_per_gap, datagrams),
-            measure("peer: sleep to deadline", sleep_to_deadline, datagrams)]  # fmt: skip
+        if arg.startswith("--rounds="):
+            rounds = int(arg.split("=", 1)[1])
+    datagrams = capture(seconds / rounds)
+    print(f"replay at 1x of DTrack datagrams at 200 Hz to loopback: {rounds} rounds of "
+          f"{len(datagrams)} datagrams, the replayers taking turns (same load for each); "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")  # fmt: skip
+    errors: dict[str, list[int]] = {name: [] for name in REPLAYERS}
+    lost = dict.fromkeys(REPLAYERS, 0)
+    for _ in range(rounds):
+        for name, run in REPLAYERS.items():
+            round_errors, round_lost = measure(run, datagrams)
+            errors[name] += round_errors
+            lost[name] += round_lost
     print(f"{'':24} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'lost':>5}")
-    for row in rows:
-        print(
-            f"{row['name']:24} {row['p50']:8.3f} {row['p99']:8.3f} {row['max']:8.3f} "
-            f"{row['lost']:5.0f}"
-        )
-    for peer in rows[1:]:
-        print(f"p99 timing error, {peer['name']} / ours: {peer['p99'] / rows[0]['p99']:.1f}x")
-    print(f"target p99 < 1 ms at 1x: {'met' if rows[0]['p99'] < 1.0 else 'NOT met'}")
+    p99 = {}
+    for name, values in errors.items():
+        ms = np.abs(np.array(values)) / 1e6
+        p99[name] = float(np.percentile(ms, 99))
+        print(f"{name:24} {np.percentile(ms, 50):8.3f} {p99[name]:8.3f} {ms.max():8.3f} "
+              f"{lost[name]:5d}")  # fmt: skip
+    ours_p99 = p99["mocapbench replay"]
+    for name in list(REPLAYERS)[1:]:
+        print(f"p99 timing error, {name} / ours: {p99[name] / ours_p99:.1f}x")
+    print(f"target p99 < 1 ms at 1x: {'met' if ours_p99 < 1.0 else 'NOT met'}")
 
 
 if __name__ == "__main__":

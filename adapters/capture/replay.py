@@ -1,9 +1,11 @@
 """Timed replay: re-sends captured UDP payloads to an address with their original spacing
 (divided by a speed factor), like python-can's ``MessageSync``.
 
-Runs on a thread of its own, not on the event loop: ``time.sleep`` wakes with about 0.1 ms
-accuracy on Linux and the last 0.2 ms are waited out on the clock, which keeps the timing
-error well below a millisecond where asyncio's timer would not.
+Runs on a thread of its own, not on the event loop (asyncio's timer rounds to milliseconds).
+Every packet has an absolute deadline from the start, so errors never add up; the thread
+sleeps until 50 µs before it (``time.sleep`` overshoots by about the kernel's timer slack) and
+yields on the clock for the rest. A longer spin measured better on an idle machine but worse
+on a busy one, where the scheduler makes a spinning thread wait a whole time slice.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from .packets import Address, UdpDatagram
 
 logger = logging.getLogger(__name__)
 
-SPIN_NS = 200_000
+SPIN_NS = 50_000  # about the kernel's default timer slack
 
 
 @dataclass
@@ -39,13 +41,13 @@ class ReplayReport:
         return float(np.percentile(np.abs(self.timing_errors_ns), q)) / 1e6
 
 
-def wait_until(deadline_ns: int) -> int:
+def wait_until(deadline_ns: int, spin_ns: int = SPIN_NS) -> int:
     """Sleep, then spin, until the monotonic clock reaches ``deadline_ns``; returns the time."""
     now = time.monotonic_ns()
-    if deadline_ns - now > SPIN_NS:
-        time.sleep((deadline_ns - now - SPIN_NS) * 1e-9)
+    if deadline_ns - now > spin_ns:
+        time.sleep((deadline_ns - now - spin_ns) * 1e-9)
     while (now := time.monotonic_ns()) < deadline_ns:
-        pass
+        time.sleep(0)  # lets other threads (a receiver, the event loop) have the GIL meanwhile
     return now
 
 
@@ -58,6 +60,7 @@ def replay(
     max_loops: int | None = None,
     stop: threading.Event | None = None,
     interface: str | None = None,
+    spin_ns: int = SPIN_NS,
 ) -> ReplayReport:
     """Send every payload of ``datagrams`` to ``target`` at its capture time / ``speed``.
 
@@ -82,7 +85,7 @@ def replay(
                 if stop is not None and stop.is_set():
                     return report
                 scheduled = base + round(offset / speed)
-                sent_at = wait_until(scheduled)
+                sent_at = wait_until(scheduled, spin_ns)
                 sock.sendto(datagram.payload, target)
                 report.timing_errors_ns.append(sent_at - scheduled)
                 report.sent += 1
