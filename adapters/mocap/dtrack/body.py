@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from mocapbench.config import config_path
@@ -40,7 +41,9 @@ class BodyDescription:
         """Joint ids in skeleton order (0, 1, ...), as the emulator numbers them."""
         return cls(name, skeleton, tuple(range(skeleton.n_joints)))
 
+    @cached_property
     def index_of_id(self) -> dict[int, int]:
+        """Skeleton joint index of each DTrack joint id."""
         return {joint_id: index for index, joint_id in enumerate(self.joint_ids)}
 
 

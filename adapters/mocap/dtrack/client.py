@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.mocap.source import MocapSource, SourceError
 from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
 from mocapbench.motion import Frame
 
@@ -20,6 +20,11 @@ from .frames import human_to_frame
 logger = logging.getLogger(__name__)
 
 DEFAULT_PORT = 5000
+# DTrackSDK 2.9: a client behind a stateful firewall sends this from its data port to the
+# controller's tracking-data sender port, so that the firewall lets the stream back in.
+FIREWALL_MESSAGE = b"fw4dtsdkc\0"
+CONTROLLER_SENDER_PORT = 50107
+FIREWALL_REFRESH_S = 10.0  # our choice: well inside common UDP state timeouts (30 s and more)
 
 
 def source_time(message: DTrackFrame) -> float:
@@ -27,6 +32,14 @@ def source_time(message: DTrackFrame) -> float:
     if message.timestamp2 is not None:
         return message.timestamp2.seconds + message.timestamp2.microseconds * 1e-6
     return message.timestamp if message.timestamp is not None else 0.0
+
+
+def _controller_address(text: str) -> tuple[str, int]:
+    host, _, port = text.partition(":")
+    try:
+        return host, int(port) if port else CONTROLLER_SENDER_PORT
+    except ValueError:
+        raise SourceError(f"controller {text!r}: expected HOST or HOST:PORT") from None
 
 
 class _Receiver(asyncio.DatagramProtocol):
@@ -46,7 +59,9 @@ class DTrackSource(MocapSource):
     ``listen`` is the local address (a 224/4 group joins it on ``interface``); ``body`` a body
     description name, TOML path or BodyDescription; ``human_id`` the 6dj human to follow.
     A malformed datagram is counted in ``health.malformed`` and skipped; a datagram without
-    that human counts in ``without_human``.
+    that human counts in ``without_human``. With ``controller`` (``HOST`` or ``HOST:PORT`` of
+    the DTrack controller) the client opens a stateful firewall for the stream, as A.R.T.'s
+    SDK does, and keeps it open.
     """
 
     name = "dtrack"
@@ -59,8 +74,11 @@ class DTrackSource(MocapSource):
         body: str | Path | BodyDescription = DEFAULT_BODY,
         human_id: int = 0,
         queue_size: int = 4096,
+        controller: str | None = None,
     ) -> None:
         super().__init__()
+        self.controller = None if controller is None else _controller_address(controller)
+        self._firewall_task: asyncio.Task[None] | None = None
         self.host, self.port = parse_udp_url(listen)
         self.interface = interface
         self.body = body if isinstance(body, BodyDescription) else load_body(body)
@@ -87,8 +105,18 @@ class DTrackSource(MocapSource):
         transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=sock)
         self._transport = transport
         logger.info("DTrack: listening on udp://%s:%d", *self.local_address)
+        if self.controller is not None:
+            self._firewall_task = asyncio.create_task(self._keep_firewall_open(self.controller))
+
+    async def _keep_firewall_open(self, controller: tuple[str, int]) -> None:
+        while self._transport is not None:
+            self._transport.sendto(FIREWALL_MESSAGE, controller)
+            await asyncio.sleep(FIREWALL_REFRESH_S)
 
     async def _close(self) -> None:
+        if self._firewall_task is not None:
+            self._firewall_task.cancel()
+            self._firewall_task = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None

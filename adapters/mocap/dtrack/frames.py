@@ -53,7 +53,7 @@ def human_to_frame(
     position = np.full((n_joints, 3), np.nan)
     orientation = np.full((n_joints, 4), np.nan)
     valid = np.zeros(n_joints, dtype=bool)
-    index_of = body.index_of_id()
+    index_of = body.index_of_id
     known = [(index_of[j.id], j) for j in human.joints if j.id in index_of]
     if not known:
         return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)

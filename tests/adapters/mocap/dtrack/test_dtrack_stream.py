@@ -141,3 +141,58 @@ def test_the_synthetic_walker_arrives_as_sent() -> None:
         np.testing.assert_allclose(got.position[got.valid], original.position[got.valid], atol=2e-6)
         dots = np.abs(np.sum(got.orientation[got.valid] * original.orientation[got.valid], axis=1))
         assert dots.min() > 1 - 1e-9  # the same rotation (q and -q alike)
+
+
+def test_firewall_message_goes_from_the_data_port_to_the_controller() -> None:
+    async def main() -> tuple[bytes, tuple[str, int], tuple[str, int]]:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as controller:
+            controller.bind(("127.0.0.1", 0))
+            controller.settimeout(5)
+            where = f"127.0.0.1:{controller.getsockname()[1]}"
+            async with DTrackSource("udp://127.0.0.1:0", controller=where) as source:
+                await asyncio.sleep(0.05)
+                message, sender = await asyncio.to_thread(controller.recvfrom, 64)
+                return message, sender, source.local_address
+
+    message, sender, data_address = asyncio.run(main())
+    assert message == b"fw4dtsdkc\0"
+    assert sender == data_address  # from the data port, so the firewall opens for it
+
+
+def test_client_survives_a_flood_of_mutated_datagrams() -> None:
+    import random
+
+    from mocapbench.adapters.mocap.dtrack.codec import DTrackDecodeError, decode
+
+    rng = random.Random(7)
+    good = wire(1)
+    mutated = []
+    for _ in range(400):
+        data = bytearray(good)
+        for _ in range(rng.randint(1, 5)):
+            pos = rng.randrange(len(data))
+            data[pos : pos + rng.randint(0, 6)] = bytes(rng.randrange(256) for _ in range(2))
+        mutated.append(bytes(data))
+    expected_malformed = 0
+    for datagram in mutated:
+        try:
+            decode(datagram)
+        except DTrackDecodeError:
+            expected_malformed += 1
+
+    async def main() -> tuple[list[int], DTrackSource]:
+        async with DTrackSource("udp://127.0.0.1:0") as source:
+            for start in range(0, len(mutated), 40):  # in batches: never overflow the buffer
+                send_all(source.local_address, mutated[start : start + 40])
+                await asyncio.sleep(0.02)
+            send_all(source.local_address, [wire(10**6)])
+            numbers = []
+            async for frame in source.frames():
+                numbers.append(frame.frame_number)
+                if frame.frame_number == 10**6:
+                    return numbers, source
+            return numbers, source
+
+    numbers, source = asyncio.run(asyncio.wait_for(main(), 10))
+    assert numbers[-1] == 10**6  # still receiving after the flood
+    assert source.health.malformed == expected_malformed > 100
