@@ -99,11 +99,11 @@ def test_dtrack_precision_round_trip_is_close_and_stable(message: DTrackFrame) -
     if message.bodies:
         for sent, got in zip(message.bodies, again.bodies or (), strict=True):
             assert all(
-                math.isclose(a, b, abs_tol=5e-4)
+                math.isclose(a, b, abs_tol=5.000001e-4)  # half a unit of the last digit
                 for a, b in zip(sent.position, got.position, strict=True)
             )
             assert all(
-                math.isclose(a, b, abs_tol=5e-7)
+                math.isclose(a, b, abs_tol=5.000001e-7)
                 for a, b in zip(sent.rotation, got.rotation, strict=True)
             )
 
