@@ -168,4 +168,4 @@ def decode(
         for message in decoder.feed(file.read_bytes()):
             emit(message)
     sys.stdout.flush()
-    err_console.print(json.dumps({**decoder.summary(), **extra}), highlight=False, soft_wrap=True)
+    sys.stderr.write(json.dumps({**decoder.summary(), **extra}) + "\n")  # plain: no markup

@@ -42,7 +42,7 @@ def free_udp_port() -> int:
 
 def test_decode_a_dtrack_text_file_prints_one_object_per_frame(tmp_path: Path) -> None:
     text = tmp_path / "frames.txt"
-    text.write_bytes(b"fr 1\nts 1.5\n3d 0\nfr 2\nts 1.6\n3d 0\nfr 4\n6dcal 0\n")
+    text.write_bytes(b"fr 1\nts 1.5\n3d 0\nfr 2\nts 1.6\nst [st] [/]\n3d 0\nfr 4\n6dcal 0\n")
     result = run_cli("decode", "--vendor", "dtrack", str(text), "--jsonl")
     assert result.returncode == 0, result.stderr
     objects = [json.loads(line) for line in result.stdout.splitlines()]
@@ -50,6 +50,8 @@ def test_decode_a_dtrack_text_file_prints_one_object_per_frame(tmp_path: Path) -
     assert objects[0] == {"frame_counter": 1, "timestamp": 1.5, "markers": []}
     summary = json.loads(result.stderr.strip().splitlines()[-1])
     assert (summary["messages"], summary["dropped"]) == (3, 1)
+    assert summary["ignored_lines"] == {"st": 1}
+    assert objects[1]["ignored_lines"] == ["st"]
 
 
 def test_decode_a_single_payload_keeps_wire_units(tmp_path: Path) -> None:
