@@ -13,6 +13,7 @@ Run: ``python -m benchmarks dtrack [--cases=N] [--seconds=S]``.
 from __future__ import annotations
 
 import asyncio
+import logging
 import random
 import sys
 import time
@@ -71,6 +72,7 @@ def fuzz(cases: int) -> None:
     ]
     rng = random.Random(2016)
     source = DTrackSource("udp://127.0.0.1:0")
+    logging.getLogger("mocapbench").setLevel(logging.ERROR)  # the client warns once; expected
     decoded = rejected = 0
     started = time.perf_counter()
     for _ in range(cases):
