@@ -79,31 +79,34 @@ _PROFILES = {
     "art": DegradationProfile(
         "art",
         250.0,
-        position_jitter_mm=0.3,
+        position_jitter_mm=0.2,
         rotation_jitter_deg=0.15,
-        occlusion_rate_hz=0.02,
+        lowpass_hz=12.0,
+        occlusion_rate_hz=0.003,
         occlusion_mean_s=0.08,
         gap_fill="linear",
         drop_rate=0.0005,
-        description="active-marker optical tracking with a body model: little noise, rare gaps",
+        description="active-marker optical tracking with a body model: least noise, rare gaps",
     ),
     "vicon": DegradationProfile(
         "vicon",
         150.0,
-        position_jitter_mm=0.4,
-        rotation_jitter_deg=0.25,
-        occlusion_rate_hz=0.03,
-        occlusion_mean_s=0.12,
+        position_jitter_mm=0.3,
+        rotation_jitter_deg=0.2,
+        lowpass_hz=10.0,
+        occlusion_rate_hz=0.006,
+        occlusion_mean_s=0.1,
         gap_fill="linear",
-        description="passive-marker optical with post-processing: low noise, gaps filled",
+        description="passive-marker optical, post-processed: low noise, gaps filled",
     ),
     "optitrack": DegradationProfile(
         "optitrack",
         120.0,
-        position_jitter_mm=0.8,
-        rotation_jitter_deg=0.5,
-        occlusion_rate_hz=0.05,
-        occlusion_mean_s=0.15,
+        position_jitter_mm=0.5,
+        rotation_jitter_deg=0.4,
+        lowpass_hz=10.0,
+        occlusion_rate_hz=0.012,
+        occlusion_mean_s=0.12,
         gap_fill="linear",
         sign_flip_rate_hz=0.02,
         drop_rate=0.002,
@@ -112,10 +115,10 @@ _PROFILES = {
     "captury": DegradationProfile(
         "captury",
         50.0,
-        position_jitter_mm=4.0,
-        rotation_jitter_deg=2.0,
-        jitter_correlation_s=0.15,
-        lowpass_hz=8.0,
+        position_jitter_mm=3.0,
+        rotation_jitter_deg=1.5,
+        jitter_correlation_s=0.1,
+        lowpass_hz=6.0,
         drop_rate=0.005,
         description="markerless video: slow, correlated pose error, filtered, no gaps",
     ),
@@ -167,9 +170,14 @@ class Degrader:
         seed: int,
         *,
         pelvis_index: int = 0,
+        fixed_joints: tuple[int, ...] = (),
     ) -> None:
         self.profile = profile
         self.pelvis_index = pelvis_index
+        # joints without a rotation of their own (a floor-level root, end-effector joints):
+        # a tracker measures nothing there, so they get no noise and no gaps of their own
+        self.fixed = np.zeros(skeleton.n_joints, dtype=bool)
+        self.fixed[list(fixed_joints)] = True
         self.skeleton = skeleton
         self.dt = 1.0 / rate_hz
         self.rng = np.random.default_rng([seed, 0x5EED])
@@ -220,6 +228,7 @@ class Degrader:
         if p.rotation_jitter_deg > 0:
             rms = math.radians(p.rotation_jitter_deg) / math.sqrt(3)
             vec = self._noise(count, (n_joints, 3), self._noise_rot, rms)
+            vec[:, self.fixed] = 0.0
             flat = Rotation.from_quat(rotation.reshape(-1, 4)) * Rotation.from_rotvec(
                 vec.reshape(-1, 3)
             )
@@ -276,6 +285,7 @@ class Degrader:
         if live:
             self._gap_left = left
         hidden[:, 0] = False
+        hidden[:, self.fixed] = False
         # a hidden joint hides the global pose of everything hanging from it
         return (hidden.astype(np.int64) @ self._descendants.astype(np.int64)) > 0
 

@@ -222,8 +222,30 @@ class Contact:
 class StepNoise:
     """Per-step random factors, one row per toe-off."""
 
+    latent: list[FloatArray] = field(default_factory=list)  # TIMING, VIGOUR, LATERAL, PLACE
     amplitude: list[FloatArray] = field(default_factory=list)
-    drift: list[FloatArray] = field(default_factory=list)  # x, y, heading
+
+
+# Step-to-step variation comes from a few latent factors (each AR(1) over steps, unit
+# variance), as a person's strides vary in a few coordinated ways rather than in every
+# parameter independently; each parameter adds a small independent residual on top.
+TIMING, VIGOUR, LATERAL, PLACE = range(4)
+LATENT_PERSISTENCE = 0.8  # stride fluctuations are persistent (Hausdorff et al. 1995)
+RESIDUAL = 0.15  # independent part of a parameter's variation, relative to its latent part
+# loadings of the per-frame amplitude channels (bounce, sway, pelvic rotation, obliquity,
+# left arm, right arm, elbow, lean) on the latent factors
+AMPLITUDE_LOADINGS = np.array(
+    [
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.5, 0.0, 0.0],
+    ]
+)
 
 
 # Typical values (radians, metres) around which the per-step draws scatter.
@@ -260,8 +282,7 @@ class GaitPlan:
         self.stance: list[float] = [stance_fraction(float(belt.speed(start)[0]))]
         self.contacts: tuple[list[Contact], list[Contact]] = ([], [])
         self.noise = StepNoise()
-        self._timing_state = 0.0
-        self._drift_state = np.zeros(3)
+        self.wander = Wander(rng)
         self._draw_step_noise()
         # the feet already on the belt when the plan starts
         self._add_toe_off()
@@ -276,18 +297,17 @@ class GaitPlan:
 
     def _step_time(self, speed: float) -> float:
         cadence = cadence_steps_per_min(max(speed, 0.05), self.body.leg)
-        phi = 0.3
-        self._timing_state = phi * self._timing_state + math.sqrt(1 - phi**2) * float(
-            self.rng.normal(0.0, STEP_TIME_CV / math.sqrt(2))
-        )
-        return 60.0 / cadence * (1.0 + self._timing_state)
+        timing = float(self.noise.latent[-1][TIMING]) + RESIDUAL * float(self.rng.normal())
+        # a step is half a stride: its CV is the stride CV times sqrt(2) for independent halves
+        return 60.0 / cadence * (1.0 + STEP_TIME_CV * timing)
 
     def _add_toe_off(self) -> None:
         last = self.toe_offs[-1]
         speed = float(self.belt.speed(last)[0])
         self.toe_offs.append(last + self._step_time(speed))
         self.sides.append(1 - self.sides[-1])
-        self.stance.append(stance_fraction(speed) + float(self.rng.normal(0.0, 0.004)))
+        timing = float(self.noise.latent[-1][TIMING])
+        self.stance.append(stance_fraction(speed) + 0.004 * (timing + RESIDUAL * self.rng.normal()))
         self._draw_step_noise()
         # the belt controller hears of the step first: a ramp starting now must be known
         # before the belt's future is sampled for the next foot placement
@@ -298,14 +318,12 @@ class GaitPlan:
             self._add_contact(n - 2)
 
     def _draw_step_noise(self) -> None:
-        self.noise.amplitude.append(1.0 + self.rng.normal(0.0, AMPLITUDE_CV, size=8))
-        # slow wandering on the belt: Ornstein-Uhlenbeck per step (x, y metres; heading rad)
-        theta = 0.15
-        scale = np.array([0.03, 0.012, math.radians(1.5)])
-        self._drift_state = (1 - theta) * self._drift_state + math.sqrt(
-            2 * theta
-        ) * scale * self.rng.normal(size=3)
-        self.noise.drift.append(self._drift_state.copy())
+        phi = LATENT_PERSISTENCE
+        previous = self.noise.latent[-1] if self.noise.latent else np.zeros(4)
+        latent = phi * previous + math.sqrt(1 - phi**2) * self.rng.normal(size=4)
+        self.noise.latent.append(latent)
+        residual = RESIDUAL * self.rng.normal(size=len(AMPLITUDE_LOADINGS))
+        self.noise.amplitude.append(1.0 + AMPLITUDE_CV * (AMPLITUDE_LOADINGS @ latent + residual))
 
     # -- contacts --------------------------------------------------------------------------
     def _add_contact(self, n: int) -> None:
@@ -325,23 +343,29 @@ class GaitPlan:
         speed = float(self.belt.speed(strike)[0])
         # a faster walk pushes off harder: more heel rise at toe-off
         push = TOE_OFF_PITCH + math.radians(12.0) * (speed - 1.1)
-        strike_pitch = STRIKE_PITCH * (1 + 0.1 * float(rng.normal()))
-        toe_off_pitch = push * (1 + 0.08 * float(rng.normal()))
-        drift = self.noise.drift[min(drift_step, len(self.noise.drift) - 1)]
+        drift = self.wander(np.array([strike]))[0]
+        latent = self.noise.latent[min(drift_step, len(self.noise.latent) - 1)]
+
+        def vary(factor: int, spread: float) -> float:
+            """1 + a relative variation led by one latent factor."""
+            return 1.0 + spread * (float(latent[factor]) + RESIDUAL * float(rng.normal()))
+
+        strike_pitch = STRIKE_PITCH * vary(VIGOUR, 0.08)
+        toe_off_pitch = push * vary(VIGOUR, 0.06)
         contact = Contact(
             side=side,
             strike=strike,
             toe_off=toe_off,
             belt_constant=0.0,
-            y=float(drift[1]) + sign * (STEP_WIDTH / 2 * (1 + 0.12 * float(rng.normal()))),
-            yaw=sign * (TOE_OUT + math.radians(1.5) * float(rng.normal())),
+            y=float(drift[1]) + sign * STEP_WIDTH / 2 * vary(LATERAL, 0.12),
+            yaw=sign * TOE_OUT * vary(LATERAL, 0.2),
             strike_pitch=strike_pitch,
             toe_off_pitch=toe_off_pitch,
-            flat_at=float(np.clip(0.16 + 0.015 * rng.normal(), 0.1, 0.22)),
-            heel_rise_at=float(np.clip(0.5 + 0.02 * rng.normal(), 0.4, 0.6)),
-            clearance=0.025 * (1 + 0.12 * float(rng.normal())),
+            flat_at=float(np.clip(0.16 * vary(TIMING, 0.08), 0.1, 0.22)),
+            heel_rise_at=float(np.clip(0.55 * vary(TIMING, 0.04), 0.45, 0.65)),
+            clearance=0.025 * vary(VIGOUR, 0.1),
         )
-        heel_x = self._placement(contact) + 0.012 * float(rng.normal())
+        heel_x = self._placement(contact) + 0.012 * (vary(PLACE, 1.0) - 1.0)
         strike_belt = float(self.belt.distance(strike)[0])
         contact.belt_constant = strike_belt + heel_x + float(drift[0])
         return contact
@@ -386,6 +410,26 @@ class GaitPlan:
         return PchipInterpolator(times, data, axis=0, extrapolate=True)(t)
 
 
+class Wander:
+    """Slow wandering of the subject on the belt: fore-aft and sideways position (m) and
+    heading (rad), each a sum of a few slow sinusoids (periods 12-50 s) with random phases.
+    Smooth at every time scale a step can see, as a person drifting on a treadmill is."""
+
+    RMS = np.array([0.025, 0.010, math.radians(1.0)])
+    COMPONENTS = 3
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        shape = (3, self.COMPONENTS)
+        self.frequency = 1.0 / rng.uniform(12.0, 50.0, size=shape)
+        self.phase = rng.uniform(0.0, 2 * math.pi, size=shape)
+        self.amplitude = (self.RMS * math.sqrt(2.0 / self.COMPONENTS))[:, None] * np.ones(shape)
+
+    def __call__(self, t: FloatArray) -> FloatArray:
+        """(N, 3): x, y, heading at times ``t``."""
+        angle = 2 * math.pi * t[:, None, None] * self.frequency + self.phase
+        return (self.amplitude * np.sin(angle)).sum(axis=2)
+
+
 def _rotate_y(v: FloatArray, angle: float) -> FloatArray:
     return Rotation.from_rotvec([0.0, angle, 0.0]).apply(v)
 
@@ -416,7 +460,7 @@ def stance_state(
     heel_roll = 1.0 - _smoothstep(u / contact.flat_at)
     toe_roll = np.clip((u - contact.heel_rise_at) / (1.0 - contact.heel_rise_at), 0.0, 1.0)
     # toes up on the heel, flat, then the heel rises faster and faster until toe-off
-    pitch = -contact.strike_pitch * heel_roll + contact.toe_off_pitch * toe_roll**1.6
+    pitch = -contact.strike_pitch * heel_roll + contact.toe_off_pitch * toe_roll**2.2
     heel_x = contact.belt_constant - distance
     yaw_rot = Rotation.from_rotvec([0.0, 0.0, contact.yaw])
     flat_heel = np.stack([heel_x, np.full_like(t, contact.y), np.zeros_like(t)], axis=1)
@@ -509,7 +553,8 @@ def _state_vector(
 LIFT_PEAK = (3 / 8) ** 3 * (5 / 8) ** 5
 SWING_PUSH_MS2 = 40.0  # forward acceleration of the foot right after toe-off
 SWING_CATCH_MS2 = 30.0  # backward acceleration of the foot as it lands (swing retraction)
-SWING_SETTLE_S = 0.06  # the foot's rise and pitch rate decay over about this time
+SWING_SETTLE_S = 0.06  # the foot's rise slows over about this time after toe-off
+PITCH_SETTLE_S = 0.012  # and its push-off rotation stops within about this time
 
 
 def _swing(
@@ -536,7 +581,7 @@ def _swing(
     scale = duration**2
     state = _hermite5(u, s0, d0 * duration, a0 * scale, s1, d1 * duration, a1 * scale)
     state[:, 2] += leaving.clearance * u**3 * (1 - u) ** 5 / LIFT_PEAK
-    state[:, 3] = _swing_pitch(u, s0[3], d0[3] * duration, s1[3], d1[3] * duration)
+    state[:, 3] = _swing_pitch(u, s0[3], d0[3] * duration, s1[3], d1[3] * duration, duration)
     # the toes straighten during the first 40 % of swing rather than over all of it
     toe_u = np.clip(u / 0.4, 0.0, 1.0)
     state[:, 4] = s0[4] * (1 - _smoothstep(toe_u))
@@ -544,28 +589,34 @@ def _swing(
     return state[:, :3], state[:, 3], state[:, 4], state[:, 5]
 
 
-def _swing_pitch(u: FloatArray, p0: float, v0: float, p1: float, v1: float) -> FloatArray:
-    """Foot pitch in swing: back to neutral by mid-swing (the ankle dorsiflexes early, which
-    is what keeps the toes off the belt), then toes up for the heel strike."""
+def _swing_pitch(
+    u: FloatArray, p0: float, v0: float, p1: float, v1: float, duration: float
+) -> FloatArray:
+    """Foot pitch in swing (u-velocities ``v0``, ``v1``): back to neutral at ``PITCH_NEUTRAL_AT``
+    of the swing (the ankle dorsiflexes early, which keeps the toes off the belt), then toes
+    up for the heel strike."""
     one = np.ones(1)
-    mid_rate = (p1 - 0.0) / 0.5  # u-rate through neutral towards the strike angle
-    first = u < 0.5
+    via = PITCH_NEUTRAL_AT
+    mid_rate = p1 / (1.0 - via)  # u-rate through neutral towards the strike angle
+    a0 = -v0 * duration / PITCH_SETTLE_S  # the push-off rotation dies out quickly
+    first = u < via
     out = np.empty_like(u)
-    a0 = -v0 / (SWING_SETTLE_S * 2.0)
     out[first] = _hermite5(
-        u[first] / 0.5, p0 * one, v0 * 0.5 * one, a0 * one, 0.0 * one, mid_rate * 0.5 * one
+        u[first] / via, p0 * one, v0 * via * one, a0 * via**2 * one, 0.0 * one, mid_rate * via * one
     )[:, 0]
+    rest = 1.0 - via
     out[~first] = _hermite5(
-        (u[~first] - 0.5) / 0.5,
+        (u[~first] - via) / rest,
         0.0 * one,
-        mid_rate * 0.5 * one,
+        mid_rate * rest * one,
         0.0 * one,
         p1 * one,
-        v1 * 0.5 * one,
+        v1 * rest * one,
     )[:, 0]
     return out
 
 
+PITCH_NEUTRAL_AT = 0.5
 FLOOR_MARGIN = 0.006  # metres: the lowest point of a swinging foot stays about this high
 
 
@@ -684,7 +735,7 @@ class GaitEngine:
         speed = self.belt.speed(t)
         psi = plan.phase(t)
         amp = plan.step_values(t, plan.noise.amplitude)
-        drift = plan.step_values(t, plan.noise.drift)
+        drift = plan.wander(t)
         feet = [foot_path(body, plan, side, t, self.belt.distance) for side in (LEFT, RIGHT)]
 
         heading = drift[:, 2]
@@ -717,7 +768,7 @@ class GaitEngine:
         globals_: dict[str, Rotation] = {body.roles.pelvis: pelvis_rot}
         locals_: dict[str, Rotation] = {}
         self._trunk(globals_, locals_, pelvis_rot, thorax_rot, head_rot)
-        self._arms(globals_, thorax_yaw, psi, speed, amp)
+        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp)
         self._legs(globals_, pelvis, pelvis_rot, feet)
         rotation = self._local_rotations(globals_, locals_, len(t))
 
@@ -762,6 +813,7 @@ class GaitEngine:
     def _arms(
         self,
         globals_: dict[str, Rotation],
+        locals_: dict[str, Rotation],
         thorax_yaw: FloatArray,
         psi: FloatArray,
         speed: FloatArray,
@@ -778,6 +830,13 @@ class GaitEngine:
             upper = _zxy(thorax_yaw, np.full_like(psi, sign * 6.0 * DEG), pitch)
             globals_[side.upper_arm] = upper
             globals_[side.forearm] = upper * _ry(-elbow)
+            # the shoulder girdle rides along with the arm (a little elevation and
+            # protraction), and the wrist flexes a little more as the arm swings forward
+            girdle = np.stack(
+                [sign * 2.0 * DEG * wave, np.zeros_like(psi), sign * 3.0 * DEG * wave], 1
+            )
+            locals_[side.clavicle] = Rotation.from_rotvec(girdle)
+            locals_[side.hand] = _ry(-(8.0 + 4.0 * wave) * DEG)
 
     def _legs(
         self,

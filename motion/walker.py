@@ -203,8 +203,25 @@ def synthesize(
         meta=meta,
         local_translation=pose.local_translation,
     )
-    return Degrader(prof, skel, rate_hz, seed, pelvis_index=skel.index(chosen.roles.pelvis)).take(
-        take
+    return _degrader(prof, chosen, skel, rate_hz, seed).take(take)
+
+
+def _degrader(
+    profile: DegradationProfile, chosen: Template, skel: Skeleton, rate_hz: float, seed: int
+) -> Degrader:
+    # a floor-level root and end-effector joints (leaves without an End Site) carry no
+    # rotation of their own
+    has_child = {p for p in skel.parents if p >= 0} | set(skel.end_site_parents)
+    fixed = [j for j in range(1, skel.n_joints) if j not in has_child]
+    if chosen.roles.ground is not None:
+        fixed.append(0)
+    return Degrader(
+        profile,
+        skel,
+        rate_hz,
+        seed,
+        pelvis_index=skel.index(chosen.roles.pelvis),
+        fixed_joints=tuple(fixed),
     )
 
 
@@ -266,7 +283,7 @@ def stream_frames(
         return value * KMH
 
     engine = GaitEngine(chosen, skel, belt_ms, rate_hz, seed)
-    degrader = Degrader(prof, skel, rate_hz, seed, pelvis_index=skel.index(chosen.roles.pelvis))
+    degrader = _degrader(prof, chosen, skel, rate_hz, seed)
     return _stream(engine, skel, degrader, rate_hz)
 
 
