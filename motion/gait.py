@@ -166,6 +166,7 @@ class BeltTrack:
         self.t0 = t0
         self._v: list[float] = [self._read(t0)]
         self._s: list[float] = [0.0]
+        self._first = 0  # grid index of _v[0] (older samples are forgotten in live use)
 
     def _read(self, t: float) -> float:
         v = float(self._speed(t))
@@ -173,29 +174,34 @@ class BeltTrack:
             raise WalkerError(f"belt speed must be a non-negative number, got {v}")
         return v
 
+    def _grid(self, n: int) -> FloatArray:
+        return self.t0 + (self._first + np.arange(n)) * self.dt
+
+    def forget_before(self, t: float) -> None:
+        """Drop samples older than ``t`` (an endless stream must not grow without bound)."""
+        drop = math.floor((t - self.t0) / self.dt) - self._first
+        drop = min(drop, len(self._v) - 2)
+        if drop > 0:
+            del self._v[:drop], self._s[:drop]
+            self._first += drop
+
     def _extend(self, t: float) -> None:
-        need = math.ceil((t - self.t0) / self.dt) + 2
+        need = math.ceil((t - self.t0) / self.dt) + 2 - self._first
         while len(self._v) < need:
-            t_next = self.t0 + len(self._v) * self.dt
+            t_next = self.t0 + (self._first + len(self._v)) * self.dt
             v = self._read(t_next)
             self._s.append(self._s[-1] + 0.5 * (v + self._v[-1]) * self.dt)
             self._v.append(v)
 
-    @property
-    def known_until(self) -> float:
-        return self.t0 + (len(self._v) - 1) * self.dt
-
     def distance(self, t: FloatArray | float) -> FloatArray:
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         self._extend(float(t_arr.max()))
-        grid = self.t0 + np.arange(len(self._s)) * self.dt
-        return np.interp(t_arr, grid, np.asarray(self._s))
+        return np.interp(t_arr, self._grid(len(self._s)), np.asarray(self._s))
 
     def speed(self, t: FloatArray | float) -> FloatArray:
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         self._extend(float(t_arr.max()))
-        grid = self.t0 + np.arange(len(self._v)) * self.dt
-        return np.interp(t_arr, grid, np.asarray(self._v))
+        return np.interp(t_arr, self._grid(len(self._v)), np.asarray(self._v))
 
 
 # -- the plan ------------------------------------------------------------------------------
@@ -281,6 +287,7 @@ class GaitPlan:
         self.sides: list[int] = [LEFT]
         self.stance: list[float] = [stance_fraction(float(belt.speed(start)[0]))]
         self.contacts: tuple[list[Contact], list[Contact]] = ([], [])
+        self.forgotten = 0  # toe-offs dropped from the front of the lists (live use)
         self.noise = StepNoise()
         self.wander = Wander(rng)
         self._draw_step_noise()
@@ -396,11 +403,26 @@ class GaitPlan:
         self.contacts[LEFT].insert(0, left_prev)
         self.contacts[RIGHT].insert(0, right)
 
+    def forget_before(self, t: float) -> None:
+        """Drop events, contacts and step factors that ended well before ``t``."""
+        keep_from = int(np.searchsorted(self.toe_offs, t - 3.0))
+        drop = min(keep_from, len(self.toe_offs) - 8)
+        if drop > 0:
+            for rows in (self.toe_offs, self.sides, self.stance, self.noise.latent):
+                del rows[:drop]
+            del self.noise.amplitude[:drop]
+            self.forgotten += drop
+        for contacts in self.contacts:
+            old = sum(1 for c in contacts if c.toe_off < t - 3.0)
+            del contacts[: min(old, len(contacts) - 3)]
+
     # -- phase -----------------------------------------------------------------------------
     def phase(self, t: FloatArray) -> FloatArray:
         """Left-foot gait phase: an integer at every left toe-off, +1 per stride."""
         times = np.asarray(self.toe_offs)
-        values = 0.5 * np.arange(len(times))  # plan starts with a left toe-off
+        values = 0.5 * (
+            self.forgotten + np.arange(len(times))
+        )  # the plan starts with a left toe-off
         return PchipInterpolator(times, values, extrapolate=True)(t)
 
     def step_values(self, t: FloatArray, rows: list[FloatArray]) -> FloatArray:
@@ -719,8 +741,10 @@ class GaitEngine:
         *,
         start: float = -3.0,
         on_toe_off: Callable[[float, int], None] | None = None,
+        forget: bool = False,
     ) -> None:
         self.body = body_from(template, skeleton)
+        self.forget = forget  # live streams drop the past; a take keeps it for its ground truth
         self.rate_hz = rate_hz
         self.belt = BeltTrack(speed_ms, 1.0 / rate_hz, start - 3.0)
         self.rng = np.random.default_rng(seed)
@@ -731,6 +755,9 @@ class GaitEngine:
         """Poses at times ``t`` (ascending; later calls must not go back in time)."""
         t = np.asarray(t, dtype=np.float64)
         body, plan = self.body, self.plan
+        if self.forget:
+            plan.forget_before(float(t[0]))
+            self.belt.forget_before(float(t[0]) - 4.0)
         plan.extend_until(float(t[-1]) + 0.5)
         speed = self.belt.speed(t)
         psi = plan.phase(t)

@@ -282,7 +282,7 @@ def stream_frames(
             raise WalkerError(f"stream speed must be within 0..{MAX_WALKING_KMH} km/h, got {value}")
         return value * KMH
 
-    engine = GaitEngine(chosen, skel, belt_ms, rate_hz, seed)
+    engine = GaitEngine(chosen, skel, belt_ms, rate_hz, seed, forget=True)
     degrader = _degrader(prof, chosen, skel, rate_hz, seed)
     return _stream(engine, skel, degrader, rate_hz)
 
