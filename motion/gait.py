@@ -175,7 +175,7 @@ class BeltTrack:
         return v
 
     def _grid(self, n: int) -> FloatArray:
-        return self.t0 + (self._first + np.arange(n)) * self.dt
+        return self.t0 + (self._first + np.arange(n, dtype=np.float64)) * self.dt
 
     def forget_before(self, t: float) -> None:
         """Drop samples older than ``t`` (an endless stream must not grow without bound)."""
