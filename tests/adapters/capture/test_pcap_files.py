@@ -196,3 +196,20 @@ def test_a_file_that_is_not_a_capture_names_the_cause(
 def test_missing_file_is_a_user_error(tmp_path: Path) -> None:
     with pytest.raises(CaptureFormatError, match="cannot open"):
         read_udp(tmp_path / "absent.pcapng")
+
+
+@pytest.mark.skipif(shutil.which("text2pcap") is None, reason="text2pcap (Wireshark) not installed")
+@pytest.mark.parametrize("ip_option", [["-4", "10.1.1.1,10.1.1.2"], ["-6", "fe80::1,ff02::1"]])
+def test_udp_over_ipv4_and_ipv6_from_text2pcap(tmp_path: Path, ip_option: list[str]) -> None:
+    payload = b"fr 1\r\n6d 0\r\n\0"
+    hexdump = tmp_path / "dump.txt"
+    hexdump.write_text("0000 " + " ".join(f"{b:02x}" for b in payload) + "\n")
+    path = tmp_path / "third_party.pcapng"
+    subprocess.run(
+        ["text2pcap", "-q", "-n", "-u", "50107,5000", *ip_option, str(hexdump), str(path)],
+        check=True, timeout=60, capture_output=True,
+    )  # fmt: skip
+    (datagram,) = read_udp(path).datagrams
+    source, destination = ip_option[1].split(",")
+    assert datagram.payload == payload
+    assert datagram.source == (source, 50107) and datagram.destination == (destination, 5000)
