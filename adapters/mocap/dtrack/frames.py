@@ -31,6 +31,41 @@ def are_rotations(matrices: np.ndarray) -> np.ndarray:
     return finite & orthonormal & (np.linalg.det(safe) > 0)
 
 
+def quaternions_from_rotations(matrices: np.ndarray) -> np.ndarray:
+    """Scalar-last unit quaternions of ``(N, 3, 3)`` rotation matrices.
+
+    The algorithm scipy's ``Rotation.from_matrix`` uses for orthonormal input (per matrix, the
+    best-conditioned of four formulas), without its per-call orthogonalisation, which cost
+    ~80 % of a frame's conversion; input is checked by ``are_rotations`` first, and the tests
+    compare the result with scipy.
+    """
+    m = matrices
+    diagonal = np.stack(
+        [
+            m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
+            m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+            -m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+            -m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
+        ],
+        axis=1,
+    )
+    xy, yx = m[:, 0, 1] + m[:, 1, 0], m[:, 2, 1] - m[:, 1, 2]
+    xz, zx = m[:, 0, 2] + m[:, 2, 0], m[:, 0, 2] - m[:, 2, 0]
+    yz, zy = m[:, 1, 2] + m[:, 2, 1], m[:, 1, 0] - m[:, 0, 1]
+    one = 1.0 + diagonal
+    candidates = np.stack(
+        [
+            np.stack([yx, zx, zy, one[:, 0]], axis=1),  # w largest
+            np.stack([one[:, 1], xy, xz, yx], axis=1),  # x largest
+            np.stack([xy, one[:, 2], yz, zx], axis=1),  # y largest
+            np.stack([xz, yz, one[:, 3], zy], axis=1),  # z largest
+        ],
+        axis=1,
+    )
+    quat = candidates[np.arange(len(m)), np.argmax(diagonal, axis=1)]
+    return quat / np.linalg.norm(quat, axis=1, keepdims=True)
+
+
 def matrix_from_columns(values: Matrix9 | np.ndarray) -> np.ndarray:
     """The 3x3 matrix of DTrack's column-wise ``b0..b8`` (``b0 b1 b2`` is the first column)."""
     return np.asarray(values, dtype=np.float64).reshape(3, 3).T
@@ -67,8 +102,7 @@ def human_to_frame(
     rows, where, matrices = rows[usable], where[usable], matrices[usable]
     if len(rows):
         position[rows] = where / MM_PER_M
-        # DTrack sends matrices with 6 decimals: not exactly orthonormal, scipy projects them.
-        orientation[rows] = Rotation.from_matrix(matrices).as_quat()
+        orientation[rows] = quaternions_from_rotations(matrices)
         valid[rows] = True
     return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)
 

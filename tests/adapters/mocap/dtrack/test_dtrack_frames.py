@@ -87,3 +87,22 @@ def test_values_that_are_not_a_pose_make_the_joint_invalid() -> None:
     human = Human(0, (joint(0, not_a_rotation), joint(1, mirrored), joint(2), nan_position))
     frame = human_to_frame(human, BODY, 1, 0.0, 0)
     assert frame.valid.tolist()[:4] == [False, False, True, False]
+
+
+def test_matrix_to_quaternion_agrees_with_scipy_on_every_branch() -> None:
+    from mocapbench.adapters.mocap.dtrack.frames import quaternions_from_rotations
+
+    rotations = Rotation.concatenate(
+        [
+            Rotation.random(2000, random_state=5),
+            Rotation.from_euler("x", [[180], [179.9], [-180]], degrees=True),  # x largest
+            Rotation.from_euler("y", [[180], [179.9]], degrees=True),  # y largest
+            Rotation.from_euler("z", [[180], [-179.9]], degrees=True),  # z largest
+            Rotation.from_quat([[0, 0, 0, 1], [0, 0, 0, 1]]),  # w largest
+        ]
+    )
+    matrices = np.round(rotations.as_matrix(), 6)  # as DTrack prints them
+    ours = quaternions_from_rotations(matrices)
+    reference = Rotation.from_matrix(matrices).as_quat()
+    assert np.allclose(np.linalg.norm(ours, axis=1), 1.0)
+    assert np.abs(np.sum(ours * reference, axis=1)).min() > 1 - 1e-10
