@@ -71,11 +71,6 @@ def matrix_from_columns(values: Matrix9 | np.ndarray) -> np.ndarray:
     return np.asarray(values, dtype=np.float64).reshape(3, 3).T
 
 
-def columns_from_matrix(matrix: np.ndarray) -> Matrix9:
-    b = [float(v) for v in np.asarray(matrix, dtype=np.float64).T.ravel()]
-    return (b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8])
-
-
 def human_to_frame(
     human: Human,
     body: BodyDescription,
@@ -113,18 +108,20 @@ def frame_to_human(frame: Frame, body: BodyDescription, human_id: int = 0) -> Hu
     usable = np.all(np.isfinite(quat), axis=1) & (np.linalg.norm(quat, axis=1) > 0)
     usable &= np.all(np.isfinite(frame.position), axis=1) & np.asarray(frame.valid, dtype=bool)
     quat[~usable] = (0.0, 0.0, 0.0, 1.0)
-    matrices = Rotation.from_quat(quat).as_matrix()
-    position_mm = np.where(usable[:, None], frame.position, 0.0) * MM_PER_M
-    joints = []
-    for index, joint_id in enumerate(body.joint_ids):
-        x, y, z = (float(v) for v in position_mm[index])
-        joints.append(
-            HumanJoint(
-                id=joint_id,
-                quality=1.0 if usable[index] else -1.0,
-                position=(x, y, z),
-                angles=(0.0, 0.0, 0.0),  # deprecated by A.R.T.; not computed
-                rotation=columns_from_matrix(matrices[index]),
-            )
+    # column-wise b0..b8 of each matrix is its transpose read row by row
+    columns = Rotation.from_quat(quat).as_matrix().transpose(0, 2, 1).reshape(-1, 9).tolist()
+    positions = (np.where(usable[:, None], frame.position, 0.0) * MM_PER_M).tolist()
+    qualities = np.where(usable, 1.0, -1.0).tolist()
+    joints = tuple(
+        HumanJoint(
+            joint_id,
+            quality,
+            tuple(position),
+            (0.0, 0.0, 0.0),  # deprecated joint angles: not computed
+            tuple(rotation),
         )
-    return Human(human_id, tuple(joints))
+        for joint_id, quality, position, rotation in zip(
+            body.joint_ids, qualities, positions, columns, strict=True
+        )
+    )
+    return Human(human_id, joints)
