@@ -6,8 +6,10 @@ scheduled time (capture offset from the first packet, from the replay start), me
 same monotonic clock; a receiver thread checks every datagram arrived. The peer is the pattern
 of most pcap replay scripts (and of python-can's player before MessageSync): ``time.sleep`` of
 each inter-packet gap, whose errors add up; a fairer second peer sleeps to each absolute
-deadline without our final spin. The replayers take turns over several rounds so that each
-sees the same machine load. Run: ``python -m benchmarks capture [--seconds=S] [--rounds=N]``.
+deadline without our final wait. Ours runs at a low real-time priority where the system
+allows it (as here, root on Linux); the second row is ours without it. The replayers take
+turns over several rounds so that each sees the same machine load.
+Run: ``python -m benchmarks capture [--seconds=S] [--rounds=N]``.
 """
 
 from __future__ import annotations
@@ -75,6 +77,10 @@ def ours(datagrams: Sequence[UdpDatagram], target: Address) -> list[int]:
     return replay(datagrams, target).timing_errors_ns
 
 
+def ours_normal_priority(datagrams: Sequence[UdpDatagram], target: Address) -> list[int]:
+    return replay(datagrams, target, realtime=False).timing_errors_ns
+
+
 def measure(
     run: Callable[[Sequence[UdpDatagram], Address], list[int]], datagrams: list[UdpDatagram]
 ) -> tuple[list[int], int]:
@@ -101,6 +107,7 @@ def measure(
 
 REPLAYERS: dict[str, Callable[[Sequence[UdpDatagram], Address], list[int]]] = {
     "mocapbench replay": ours,
+    "ours, normal priority": ours_normal_priority,
     "peer: sleep per gap": sleep_per_gap,
     "peer: sleep to deadline": sleep_to_deadline,
 }
