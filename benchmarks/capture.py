@@ -3,7 +3,8 @@
 Both send the same capture (DTrack datagrams at 200 Hz, synthetic ART-Human walker-like
 payloads) to a UDP socket on loopback. The timing error of a packet is its send time minus its
 scheduled time (capture offset from the first packet, from the replay start), measured on the
-same monotonic clock; a receiver thread checks every datagram arrived. The peer is the pattern
+same monotonic clock; the receiving socket is drained afterwards to check every datagram
+arrived. The peer is the pattern
 of most pcap replay scripts (and of python-can's player before MessageSync): ``time.sleep`` of
 each inter-packet gap, whose errors add up; a fairer second peer sleeps to each absolute
 deadline without our final wait. Ours runs at a low real-time priority where the system
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import os
 import socket
-import threading
 import time
 from collections.abc import Callable, Sequence
 
@@ -84,25 +84,24 @@ def ours_normal_priority(datagrams: Sequence[UdpDatagram], target: Address) -> l
 def measure(
     run: Callable[[Sequence[UdpDatagram], Address], list[int]], datagrams: list[UdpDatagram]
 ) -> tuple[list[int], int]:
-    """Timing errors (ns) of one replay, and how many datagrams did not arrive."""
-    received = []
+    """Timing errors (ns) of one replay, and how many datagrams did not arrive.
+
+    The sink's buffer holds the whole round and is drained afterwards: a receiving thread in
+    this process would compete with the replayer for the GIL and measure that instead.
+    """
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink:
         sink.bind(("127.0.0.1", 0))
-        sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-        sink.settimeout(2.0)
-
-        def receive() -> None:
-            try:
-                while len(received) < len(datagrams):
-                    received.append(sink.recv(65535))
-            except TimeoutError:
-                pass
-
-        receiver = threading.Thread(target=receive)
-        receiver.start()
+        sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
         errors = run(datagrams, sink.getsockname())
-        receiver.join()
-    return errors, len(datagrams) - len(received)
+        sink.setblocking(False)
+        received = 0
+        try:
+            while True:
+                sink.recv(65535)
+                received += 1
+        except BlockingIOError:
+            pass
+    return errors, len(datagrams) - received
 
 
 REPLAYERS: dict[str, Callable[[Sequence[UdpDatagram], Address], list[int]]] = {
