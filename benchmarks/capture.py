@@ -4,11 +4,9 @@ Both send the same capture (DTrack datagrams at 200 Hz, synthetic ART-Human walk
 payloads) to a UDP socket on loopback. The timing error of a packet is its send time minus its
 scheduled time (capture offset from the first packet, from the replay start), measured on the
 same monotonic clock; the receiving socket is drained afterwards to check every datagram
-arrived. The peer is the pattern
-of most pcap replay scripts (and of python-can's player before MessageSync): ``time.sleep`` of
-each inter-packet gap, whose errors add up; a fairer second peer sleeps to each absolute
-deadline without our final wait. Ours runs at a low real-time priority where the system
-allows it (as here, root on Linux); the second row is ours without it. The replayers take
+arrived. The peer is the pattern of most pcap replay scripts (and of python-can's player
+before MessageSync): ``time.sleep`` of each inter-packet gap, whose errors add up; a fairer
+second peer sleeps to each absolute deadline without our final 50 µs wait. The replayers take
 turns over several rounds so that each sees the same machine load.
 Run: ``python -m benchmarks capture [--seconds=S] [--rounds=N]``.
 """
@@ -77,10 +75,6 @@ def ours(datagrams: Sequence[UdpDatagram], target: Address) -> list[int]:
     return replay(datagrams, target).timing_errors_ns
 
 
-def ours_normal_priority(datagrams: Sequence[UdpDatagram], target: Address) -> list[int]:
-    return replay(datagrams, target, realtime=False).timing_errors_ns
-
-
 def measure(
     run: Callable[[Sequence[UdpDatagram], Address], list[int]], datagrams: list[UdpDatagram]
 ) -> tuple[list[int], int]:
@@ -106,7 +100,6 @@ def measure(
 
 REPLAYERS: dict[str, Callable[[Sequence[UdpDatagram], Address], list[int]]] = {
     "mocapbench replay": ours,
-    "ours, normal priority": ours_normal_priority,
     "peer: sleep per gap": sleep_per_gap,
     "peer: sleep to deadline": sleep_to_deadline,
 }

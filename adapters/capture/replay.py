@@ -5,18 +5,15 @@ Runs on a thread of its own, not on the event loop (asyncio's timer rounds to mi
 Every packet has an absolute deadline from the start, so errors never add up; the thread
 sleeps until 50 µs before it (``time.sleep`` overshoots by about the kernel's timer slack) and
 yields on the clock for the rest. A longer spin measured better on an idle machine but worse
-on a busy one, where the scheduler makes a spinning thread wait a whole time slice; a low
-real-time priority, where allowed, removes most of that wait.
+on a busy one, where the scheduler makes a spinning thread wait a whole time slice.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +24,6 @@ from .packets import Address, UdpDatagram
 
 logger = logging.getLogger(__name__)
 
-REALTIME_PRIORITY = 10  # of 1..99: above every normal thread, below the kernel's own
 SPIN_NS = 50_000  # about the kernel's default timer slack
 
 
@@ -65,57 +61,18 @@ def replay(
     stop: threading.Event | None = None,
     interface: str | None = None,
     spin_ns: int = SPIN_NS,
-    realtime: bool = True,
 ) -> ReplayReport:
     """Send every payload of ``datagrams`` to ``target`` at its capture time / ``speed``.
 
     With ``loop`` the capture starts again one mean packet interval after its last packet,
     until ``stop`` is set (or ``max_loops`` passes were made). A multicast ``target`` leaves
-    through ``interface`` (a local address). With ``realtime`` the calling thread asks for a
-    low real-time priority while it replays (see ``realtime_priority``).
+    through ``interface`` (a local address).
     """
     if speed <= 0:
         raise ValueError("speed must be positive")
-    if not datagrams:
-        return ReplayReport()
-    if not realtime:
-        return _replay(datagrams, target, speed, loop, max_loops, stop, interface, spin_ns)
-    with realtime_priority():
-        return _replay(datagrams, target, speed, loop, max_loops, stop, interface, spin_ns)
-
-
-@contextlib.contextmanager
-def realtime_priority(priority: int = REALTIME_PRIORITY) -> Iterator[bool]:
-    """Run the calling thread under ``SCHED_FIFO`` at a low priority, where the system allows
-    it (Linux, root or CAP_SYS_NICE); yields whether it does. A woken real-time thread runs at
-    once instead of waiting for a time slice on a busy machine: on the shared 2-core VM this
-    took the replay p99 from 0.3–1.5 ms to 0.15–0.4 ms. The thread sleeps between packets,
-    so it holds a core only while it is behind schedule (and the kernel's real-time
-    throttling caps even that)."""
-    try:
-        previous = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:  # not Linux, or not permitted
-        logger.debug("replay at normal priority (%s)", exc)
-        yield False
-        return
-    try:
-        yield True
-    finally:
-        os.sched_setscheduler(0, previous[0], previous[1])
-
-
-def _replay(
-    datagrams: Sequence[UdpDatagram],
-    target: Address,
-    speed: float,
-    loop: bool,
-    max_loops: int | None,
-    stop: threading.Event | None,
-    interface: str | None,
-    spin_ns: int,
-) -> ReplayReport:
     report = ReplayReport()
+    if not datagrams:
+        return report
     offsets = [d.timestamp_ns - datagrams[0].timestamp_ns for d in datagrams]
     gap = offsets[-1] // (len(offsets) - 1) if len(offsets) > 1 else 0
     loop_ns = offsets[-1] + gap

@@ -70,13 +70,6 @@ def replay(
     interface: Annotated[
         str | None, typer.Option("--interface", help="Local address for multicast sending.")
     ] = None,
-    realtime: Annotated[
-        bool,
-        typer.Option(
-            "--realtime/--no-realtime",
-            help="Replay at a low real-time priority where the system allows it.",
-        ),
-    ] = True,
 ) -> None:
     """Re-send the UDP payloads of a capture with their original timing."""
     if speed <= 0:
@@ -90,13 +83,7 @@ def replay(
     worker = threading.Thread(
         target=lambda: reports.append(
             replay_datagrams(
-                content.datagrams,
-                target,
-                speed=speed,
-                loop=loop,
-                stop=stop,
-                interface=interface,
-                realtime=realtime,
+                content.datagrams, target, speed=speed, loop=loop, stop=stop, interface=interface
             )
         ),
         daemon=True,

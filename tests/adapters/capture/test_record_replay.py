@@ -126,15 +126,3 @@ def test_recorder_joins_a_multicast_group_and_keeps_the_group_as_destination(
     capture = read_udp(path)
     assert [d.payload for d in capture.datagrams] == [bytes([k]) for k in range(5)]
     assert {d.destination for d in capture.datagrams} == {(group, port)}
-
-
-def test_realtime_priority_is_given_back_afterwards() -> None:
-    import os
-
-    from mocapbench.adapters.capture.replay import realtime_priority
-
-    before = os.sched_getscheduler(0)
-    with realtime_priority() as granted:
-        inside = os.sched_getscheduler(0)
-    assert os.sched_getscheduler(0) == before
-    assert inside == (os.SCHED_FIFO if granted else before)
