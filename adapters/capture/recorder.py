@@ -76,7 +76,7 @@ class UdpRecorder:
             self._transport.close()
         if self._stream is not None:
             self._stream.close()
-        logger.info("recorded %d datagrams (%d bytes) to %s", self.packets, self.bytes, self.path)
+        logger.debug("recorded %d datagrams (%d bytes) to %s", self.packets, self.bytes, self.path)
 
     @property
     def local_address(self) -> Address:

@@ -6,8 +6,10 @@ import asyncio
 import contextlib
 import importlib
 import json
+import os
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -47,8 +49,7 @@ def record(
     recorder = UdpRecorder(output, (host, port), interface)
 
     async def run() -> None:
-        async with recorder:
-            err_console.print(f"recording udp://{host}:{recorder.local_address[1]} to {output}")
+        async with recorder:  # it logs where it listens
             await recorder.run(duration, count)
 
     with contextlib.suppress(KeyboardInterrupt):
@@ -146,26 +147,37 @@ def decode(
         sys.stdout.write(text + "\n")
 
     extra: dict[str, Any] = {}
-    if _is_capture(head):
-        content = read_udp(file)
-        undecodable = 0
-        for datagram in content.datagrams:
-            try:
-                messages = decoder.feed(datagram.payload)
-            except MocapbenchError:
-                undecodable += 1
-                continue
-            for message in messages:
+    try:
+        if _is_capture(head):
+            extra = _decode_capture(file, decoder, emit)
+        else:
+            for message in decoder.feed(file.read_bytes()):
                 emit(message)
-        extra = {
-            "capture_format": content.format,
-            "udp_datagrams": len(content.datagrams),
-            "not_udp": content.not_udp,
-            "undecodable": undecodable,
-            "truncated": content.truncated,
-        }
-    else:
-        for message in decoder.feed(file.read_bytes()):
-            emit(message)
-    sys.stdout.flush()
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader stopped early (``| head``): as other tools, quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        extra["output"] = "stopped by the reader"
     sys.stderr.write(json.dumps({**decoder.summary(), **extra}) + "\n")  # plain: no markup
+
+
+def _decode_capture(
+    file: Path, decoder: Any, emit: Callable[[dict[str, Any]], None]
+) -> dict[str, Any]:
+    """Feeds every UDP payload of a capture; returns what the summary adds for captures."""
+    content = read_udp(file)
+    undecodable = 0
+    for datagram in content.datagrams:
+        try:
+            messages = decoder.feed(datagram.payload)
+        except MocapbenchError:
+            undecodable += 1
+            continue
+        for message in messages:
+            emit(message)
+    return {
+        "capture_format": content.format,
+        "udp_datagrams": len(content.datagrams),
+        "not_udp": content.not_udp,
+        "undecodable": undecodable,
+        "truncated": content.truncated,
+    }

@@ -63,9 +63,6 @@ def emulate_dtrack(
     except (KeyError, ValueError) as exc:
         raise MocapbenchError(f"walker: {exc}") from None
     emulator = DTrackEmulator(target, body_for(template), frames, rate_hz=rate, interface=interface)
-    err_console.print(
-        f"DTrack emulator: {rate:g} Hz to udp://{target[0]}:{target[1]} (Ctrl-C stops)"
-    )
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(emulator.run(count))
     err_console.print(f"sent {emulator.sent} frames")

@@ -97,7 +97,7 @@ class DTrackEmulator:
         transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, sock=sock)
         period_ns = round(1e9 / self.rate_hz)
         start = time.monotonic_ns()
-        logger.info("DTrack emulator: %.0f Hz to udp://%s:%d", self.rate_hz, *self.target)
+        logger.info("DTrack emulator: %g Hz to udp://%s:%d", self.rate_hz, *self.target)
         try:
             while max_frames is None or self.sent < max_frames:
                 datagram = self.next_datagram()

@@ -142,3 +142,23 @@ def test_replay_command_sends_the_capture_to_an_address(tmp_path: Path) -> None:
 def test_bad_addresses_are_user_errors(tmp_path: Path, url: str) -> None:
     result = run_cli("record", "--listen", url, "-o", str(tmp_path / "x.pcapng"), "--count", "1")
     assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_decode_stops_quietly_when_the_reader_does(tmp_path: Path) -> None:
+    path = tmp_path / "long.pcapng"
+    with open(path, "wb") as stream:
+        writer = PcapngWriter(stream)
+        for k in range(3000):  # far more output than a pipe buffers
+            writer.write_udp(dtrack_payload(k), ("10.0.0.1", 1), ("10.0.0.2", 5000), k)
+    process = subprocess.Popen(
+        [*CLI, "decode", "--vendor", "dtrack", str(path), "--jsonl"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert process.stdout is not None and process.stderr is not None
+    first = json.loads(process.stdout.readline())
+    process.stdout.close()  # as `| head -1` does
+    stderr = process.stderr.read().decode()
+    assert process.wait(30) == 0, stderr
+    assert first["frame_counter"] == 0
+    assert "Traceback" not in stderr and "stopped by the reader" in stderr
