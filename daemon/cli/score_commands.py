@@ -1,0 +1,183 @@
+"""``mocapbench score`` and ``mocapbench compare``: the paper's measures on BVH files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.table import Table
+
+from mocapbench.daemon.cli import app, current_settings
+from mocapbench.daemon.report import render_report
+from mocapbench.daemon.results import expand_inputs, load_takes, score_document
+from mocapbench.motion import MocapbenchError
+from mocapbench.scoring.params import JointNames, ScoringParameters
+from mocapbench.scoring.pipeline import Comparison, SystemScore, compare_systems, score_system
+
+console = Console()
+err_console = Console(stderr=True)
+
+JOINT_KEYS = ("pelvis", "left_foot", "right_foot", "left_toe", "right_toe")
+
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print one JSON document to stdout.")]
+ReportOption = Annotated[
+    Path | None, typer.Option("--report", help="Write a self-contained HTML report here.")
+]
+JointOption = Annotated[
+    list[str] | None,
+    typer.Option("--joint", help="Name a gait joint, e.g. --joint left_foot=LAnkle (repeatable)."),
+]
+EventOption = Annotated[
+    str, typer.Option("--events", help="Toe-off detection: zeni (default) or oconnor.")
+]
+EntropyOption = Annotated[
+    str,
+    typer.Option(
+        "--entropy", help="Entropy reading: pooled-joint-mm, per-dimension, fixed-width-mm."
+    ),
+]
+
+
+def build_parameters(joints: list[str] | None, events: str, entropy: str) -> ScoringParameters:
+    names: dict[str, str] = {}
+    for item in joints or []:
+        key, sep, value = item.partition("=")
+        if not sep or key not in JOINT_KEYS or not value:
+            raise MocapbenchError(
+                f"--joint {item!r}: expected KEY=NAME with KEY one of {', '.join(JOINT_KEYS)}"
+            )
+        names[key] = value
+    if events not in ("zeni", "oconnor"):
+        raise MocapbenchError(f"--events must be zeni or oconnor, not {events!r}")
+    if entropy not in ("pooled-joint-mm", "per-dimension", "fixed-width-mm"):
+        raise MocapbenchError(f"--entropy: unknown reading {entropy!r}")
+    return ScoringParameters(
+        joints=JointNames(**names),
+        event_method=events,  # type: ignore[arg-type]
+        entropy_reading=entropy,  # type: ignore[arg-type]
+    )
+
+
+def score_systems(
+    groups: dict[str, list[str]], params: ScoringParameters, quiet: bool
+) -> dict[str, SystemScore]:
+    """Read and score every system's files, with a progress bar on stderr."""
+    settings = current_settings()
+    files = {name: expand_inputs(patterns) for name, patterns in groups.items()}
+    total = sum(len(f) for f in files.values())
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
+    out: dict[str, SystemScore] = {}
+    with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
+        reading = bar.add_task("reading", total=total)
+        scoring = bar.add_task("cutting steps", total=total)
+        for name, paths in files.items():
+            takes = load_takes(
+                paths,
+                name,
+                settings.bvh.units,
+                settings.bvh.up,
+                progress=lambda _: bar.advance(reading),
+            )
+            out[name] = score_system(name, takes, params, progress=lambda _: bar.advance(scoring))
+    return out
+
+
+def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) -> None:
+    table = Table(title="mocapbench scores (Manns, Otto & Mauer 2016)")
+    for column in (
+        "system",
+        "side",
+        "steps",
+        "PCA eff. (%)",
+        "entropy (bits)",
+        "log2 N",
+        "SPARC",
+        "LDLJ",
+    ):
+        table.add_column(column, justify="left" if column in ("system", "side") else "right")
+    for name, score in systems.items():
+        sides = score.side_measures()
+        for side in ("left", "right", "mean"):
+            m = sides[side]
+            steps = str(score.sides[side].n_steps) if side != "mean" else ""
+            table.add_row(
+                name,
+                side,
+                steps,
+                f"{100 * m['pca_efficiency']:.2f}",
+                f"{m['entropy_bits']:.2f}",
+                f"{m['entropy_log2_n']:.2f}",
+                f"{m['sparc']:.3f}",
+                f"{m['ldlj']:.2f}",
+            )
+    console.print(table)
+    if comparison is not None:
+        for measure, order in comparison.ranking.items():
+            console.print(f"[bold]{measure}[/]: {' > '.join(order)}")
+        for row in comparison.selectivity["pca_efficiency"]:
+            verdict = "selective" if row["selective"] else "NOT selective"
+            console.print(
+                f"  PCA efficiency {row['system']} vs {row['next']}: ratio "
+                f"{float(row['ratio']):.2f} ({verdict})"
+            )
+
+
+def emit(
+    systems: dict[str, SystemScore],
+    comparison: Comparison | None,
+    as_json: bool,
+    report: Path | None,
+) -> None:
+    document = score_document(systems, comparison)
+    if as_json:
+        typer.echo(json.dumps(document, indent=2))
+    else:
+        print_table(systems, comparison)
+    if report is not None:
+        report.write_text(render_report(document, systems), encoding="utf-8")
+        err_console.print(f"report written to {report}")
+
+
+@app.command("score")
+def score(
+    files: Annotated[list[str], typer.Argument(help="BVH files or globs of one system.")],
+    system: Annotated[str, typer.Option("--system", help="Name of the system.")] = "system",
+    as_json: JsonFlag = False,
+    report: ReportOption = None,
+    joint: JointOption = None,
+    events: EventOption = "zeni",
+    entropy: EntropyOption = "pooled-joint-mm",
+) -> None:
+    """Score one system: PCA efficiency, entropy, SPARC and LDLJ per stance side."""
+    params = build_parameters(joint, events, entropy)
+    systems = score_systems({system: files}, params, quiet=as_json)
+    emit(systems, None, as_json, report)
+
+
+@app.command("compare")
+def compare(
+    system: Annotated[
+        list[str], typer.Option("--system", help="NAME=GLOB, once per system (repeatable).")
+    ],
+    as_json: JsonFlag = False,
+    report: ReportOption = None,
+    joint: JointOption = None,
+    events: EventOption = "zeni",
+    entropy: EntropyOption = "pooled-joint-mm",
+) -> None:
+    """Score several systems and rank them, with the paper's selectivity statistic."""
+    groups: dict[str, list[str]] = {}
+    for item in system:
+        name, sep, pattern = item.partition("=")
+        if not sep or not name or not pattern:
+            raise MocapbenchError(f"--system {item!r}: expected NAME=GLOB")
+        groups.setdefault(name, []).append(pattern)
+    if len(groups) < 2:
+        raise MocapbenchError("compare needs at least two systems (--system A=... --system B=...)")
+    params = build_parameters(joint, events, entropy)
+    systems = score_systems(groups, params, quiet=as_json)
+    emit(systems, compare_systems(systems), as_json, report)

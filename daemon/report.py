@@ -1,0 +1,208 @@
+"""One self-contained HTML report (inline SVG figures, no external files, works offline).
+
+Figures as in Manns et al. 2016: cumulative explained variance against the number of
+components per system and side (their Fig. 1) and entropy per system and side (Fig. 2); then
+step durations, the measures, ranking and selectivity, the inputs and every parameter used.
+"""
+
+from __future__ import annotations
+
+import html
+import io
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display on a lab server
+import matplotlib.pyplot as plt
+import numpy as np
+
+from mocapbench.scoring.pipeline import SystemScore
+
+SIDES = ("left", "right")
+
+
+def _svg(figure: Any) -> str:
+    buffer = io.StringIO()
+    figure.savefig(buffer, format="svg", bbox_inches="tight")
+    plt.close(figure)
+    text = buffer.getvalue()
+    return text[text.index("<svg") :]
+
+
+def explained_variance_figure(systems: dict[str, SystemScore], max_components: int = 20) -> str:
+    figure, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for axis, side in zip(axes, SIDES, strict=True):
+        for name, score in systems.items():
+            ratio = np.asarray(score.sides[side].pca.explained_ratio)
+            cumulative = np.cumsum(ratio)[:max_components] * 100
+            axis.plot(np.arange(1, len(cumulative) + 1), cumulative, marker="o", ms=3, label=name)
+        k = next(iter(systems.values())).parameters.n_components
+        axis.axvline(k, color="grey", lw=0.8, ls="--")
+        axis.set_title(f"{side} stance")
+        axis.set_xlabel("principal components")
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel("cumulative explained variance (%)")
+    axes[1].legend(loc="lower right", fontsize=8)
+    return _svg(figure)
+
+
+def entropy_figure(systems: dict[str, SystemScore]) -> str:
+    figure, axis = plt.subplots(figsize=(7, 3.4))
+    names = list(systems)
+    x = np.arange(len(names))
+    for offset, side in ((-0.2, "left"), (0.2, "right")):
+        values = [systems[n].sides[side].entropy.bits for n in names]
+        axis.bar(x + offset, values, width=0.38, label=f"{side} stance")
+    bound = [np.mean([systems[n].sides[s].entropy.log2_n for s in SIDES]) for n in names]
+    axis.scatter(x, bound, marker="_", s=400, color="black", label="log2 N (bound)")
+    axis.set_xticks(x, names)
+    axis.set_ylabel("Shannon entropy (bits)")
+    low = min(min(systems[n].sides[s].entropy.bits for s in SIDES) for n in names)
+    axis.set_ylim(max(0.0, low - 1.0), float(max(bound)) + 0.5)
+    axis.legend(fontsize=8)
+    axis.grid(axis="y", alpha=0.3)
+    return _svg(figure)
+
+
+def durations_figure(systems: dict[str, SystemScore]) -> str:
+    figure, axis = plt.subplots(figsize=(7, 3.4))
+    data, labels = [], []
+    for name, score in systems.items():
+        for side in SIDES:
+            data.append(score.sides[side].step_durations)
+            labels.append(f"{name}\n{side}")
+    axis.boxplot(data, tick_labels=labels)
+    axis.set_ylabel("step duration (s)")
+    axis.grid(axis="y", alpha=0.3)
+    return _svg(figure)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in row) + "</tr>" for row in rows
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "—" if not np.isfinite(value) else f"{value:.4f}"
+    return str(value)
+
+
+CSS = """
+body{font-family:system-ui,sans-serif;margin:2rem auto;max-width:72rem;color:#1b1b1b;
+line-height:1.4;padding:0 1rem}
+h1{font-size:1.6rem}h2{font-size:1.2rem;margin-top:2rem;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;margin:.5rem 0;font-size:.9rem}
+td,th{border:1px solid #bbb;padding:.25rem .5rem;text-align:right}
+th{background:#eef}td:first-child,th:first-child{text-align:left}
+svg{max-width:100%;height:auto}.note{color:#444;font-size:.9rem}
+"""
+
+
+def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> str:
+    """The report for the systems of ``document`` (the ``--json`` document)."""
+    measure_rows = []
+    for name, score in systems.items():
+        sides = score.side_measures()
+        for side in ("left", "right", "mean"):
+            m = sides[side]
+            steps = score.sides[side].n_steps if side in SIDES else ""
+            measure_rows.append(
+                [
+                    name,
+                    side,
+                    steps,
+                    100 * m["pca_efficiency"],
+                    m["entropy_bits"],
+                    m["entropy_log2_n"],
+                    int(m["entropy_bins"]),
+                    m["sparc"],
+                    m["ldlj"],
+                ]
+            )
+    parts = [
+        f"<h1>mocapbench report</h1><p class='note'>mocapbench {document['software']['version']}"
+        f" — Manns, Otto &amp; Mauer (2016) measures; {len(systems)} system(s).</p>",
+        "<h2>Measures</h2>",
+        _table(
+            [
+                "system",
+                "side",
+                "steps",
+                "PCA efficiency (%)",
+                "entropy (bits)",
+                "log2 N",
+                "bins",
+                "SPARC",
+                "LDLJ",
+            ],
+            measure_rows,
+        ),
+        "<p class='note'>PCA efficiency: cumulative explained variance of the first "
+        f"{next(iter(systems.values())).parameters.n_components} components (higher: more "
+        "consistent steps). Entropy: lower is better; it cannot exceed log2 N.</p>",
+    ]
+    if "ranking" in document:
+        parts.append("<h2>Ranking and selectivity</h2>")
+        parts.append(
+            _table(
+                ["measure", "best → worst"],
+                [[k, " > ".join(v)] for k, v in document["ranking"].items()],
+            )
+        )
+        rows = [
+            [
+                m,
+                r["system"],
+                r["next"],
+                r["distance"],
+                r["left_right_difference"],
+                r["ratio"],
+                "yes" if r["selective"] else "no",
+            ]
+            for m, items in document["selectivity"].items()
+            for r in items
+        ]
+        parts.append(
+            _table(
+                ["measure", "system", "next", "distance", "left/right diff.", "ratio", "selective"],
+                rows,
+            )
+        )
+    parts += [
+        "<h2>Explained variance (Fig. 1)</h2>",
+        explained_variance_figure(systems),
+        "<h2>Entropy (Fig. 2)</h2>",
+        entropy_figure(systems),
+        "<h2>Step durations</h2>",
+        durations_figure(systems),
+        "<h2>Inputs</h2>",
+        _table(
+            ["file", "system", "frames", "rate (Hz)", "joints", "steps", "rejected"],
+            [
+                [
+                    i["path"],
+                    i["system"],
+                    i["frames"],
+                    i["rate_hz"],
+                    i["joints"],
+                    i["steps"],
+                    i["rejected"],
+                ]
+                for i in document["inputs"]
+            ],
+        ),
+        "<h2>Parameters</h2>",
+        _table(["parameter", "value"], [[k, v] for k, v in document["parameters"].items()]),
+    ]
+    return (
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>mocapbench report</title><style>{CSS}</style></head><body>"
+        + "\n".join(parts)
+        + "</body></html>"
+    )
