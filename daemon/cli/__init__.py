@@ -6,7 +6,9 @@ shows a traceback.
 
 from __future__ import annotations
 
+import importlib
 import logging
+import pkgutil
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -75,8 +77,10 @@ def main_options(
 
 
 def _register_commands() -> None:
-    # Imported here so that each module can import `app`/helpers from this one.
-    from . import bvh_commands, score_commands  # noqa: F401
+    """Import every ``*_commands`` module beside this one; each adds its commands to ``app``."""
+    for module in pkgutil.iter_modules(__path__):
+        if module.name.endswith("_commands"):
+            importlib.import_module(f"{__name__}.{module.name}")
 
 
 def main() -> None:
