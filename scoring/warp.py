@@ -144,10 +144,7 @@ def medoid_index(steps: list[StepData]) -> int:
     """The step with the least summed squared distance to all others (linear time-normalised)."""
     length = int(np.median([s.n_frames for s in steps]))
     flat = np.array(
-        [
-            frame_features(resample_step(s, linear_indices(s.n_frames, length))).ravel()
-            for s in steps
-        ]
+        [lerp_positions(s.positions, linear_indices(s.n_frames, length)).ravel() for s in steps]
     )
     squared = np.sum(flat**2, axis=1)
     distances = squared[:, None] + squared[None, :] - 2.0 * flat @ flat.T
@@ -162,44 +159,69 @@ def mean_step(steps: list[StepData], like: StepData) -> StepData:
     return replace(like, positions=positions, rotations=rotations)
 
 
+def lerp_positions(positions: FloatArray, at: FloatArray) -> FloatArray:
+    """Positions (n, J, 3) at fractional frame indices (lerp); the cheap half of resampling."""
+    low = np.clip(np.floor(at).astype(int), 0, max(len(positions) - 2, 0))
+    high = np.minimum(low + 1, len(positions) - 1)
+    frac = (at - low)[:, None, None]
+    return positions[low] + frac * (positions[high] - positions[low])
+
+
+def turn_positions(positions: FloatArray, angle: float, shift: FloatArray) -> FloatArray:
+    c, s = np.cos(angle), np.sin(angle)
+    out = positions.copy()
+    out[..., 0] = c * positions[..., 0] - s * positions[..., 1] + shift[0]
+    out[..., 1] = s * positions[..., 0] + c * positions[..., 1] + shift[1]
+    return out
+
+
 def register_steps(steps: list[StepData], params: ScoringParameters) -> Registration:
-    """Align and warp ``steps`` (one side, signs already aligned) onto one timeline."""
+    """Align and warp ``steps`` (one side, signs already aligned) onto one timeline.
+
+    The iterations work on joint positions only (all that alignment and DTW look at); the
+    rotations are transformed and slerp-resampled once, with the final transform and map.
+    """
     if len(steps) < 2:
         raise WarpError(f"time warping needs at least 2 steps, got {len(steps)}")
     medoid = medoid_index(steps)
     # the medoid gives the shape, the median step length the timeline: a length that does not
     # jump with the choice of medoid keeps the sample count (and so entropy's bound) stable
     n_ref = int(np.median([s.n_frames for s in steps]))
-    reference = resample_step(steps[medoid], linear_indices(steps[medoid].n_frames, n_ref))
+    reference = lerp_positions(
+        steps[medoid].positions, linear_indices(steps[medoid].n_frames, n_ref)
+    )
     maps = [linear_indices(s.n_frames, n_ref) for s in steps]
-    angles = np.zeros(len(steps))
+    transforms: list[tuple[float, FloatArray]] = [(0.0, np.zeros(2))] * len(steps)
     costs: list[float] = []
     for _ in range(1 + params.reference_iterations):
-        ref_features = frame_features(reference)
-        aligned, warped, costs = [], [], []
+        ref_features = reference.reshape(n_ref, -1)
+        warped, costs = [], []
         for k, step in enumerate(steps):
             # rigid alignment on the current correspondences, then DTW on the aligned step
-            corresponding = resample_step(step, maps[k])
             angle, shift = rigid_floor_alignment(
-                corresponding.positions.reshape(-1, 3), reference.positions.reshape(-1, 3)
+                lerp_positions(step.positions, maps[k]).reshape(-1, 3), reference.reshape(-1, 3)
             )
-            angles[k] = angle
-            moved = apply_floor_transform(step, angle, shift)
-            features = frame_features(moved)
+            transforms[k] = (angle, shift)
+            moved = turn_positions(step.positions, angle, shift)
+            features = np.ascontiguousarray(moved.reshape(step.n_frames, -1))
             penalty = params.warp_penalty * _median_frame_distance(features, ref_features, maps[k])
             path = dtw_path(features, ref_features, params.warp_band, penalty)
-            maps[k] = canonical_map(path, moved.n_frames, n_ref, params.warp_smoothing)
-            aligned.append(moved)
-            warped_step = resample_step(moved, maps[k])
-            warped.append(warped_step)
+            maps[k] = canonical_map(path, step.n_frames, n_ref, params.warp_smoothing)
+            warped.append(lerp_positions(moved, maps[k]))
             costs.append(
-                float(np.mean(np.sum((frame_features(warped_step) - ref_features) ** 2, 1)))
+                float(np.mean(np.sum((warped[-1].reshape(n_ref, -1) - ref_features) ** 2, 1)))
             )
-        reference = mean_step(warped, reference)
+        reference = np.mean(warped, axis=0)
+    final = [
+        resample_step(apply_floor_transform(step, *transforms[k]), maps[k])
+        for k, step in enumerate(steps)
+    ]
     if params.canonical_frames:
-        warped = [resample_step(w, linear_indices(n_ref, params.canonical_frames)) for w in warped]
-        reference = resample_step(reference, linear_indices(n_ref, params.canonical_frames))
-    return Registration(tuple(warped), reference, medoid, angles, float(np.mean(costs)))
+        final = [resample_step(w, linear_indices(n_ref, params.canonical_frames)) for w in final]
+    angles = np.array([t[0] for t in transforms])
+    return Registration(
+        tuple(final), mean_step(final, final[medoid]), medoid, angles, float(np.mean(costs))
+    )
 
 
 def _median_frame_distance(
