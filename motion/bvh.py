@@ -548,7 +548,8 @@ def format_bvh(
     out += ["MOTION", f"Frames: {take.n_frames}", f"Frame Time: {_frame_time(take):.9g}"]
     columns = _motion_columns(take, back, matrix, with_translation)
     fmt = f"%.{DECIMALS[units] if precision is None else precision}f"
-    body = "\n".join(" ".join(fmt % v for v in row) for row in columns)
+    row_format = " ".join([fmt] * columns.shape[1])  # one % per row, not one per value
+    body = "\n".join(row_format % tuple(row) for row in columns.tolist())
     return "\n".join(out) + "\n" + body + "\n"
 
 

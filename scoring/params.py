@@ -40,8 +40,10 @@ class ScoringParameters:
       frame distance); ``warp_smoothing``: Gaussian width (frames) of the smoothing of the
       DTW correspondences before the slope limits (1/2 to 2) apply;
       ``reference_iterations``: refinements of the medoid reference.
-      ``canonical_frames``: length of the canonical timeline (``None`` = the median step
-      length of the side at the take's native rate, as in the paper).
+      ``canonical_frames``: length of the canonical timeline. Every system's steps are
+      resampled to the same length so that PCA has the same columns and entropy the same
+      sample count for systems of different frame rates (otherwise entropy mostly ranks
+      frame rates); ``None`` keeps the median step length at the native rate.
     Measures
       ``features``: what a step vector holds for PCA — ``rotations`` (the paper: root position
       plus every joint's sign-aligned local quaternion) or ``positions`` (global joint positions).
@@ -65,7 +67,7 @@ class ScoringParameters:
     warp_penalty: float = 0.1
     warp_smoothing: float = 1.0
     reference_iterations: int = 2
-    canonical_frames: int | None = None
+    canonical_frames: int | None = 100
 
     features: FeatureSet = "rotations"
     n_components: int = 10

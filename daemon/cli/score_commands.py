@@ -12,7 +12,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
 from mocapbench.daemon.cli import app, current_settings
-from mocapbench.daemon.report import render_report
 from mocapbench.daemon.results import expand_inputs, load_takes, score_document
 from mocapbench.motion import MocapbenchError
 from mocapbench.scoring.params import JointNames, ScoringParameters
@@ -138,6 +137,8 @@ def emit(
     else:
         print_table(systems, comparison)
     if report is not None:
+        from mocapbench.daemon.report import render_report  # matplotlib only when reporting
+
         report.write_text(render_report(document, systems), encoding="utf-8")
         err_console.print(f"report written to {report}")
 
