@@ -215,8 +215,10 @@ def _implausible(take: Take, start: int, stop: int, params: ScoringParameters) -
     gaps = np.diff(take.frame[start : stop + 1]) - 1
     if gaps.size and int(gaps.max()) > params.max_gap_frames:
         return f"{int(gaps.max())} dropped frames in a row inside the step"
-    if not take.valid[start : stop + 1].all():
-        return "occluded joints inside the step"
+    # gap-filled samples (occluded, then filled by the vendor's software) are data; samples
+    # with no value at all are not
+    if not np.isfinite(take.rotation[start : stop + 1]).all():
+        return "missing samples (unfilled occlusion) inside the step"
     return None
 
 

@@ -31,8 +31,8 @@ class ScoringParameters:
       ``lowpass_hz``: 4th-order zero-lag Butterworth applied to the event signals only.
       ``min_step_s``/``max_step_s``: plausible step durations; ``duration_tolerance``: steps
       further than this fraction from the median duration of their side are rejected.
-      ``max_gap_frames``: a step with a longer run of dropped frames, or any occluded sample
-      of a joint, is rejected.
+      ``max_gap_frames``: a step with a longer run of dropped frames, or any missing sample
+      of a joint (an occlusion that was not gap-filled), is rejected.
     Alignment and warping
       ``sign_iterations``: passes of the per-joint quaternion hemisphere alignment.
       ``warp_band``: Sakoe-Chiba band as a fraction of the reference length; ``warp_penalty``:
