@@ -1,0 +1,118 @@
+"""``mocapbench score`` / ``compare`` as a user runs them: JSON document, report, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fixture_paths import BANDAI, require_fixtures
+
+from mocapbench.motion.bvh import write_bvh
+from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
+
+DATASET2 = BANDAI / "dataset-2"
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()", *args],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ),
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def test_score_json_document_has_the_documented_keys(tmp_path: Path) -> None:
+    require_fixtures(DATASET2)
+    report = tmp_path / "report.html"
+    result = run_cli(
+        "score",
+        str(DATASET2 / "dataset-2_walk_normal_00*.bvh"),
+        "--system",
+        "bandai",
+        "--json",
+        "--report",
+        str(report),
+    )
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["software"]["version"]
+    assert document["parameters"]["n_components"] == 10
+    assert len(document["inputs"]) == 9
+    assert {"path", "frames", "rate_hz", "joints"} <= set(document["inputs"][0])
+    system = document["systems"]["bandai"]
+    assert system["steps"]["left"] + system["steps"]["right"] >= 9 * 12
+    assert system["steps"]["rejected"] >= 0
+    for side in ("left", "right", "mean"):
+        measures = system["measures"][side]
+        for key in (
+            "pca_efficiency",
+            "entropy_bits",
+            "entropy_log2_n",
+            "entropy_bins",
+            "sparc",
+            "ldlj",
+        ):
+            assert isinstance(measures[key], float | int), (side, key)
+    html = report.read_text()
+    assert html.count("<svg") >= 3 and "Parameters" in html and "http" not in html.split("<svg")[0]
+
+
+def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 20), Stage(6.0, 20)))
+    for name in ("art", "captury"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+    result = run_cli(
+        "compare",
+        "--system",
+        f"art={tmp_path / 'art.bvh'}",
+        "--system",
+        f"captury={tmp_path / 'captury.bvh'}",
+        "--json",
+    )
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["ranking"]["pca_efficiency"] == ["art", "captury"]
+    assert document["ranking"]["entropy_bits"] == ["art", "captury"]
+    row = document["selectivity"]["pca_efficiency"][0]
+    assert row["system"] == "art" and row["next"] == "captury" and row["ratio"] > 1
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        ("short", "usable left-stance steps"),
+        ("nofeet", "no a left foot or ankle joint found"),
+        ("missing", "no file matches"),
+        ("mixed", "different skeleton"),
+    ],
+)
+def test_bad_input_says_what_was_found_and_what_is_needed(
+    tmp_path: Path, make: str, message: str
+) -> None:
+    schedule = BeltSchedule((Stage(4.0, 3),))
+    if make == "short":
+        write_bvh(synthesize(schedule, skeleton="vicon", rate_hz=60.0), tmp_path / "a.bvh")
+    elif make == "nofeet":
+        (tmp_path / "a.bvh").write_text(
+            "HIERARCHY\nROOT Body\n{\nOFFSET 0 0 0\nCHANNELS 3 Xposition Yposition Zposition\n"
+            "JOINT Arm\n{\nOFFSET 0 1 0\nCHANNELS 3 Zrotation Xrotation Yrotation\n"
+            "End Site\n{\nOFFSET 0 1 0\n}\n}\n}\nMOTION\nFrames: 2\nFrame Time: 0.01\n"
+            "0 0 0 0 0 0\n0 0 0 0 0 0\n"
+        )
+    elif make == "mixed":
+        big = BeltSchedule((Stage(4.0, 12),))
+        write_bvh(synthesize(big, skeleton="vicon", rate_hz=60.0), tmp_path / "a.bvh")
+        write_bvh(synthesize(big, skeleton="captury", rate_hz=60.0), tmp_path / "b.bvh")
+    pattern = str(tmp_path / ("*.bvh" if make != "missing" else "none*.bvh"))
+    result = run_cli("score", pattern)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
