@@ -13,12 +13,12 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import butter, filtfilt, find_peaks
 
 from mocapbench.motion import MocapbenchError, Take, end_site_positions
 
 from .joints import GaitJoints, find_gait_joints
 from .params import ScoringParameters
+from .signals import butterworth_zero_lag, find_peaks
 
 Side = Literal["left", "right"]
 SIDES: tuple[Side, Side] = ("left", "right")
@@ -84,13 +84,8 @@ def fill_gaps(signal: FloatArray) -> FloatArray:
 
 
 def lowpass(signal: FloatArray, rate_hz: float, cutoff_hz: float) -> FloatArray:
-    """4th-order zero-lag Butterworth; returned unchanged when the take is too short."""
-    if cutoff_hz <= 0 or cutoff_hz >= rate_hz / 2:
-        return signal
-    b, a = butter(4, cutoff_hz / (rate_hz / 2))
-    if len(signal) <= 3 * max(len(a), len(b)):
-        return signal
-    return np.asarray(filtfilt(b, a, signal, axis=0), dtype=np.float64)
+    """4th-order zero-lag Butterworth (see scoring.signals)."""
+    return butterworth_zero_lag(signal, rate_hz, cutoff_hz, order=4)
 
 
 def gait_points(take: Take, joints: GaitJoints) -> dict[str, FloatArray]:
@@ -166,10 +161,11 @@ def _extrema(signal: FloatArray, rate_hz: float) -> NDArray[np.int64]:
     quarter of it; within 0.3 s of either end of the take a tenth is enough, because the
     signal there is cut before it can rise again on the far side of a true toe-off."""
     spread = float(np.percentile(signal, 95) - np.percentile(signal, 5))
-    peaks, found = find_peaks(signal, distance=max(1, int(0.5 * rate_hz)), prominence=0.1 * spread)
+    distance = max(1, int(0.5 * rate_hz))
+    peaks, prominences = find_peaks(signal, distance=distance, prominence=0.1 * spread)
     edge = int(0.3 * rate_hz)
     near_end = (peaks < edge) | (peaks >= len(signal) - edge)
-    keep = (found["prominences"] >= 0.25 * spread) | near_end
+    keep = (prominences >= 0.25 * spread) | near_end
     return peaks[keep].astype(np.int64)
 
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import gaussian_filter1d
 
 from mocapbench.motion import MocapbenchError
 
@@ -115,7 +114,7 @@ def canonical_map(
     counts = np.bincount(path[:, 1], minlength=n_reference)
     mapping = sums / np.maximum(counts, 1)
     if smoothing > 0 and n_reference > 2:
-        mapping = gaussian_filter1d(mapping, smoothing, mode="nearest")
+        mapping = gaussian_smooth(mapping, smoothing)
     slope = (n_step - 1.0) / max(n_reference - 1, 1)
     increments = np.clip(np.diff(mapping), 0.5 * slope, 2.0 * slope)
     total = n_step - 1.0
@@ -124,6 +123,16 @@ def canonical_map(
             break
         increments = np.clip(increments * (total / increments.sum()), 0.5 * slope, 2.0 * slope)
     return np.concatenate([[0.0], np.cumsum(increments)])
+
+
+def gaussian_smooth(values: FloatArray, sigma: float) -> FloatArray:
+    """Gaussian smoothing with the ends held (edge values repeated), like scipy.ndimage's
+    ``gaussian_filter1d(mode="nearest")`` with its default 4-sigma kernel."""
+    radius = int(4.0 * sigma + 0.5)
+    offsets = np.arange(-radius, radius + 1)
+    kernel = np.exp(-0.5 * (offsets / sigma) ** 2)
+    padded = np.pad(values, radius, mode="edge")
+    return np.convolve(padded, kernel / kernel.sum(), mode="valid")
 
 
 # -- registration -------------------------------------------------------------------------------
