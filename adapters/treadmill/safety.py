@@ -1,0 +1,390 @@
+"""SafeTreadmill: the only way the rest of the system drives a belt.
+
+A person stands on the belt, so this layer enforces, whatever the driver:
+
+* a speed cap (a request above it is refused before anything is sent);
+* an acceleration limit (a software ramp of the setpoint unless the device ramps itself);
+* the device's own comm-loss watchdog armed on connect (refused when the device has none, unless
+  explicitly allowed), fed by a heartbeat task at a third of its timeout or faster, so a crash
+  or ``kill -9`` of this process lets the *device* stop the belt;
+* never starting the belt on connect, and setting the setpoint to zero before every start;
+* belt state read back from the device, never inferred from the last command;
+* a device fault or e-stop latches: no start until :meth:`SafeTreadmill.reset` by an operator;
+* any driver error during a ramp ends in ``stop(success=False)``.
+
+Usage::
+
+    async with SafeTreadmill(open_treadmill("modbus-tcp", profile, host=h), limits) as belt:
+        await belt.start()
+        commanded = await belt.set_speed(4.0)     # ramps; returns the device-resolution value
+        ...
+        await belt.stop()                          # ramps down, then stops
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+from .contract import (
+    KMH_PER_MPS,
+    BeltState,
+    Treadmill,
+    TreadmillError,
+    TreadmillStatus,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class SpeedCapExceeded(TreadmillError):
+    """A requested speed above the configured cap (nothing was sent)."""
+
+
+class BeltLatched(TreadmillError):
+    """The device reported a fault or e-stop; the belt stays stopped until an operator reset."""
+
+
+class ContactLost(TreadmillError):
+    """The device stopped answering; its own watchdog is now what stops the belt."""
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """What SafeTreadmill enforces. Defaults suit the paper's 4 and 6 km/h protocol."""
+
+    max_kmh: float = 8.0
+    accel_mps2: float = 0.2
+    #: how often the software ramp moves the setpoint
+    ramp_tick_s: float = 0.1
+    #: heartbeat period; None = a third of the device watchdog (at most 0.5 s)
+    heartbeat_s: float | None = None
+    #: how long the belt may take to read back "running" after a start command
+    start_timeout_s: float = 3.0
+    #: consecutive unanswered heartbeats before contact counts as lost
+    heartbeat_failures: int = 2
+    #: refuse a device without its own comm-loss watchdog (a crash would leave it running)
+    require_device_watchdog: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.max_kmh > 0 and self.accel_mps2 > 0 and self.ramp_tick_s > 0):
+            raise TreadmillError("safety limits: max_kmh, accel_mps2 and ramp_tick_s must be > 0")
+
+
+class SafeTreadmill:
+    """A driver wrapped in the safety rules above; an async context manager."""
+
+    def __init__(
+        self,
+        driver: Treadmill,
+        limits: SafetyLimits | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.driver = driver
+        self.limits = limits or SafetyLimits()
+        self._clock = clock
+        self._lock = asyncio.Lock()
+        self._heartbeat_task: asyncio.Task[None] | None = None
+        self._connected = False
+        self._device_ramp = False
+        self._latched: str | None = None
+        self._contact_lost: BaseException | None = None
+        self._commanded_kmh = 0.0
+        self.last_status: TreadmillStatus | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    async def __aenter__(self) -> Self:
+        await self.connect()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is not None and not isinstance(exc, asyncio.CancelledError | KeyboardInterrupt):
+            logger.error("leaving treadmill control on %s: stopping the belt now", exc_type)
+            with contextlib.suppress(Exception):
+                await self.stop(success=False)
+        await self.close()
+
+    async def connect(self) -> None:
+        """Connect, arm the device watchdog, read the belt state, start heartbeats.
+
+        Never starts the belt.
+        """
+        if self.limits.require_device_watchdog and not self.driver.watchdog_s:
+            raise TreadmillError(
+                f"{self.driver.name}: the device has no comm-loss watchdog, so a crash of this "
+                "process would leave the belt running; refusing (require_device_watchdog=False "
+                "overrides, for a supervised bench only)"
+            )
+        await self.driver.connect()
+        self._connected = True
+        try:
+            self._device_ramp = await self.driver.configure_ramp(self.limits.accel_mps2)
+            status = await self._read_status()
+        except BaseException:
+            await self._close_driver()
+            raise
+        self._commanded_kmh = status.target_kmh if status.target_kmh is not None else 0.0
+        logger.info(
+            "%s connected: belt %s at %.3f km/h, device watchdog %s, %s ramp",
+            self.driver.name,
+            status.state.value,
+            status.actual_kmh,
+            f"{self.driver.watchdog_s:g} s" if self.driver.watchdog_s else "none",
+            "device" if self._device_ramp else "software",
+        )
+        self._heartbeat_task = asyncio.create_task(self._heartbeat_loop(), name="treadmill-hb")
+
+    async def close(self) -> None:
+        """Ramp a moving belt down and stop it, then release the device."""
+        if not self._connected:
+            return
+        try:
+            if self._contact_lost is None:
+                status = await self._read_status()
+                if status.state is BeltState.RUNNING:
+                    await self.stop(success=True)
+        except TreadmillError as exc:
+            logger.error("could not stop the belt cleanly on close: %s", exc)
+        finally:
+            await self._close_driver()
+
+    async def _close_driver(self) -> None:
+        task, self._heartbeat_task = self._heartbeat_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._connected = False
+        await self.driver.close()
+
+    # -- state ----------------------------------------------------------------------------
+
+    @property
+    def latched(self) -> str | None:
+        """Why the belt is held (a device fault or e-stop), or None."""
+        return self._latched
+
+    @property
+    def commanded_kmh(self) -> float:
+        """The setpoint last sent, at device resolution."""
+        return self._commanded_kmh
+
+    @property
+    def heartbeat_period_s(self) -> float:
+        if self.limits.heartbeat_s is not None:
+            return self.limits.heartbeat_s
+        watchdog = self.driver.watchdog_s
+        return min(0.5, watchdog / 3.0) if watchdog else 0.5
+
+    def quantise(self, kmh: float) -> float:
+        """The speed the device will actually be commanded for a request of ``kmh``."""
+        return self.driver.quantise(kmh)
+
+    async def status(self) -> TreadmillStatus:
+        """Read the belt state back from the device."""
+        self._require_contact()
+        return await self._read_status()
+
+    async def _read_status(self) -> TreadmillStatus:
+        async with self._lock:
+            status = await self.driver.status()
+        self._observe(status)
+        return status
+
+    def _observe(self, status: TreadmillStatus) -> None:
+        self.last_status = status
+        if status.state.is_latched and self._latched is None:
+            self._latched = f"device reports {status.state.value}" + (
+                f" ({status.detail})" if status.detail else ""
+            )
+            logger.error("%s: belt held until operator reset", self._latched)
+
+    def _require_contact(self) -> None:
+        if not self._connected:
+            raise TreadmillError("treadmill not connected")
+        if self._contact_lost is not None:
+            raise ContactLost(
+                f"{self.driver.name} stopped answering ({self._contact_lost}); its own "
+                "watchdog stops the belt"
+            )
+
+    # -- commands -------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Start the belt at zero speed and wait until the device reads back running."""
+        self._require_contact()
+        status = await self._read_status()
+        if self._latched is not None:
+            raise BeltLatched(f"not starting: {self._latched}; an operator reset is required")
+        if status.state is BeltState.RUNNING:
+            return
+        async with self._lock:
+            # a leftover setpoint would make the belt jump to it on start
+            self._commanded_kmh = await self.driver.set_speed(0.0)
+            await self.driver.start()
+        deadline = self._clock() + self.limits.start_timeout_s
+        while True:
+            status = await self._read_status()
+            if self._latched is not None:
+                raise BeltLatched(f"belt did not start: {self._latched}")
+            if status.state is BeltState.RUNNING:
+                return
+            if self._clock() > deadline:
+                await self._emergency_stop("start not confirmed")
+                raise TreadmillError(
+                    f"{self.driver.name}: start command sent, but the belt still reads "
+                    f"{status.state.value} after {self.limits.start_timeout_s:g} s"
+                )
+            await asyncio.sleep(0.02)
+
+    async def set_speed(self, kmh: float) -> float:
+        """Ramp the running belt to ``kmh``; returns the speed commanded at device resolution.
+
+        Refuses (before sending anything) a negative speed or one above the cap.
+        """
+        self._require_contact()
+        target = self._checked_target(kmh)
+        if self._latched is not None:
+            raise BeltLatched(f"not changing speed: {self._latched}")
+        status = await self._read_status()
+        if status.state is not BeltState.RUNNING:
+            raise TreadmillError(f"belt is {status.state.value}: start it before setting a speed")
+        if not math.isclose(target, kmh, abs_tol=1e-6):
+            logger.info(
+                "%.3f km/h requested; device resolution %.4f km/h: commanding %.3f km/h",
+                kmh,
+                self.driver.resolution_kmh,
+                target,
+            )
+        await self._ramp_to(target)
+        return target
+
+    def _checked_target(self, kmh: float) -> float:
+        if not math.isfinite(kmh) or kmh < 0:
+            raise TreadmillError(f"speed must be a finite number >= 0 km/h, not {kmh}")
+        cap = self.limits.max_kmh
+        if kmh > cap:
+            raise SpeedCapExceeded(f"{kmh:g} km/h is above the speed cap of {cap:g} km/h")
+        target = self.driver.quantise(kmh)
+        if target > cap:  # rounding to the device resolution must not cross the cap
+            target -= self.driver.resolution_kmh
+        return max(0.0, target)
+
+    async def _ramp_to(self, target: float) -> None:
+        try:
+            if self._device_ramp:
+                await self._command(target)
+            else:
+                await self._software_ramp(target)
+        except (TreadmillError, OSError, TimeoutError) as exc:
+            await self._emergency_stop(f"ramp to {target:.3f} km/h failed")
+            if isinstance(exc, TreadmillError):
+                raise
+            raise TreadmillError(f"ramp to {target:.3f} km/h failed: {exc}") from exc
+
+    async def _software_ramp(self, target: float) -> None:
+        """Move the setpoint along v0 ± a·t, rounded towards v0 so the line is never crossed."""
+        start_kmh = self._commanded_kmh
+        rate_kmh_s = self.limits.accel_mps2 * KMH_PER_MPS
+        resolution = self.driver.resolution_kmh or 1e-9
+        rising = target > start_kmh
+        t0 = self._clock()
+        while not math.isclose(self._commanded_kmh, target, abs_tol=1e-9):
+            travelled = rate_kmh_s * (self._clock() - t0)
+            if rising:
+                ideal = min(target, start_kmh + travelled)
+                step = math.floor(ideal / resolution + 1e-9) * resolution
+            else:
+                ideal = max(target, start_kmh - travelled)
+                step = math.ceil(ideal / resolution - 1e-9) * resolution
+            if math.isclose(ideal, target, abs_tol=1e-9):
+                step = target
+            if not math.isclose(step, self._commanded_kmh, abs_tol=1e-9):
+                await self._command(step)
+            if math.isclose(self._commanded_kmh, target, abs_tol=1e-9):
+                break
+            await asyncio.sleep(self.limits.ramp_tick_s)
+            self._require_contact()
+            if self._latched is not None:
+                raise BeltLatched(f"ramp interrupted: {self._latched}")
+
+    async def _command(self, kmh: float) -> None:
+        async with self._lock:
+            self._commanded_kmh = await self.driver.set_speed(kmh)
+
+    async def stop(self, success: bool = True) -> None:
+        """Stop the belt: ``success=True`` ramps down first, False stops at once (quick stop)."""
+        if not success:
+            await self._emergency_stop("stop(success=False)")
+            return
+        self._require_contact()
+        status = await self._read_status()
+        if status.state is BeltState.RUNNING and self._latched is None:
+            await self._ramp_to(0.0)
+        async with self._lock:
+            await self.driver.stop(success=True)
+        await self._read_status()
+
+    async def _emergency_stop(self, reason: str) -> None:
+        logger.error("%s: stopping the belt (stop(success=False))", reason)
+        try:
+            async with self._lock:
+                await self.driver.stop(success=False)
+        except Exception as exc:  # the device watchdog is the last line; say so
+            logger.error("stop command failed (%s); relying on the device watchdog", exc)
+        else:
+            self._commanded_kmh = 0.0
+
+    async def reset(self) -> None:
+        """Operator reset after a fault or e-stop: clears the device fault and our latch."""
+        self._require_contact()
+        async with self._lock:
+            await self.driver.reset_fault()
+            status = await self.driver.status()
+        if status.state.is_latched:
+            self.last_status = status
+            raise BeltLatched(f"device still reports {status.state.value} after reset")
+        logger.warning("operator reset: clearing %s", self._latched)
+        self._latched = None
+        self._observe(status)
+
+    # -- heartbeat ------------------------------------------------------------------------
+
+    async def _heartbeat_loop(self) -> None:
+        failures = 0
+        period = self.heartbeat_period_s
+        while True:
+            await asyncio.sleep(period)
+            try:
+                async with self._lock:
+                    await self.driver.heartbeat()
+                    status = await self.driver.status()
+            except (TreadmillError, OSError, TimeoutError) as exc:
+                failures += 1
+                logger.warning("treadmill heartbeat failed (%d): %s", failures, exc)
+                if failures >= self.limits.heartbeat_failures:
+                    self._contact_lost = exc
+                    logger.error("lost contact with the treadmill; its watchdog stops the belt")
+                    await self._emergency_stop("contact lost")
+                    return
+                continue
+            failures = 0
+            was_latched = self._latched is not None
+            self._observe(status)
+            if self._latched is not None and not was_latched:
+                # take the run command away too, so clearing the e-stop cannot restart the belt
+                await self._emergency_stop(self._latched)

@@ -1,0 +1,93 @@
+"""``sim``: an in-process belt with inertia, a ramp and a watchdog, for the demo and protocol tests.
+
+It behaves like the emulated devices (same :class:`~.belt_model.BeltModel`), only without a wire.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+from .belt_model import BeltModel
+from .contract import Treadmill, TreadmillError, TreadmillRefused, TreadmillStatus
+from .registry import TreadmillProfile
+
+
+class SimTreadmill(Treadmill):
+    name: ClassVar[str] = "sim"
+    protocol: ClassVar[str] = "sim"
+
+    def __init__(
+        self,
+        *,
+        accel_mps2: float = 1.0,
+        watchdog_s: float = 1.0,
+        resolution_kmh: float = 0.01,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.belt = BeltModel(accel_mps2=accel_mps2)
+        self.watchdog_s = watchdog_s if watchdog_s > 0 else None
+        self.resolution_kmh = resolution_kmh
+        self._armed_watchdog_s = watchdog_s
+        self._clock = clock
+        self._connected = False
+
+    @classmethod
+    def from_profile(cls, profile: TreadmillProfile, **connection: Any) -> SimTreadmill:
+        sim = profile.section("sim")
+        return cls(
+            accel_mps2=float(sim.get("accel_mps2", 1.0)),
+            watchdog_s=float(sim.get("watchdog_s", 1.0)),
+            resolution_kmh=float(sim.get("resolution_kmh", 0.01)),
+        )
+
+    def _now(self) -> float:
+        if not self._connected:
+            raise TreadmillError("sim treadmill: not connected")
+        return self._clock()
+
+    async def connect(self) -> None:
+        self._connected = True
+        self.belt.watchdog_s = self._armed_watchdog_s
+        self.belt.contact(self._clock())
+
+    async def close(self) -> None:
+        self._connected = False
+
+    async def set_speed(self, kmh: float) -> float:
+        commanded = self.quantise(kmh)
+        now = self._now()
+        self.belt.contact(now)
+        self.belt.set_target(commanded, now)
+        return commanded
+
+    async def read_speed(self) -> float:
+        now = self._now()
+        self.belt.contact(now)
+        return self.belt.actual_kmh
+
+    async def start(self) -> None:
+        now = self._now()
+        self.belt.contact(now)
+        if not self.belt.start(now):
+            raise TreadmillRefused(f"sim treadmill: belt held by {self.belt.state.value}")
+
+    async def stop(self, success: bool = True) -> None:
+        now = self._now()
+        self.belt.contact(now)
+        self.belt.stop(now)
+
+    async def status(self) -> TreadmillStatus:
+        now = self._now()
+        self.belt.contact(now)
+        return TreadmillStatus(
+            state=self.belt.state,
+            actual_kmh=self.belt.actual_kmh,
+            target_kmh=self.belt.target_kmh,
+            watchdog_armed=self.belt.watchdog_s > 0,
+            detail="watchdog tripped" if self.belt.watchdog_tripped else "",
+        )
+
+    async def reset_fault(self) -> None:
+        self.belt.reset(self._now())

@@ -1,0 +1,156 @@
+"""SafeTreadmill over the simulated belt: the safety rules that need no wire."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+from mocapbench.adapters.treadmill.contract import KMH_PER_MPH, BeltState, TreadmillError
+from mocapbench.adapters.treadmill.safety import (
+    BeltLatched,
+    SafeTreadmill,
+    SafetyLimits,
+    SpeedCapExceeded,
+)
+from mocapbench.adapters.treadmill.sim import SimTreadmill
+from treadmill_helpers import max_acceleration_mps2, wait_for
+
+FAST = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02, heartbeat_s=0.05)
+
+
+def test_connect_never_starts_the_belt_and_start_clears_a_leftover_setpoint() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        sim.belt.target_kmh = 6.0  # left over from an earlier session
+        async with SafeTreadmill(sim, FAST) as belt:
+            await asyncio.sleep(0.15)  # a few heartbeats
+            assert (await belt.status()).state is BeltState.STOPPED
+            assert sim.belt.actual_kmh == 0.0
+            await belt.start()
+            await asyncio.sleep(0.1)
+            assert sim.belt.target_kmh == 0.0
+            assert sim.belt.actual_kmh == 0.0
+
+    asyncio.run(scenario())
+
+
+def test_speed_above_the_cap_is_refused_before_anything_is_sent() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill()
+        async with SafeTreadmill(sim, SafetyLimits(max_kmh=6.5, heartbeat_s=0.05)) as belt:
+            await belt.start()
+            with pytest.raises(SpeedCapExceeded, match=r"6\.5"):
+                await belt.set_speed(6.6)
+            with pytest.raises(TreadmillError):
+                await belt.set_speed(-1.0)
+            assert sim.belt.target_kmh == 0.0
+
+    asyncio.run(scenario())
+
+
+def test_measured_acceleration_never_exceeds_the_limit() -> None:
+    async def scenario() -> tuple[float, list[tuple[float, float]]]:
+        sim = SimTreadmill(accel_mps2=10.0)  # the belt itself could go five times faster
+        samples: list[tuple[float, float]] = []
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+
+            async def sample() -> None:
+                while True:
+                    samples.append((time.monotonic(), await sim.read_speed()))
+                    await asyncio.sleep(0.005)
+
+            sampler = asyncio.create_task(sample())
+            t0 = time.monotonic()
+            await belt.set_speed(6.0)
+            ramp_s = time.monotonic() - t0
+            await belt.stop()
+            sampler.cancel()
+        # 0 -> 6 km/h at 2 m/s² is 0.83 s: the ramp is not trivially slow either
+        assert 0.8 < ramp_s < 1.2
+        return t0, samples
+
+    t0, samples = asyncio.run(scenario())
+    assert max(v for _, v in samples) == pytest.approx(6.0)
+    # the belt never gets ahead of the line v = a·t from the moment the ramp was asked for ...
+    rising = [(t, v) for t, v in samples if t >= t0 and v < 6.0 - 1e-9]
+    assert all(v <= 2.0 * 3.6 * (t - t0) + 1e-9 for t, v in rising)
+    # ... and over any quarter second (a few setpoint steps) it averages within the limit
+    assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1
+
+
+def test_speed_is_rounded_to_the_device_resolution_and_reported() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0, resolution_kmh=0.1 * KMH_PER_MPH)
+        async with SafeTreadmill(sim, FAST) as belt:
+            assert belt.quantise(4.0) == pytest.approx(4.023, abs=1e-3)
+            assert belt.quantise(6.0) == pytest.approx(5.955, abs=1e-3)
+            await belt.start()
+            assert await belt.set_speed(4.0) == pytest.approx(4.023, abs=1e-3)
+            assert belt.commanded_kmh == pytest.approx(4.023, abs=1e-3)
+
+    asyncio.run(scenario())
+
+
+def test_rounding_never_crosses_the_cap() -> None:
+    sim = SimTreadmill(resolution_kmh=0.1 * KMH_PER_MPH)
+    belt = SafeTreadmill(sim, SafetyLimits(max_kmh=4.0))
+    # 4.0 km/h rounds to 4.023 on this device: above a 4.0 cap, so one step lower
+    assert belt._checked_target(4.0) == pytest.approx(3.862, abs=1e-3)
+
+
+def test_estop_latches_until_an_operator_reset() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(4.0)
+            sim.belt.trip(time.monotonic(), estop=True)
+            await wait_for(lambda: belt.latched is not None, timeout_s=0.5)
+            # the e-stop is released at the device, but the belt stays held
+            sim.belt.reset(time.monotonic())
+            with pytest.raises(BeltLatched):
+                await belt.start()
+            with pytest.raises(BeltLatched):
+                await belt.set_speed(4.0)
+            await asyncio.sleep(0.1)
+            assert not sim.belt.running  # nothing restarted it
+            await belt.reset()
+            await belt.start()
+            assert sim.belt.running
+
+    asyncio.run(scenario())
+
+
+def test_a_device_without_a_watchdog_is_refused() -> None:
+    async def scenario() -> None:
+        with pytest.raises(TreadmillError, match="watchdog"):
+            await SafeTreadmill(SimTreadmill(watchdog_s=0)).connect()
+
+    asyncio.run(scenario())
+
+
+def test_heartbeat_keeps_the_device_watchdog_fed_while_idle_at_speed() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0, watchdog_s=0.2)
+        async with SafeTreadmill(sim, SafetyLimits(accel_mps2=5.0, ramp_tick_s=0.02)) as belt:
+            await belt.start()
+            await belt.set_speed(4.0)
+            await asyncio.sleep(0.6)  # three watchdog periods with no command of ours
+            assert sim.belt.running
+            assert not sim.belt.watchdog_tripped
+
+    asyncio.run(scenario())
+
+
+def test_leaving_the_context_ramps_down_and_stops() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(4.0)
+        assert not sim.belt.running
+        assert sim.belt.target_kmh == 0.0
+
+    asyncio.run(scenario())
