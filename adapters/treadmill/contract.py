@@ -138,5 +138,7 @@ class Treadmill(abc.ABC):
         return False
 
     async def reset_fault(self) -> None:
-        """Clear a latched device fault (operator action); drivers override where supported."""
-        raise TreadmillRefused(f"{self.name}: this device has no remote fault reset")
+        """Clear a latched device fault (operator action) where the protocol can.
+
+        Devices without a remote reset are cleared at the device; the next status read tells.
+        """

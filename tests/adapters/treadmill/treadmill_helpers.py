@@ -36,3 +36,13 @@ def max_acceleration_mps2(samples: list[tuple[float, float]], window_s: float) -
         t_j, v_j = samples[j]
         worst = max(worst, abs(v_j - v_i) / 3.6 / (t_j - t_i))
     return worst
+
+
+def free_tcp_port() -> int:
+    """A loopback port nobody listens on right now."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port

@@ -1,0 +1,188 @@
+"""The Modbus drivers against a real pymodbus server playing the drive (TCP and RTU framing)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import pytest
+from mocapbench.adapters.treadmill.belt_model import BeltModel
+from mocapbench.adapters.treadmill.contract import (
+    BeltState,
+    TreadmillError,
+    TreadmillNoAnswer,
+    TreadmillRefused,
+)
+from mocapbench.adapters.treadmill.modbus_driver import ModbusTreadmill
+from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
+from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
+from mocapbench.adapters.treadmill.registry import TreadmillProfile, load_profile, open_treadmill
+from mocapbench.adapters.treadmill.safety import BeltLatched, SafeTreadmill, SafetyLimits
+from treadmill_helpers import free_tcp_port, wait_for
+
+FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
+GENERIC = load_profile("generic-kmh")
+
+
+@asynccontextmanager
+async def emulated_drive(
+    profile: TreadmillProfile = GENERIC,
+    *,
+    watchdog_s: float = 0.3,
+    rtu: bool = False,
+    **emulator_options: float,
+) -> AsyncIterator[tuple[ModbusDriveEmulator, ModbusTreadmill]]:
+    """An emulated drive on loopback and a driver for it (watchdog shortened for tests)."""
+    port = free_tcp_port()
+    register_map = dataclasses.replace(
+        ModbusRegisterMap.from_profile(profile), watchdog_s=watchdog_s
+    )
+    emulator = ModbusDriveEmulator(register_map, BeltModel(accel_mps2=8.0), **emulator_options)
+    if rtu:
+        await emulator.start_rtu(f"socket://127.0.0.1:{port}")
+        driver = open_treadmill("modbus-rtu", profile, serial=f"socket://127.0.0.1:{port}")
+    else:
+        await emulator.start_tcp("127.0.0.1", port)
+        driver = open_treadmill("modbus-tcp", profile, host="127.0.0.1", port=port)
+    assert isinstance(driver, ModbusTreadmill)
+    driver.map = register_map
+    driver.watchdog_s = watchdog_s
+    try:
+        yield emulator, driver
+    finally:
+        await driver.close()
+        await emulator.stop()
+
+
+@pytest.mark.parametrize("rtu", [False, True], ids=["tcp", "rtu-socket"])
+def test_connect_arms_the_watchdog_and_never_starts_the_belt(rtu: bool) -> None:
+    async def scenario() -> None:
+        async with emulated_drive(rtu=rtu) as (emulator, driver):
+            emulator.belt.target_kmh = 6.0  # a setpoint left from an earlier session
+            async with SafeTreadmill(driver, FAST) as belt:
+                await asyncio.sleep(0.3)
+                assert (await belt.status()).state is BeltState.STOPPED
+            assert (2, 300) in emulator.writes  # generic-kmh: holding 2 = timeout in ms
+            assert emulator.belt.watchdog_s == pytest.approx(0.3)
+            assert all(address != 0 or value == 0 for address, value in emulator.writes)
+            assert emulator.belt.actual_kmh == 0.0
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.parametrize("rtu", [False, True], ids=["tcp", "rtu-socket"])
+def test_start_ramp_and_read_back_reach_the_target(rtu: bool) -> None:
+    async def scenario() -> None:
+        async with emulated_drive(rtu=rtu) as (emulator, driver):
+            async with SafeTreadmill(driver, FAST) as belt:
+                await belt.start()
+                assert await belt.set_speed(4.0) == pytest.approx(4.0)
+                await wait_for(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=1.0)
+                status = await belt.status()
+                assert status.state is BeltState.RUNNING
+                assert status.actual_kmh == pytest.approx(4.0)
+                assert status.target_kmh == pytest.approx(4.0)
+            assert not emulator.belt.running
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.parametrize("name", ["delta-vfd", "invertek-optidrive"])
+def test_vendor_profiles_drive_the_belt_through_their_register_maps(name: str) -> None:
+    async def scenario() -> None:
+        async with emulated_drive(load_profile(name)) as (emulator, driver):
+            async with SafeTreadmill(driver, FAST) as belt:
+                await belt.start()
+                commanded = await belt.set_speed(6.0)
+                assert commanded == pytest.approx(6.0, abs=driver.resolution_kmh)
+                await wait_for(lambda: emulator.belt.actual_kmh >= commanded, timeout_s=1.0)
+                assert (await belt.status()).actual_kmh == pytest.approx(commanded, abs=0.02)
+                emulator.belt.trip(time.monotonic())
+                await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
+                assert "fault" in (belt.latched or "")
+
+    asyncio.run(scenario())
+
+
+def test_comm_loss_lets_the_drive_stop_the_belt_within_its_watchdog() -> None:
+    async def scenario() -> float:
+        async with emulated_drive(watchdog_s=0.3) as (emulator, driver):
+            belt = SafeTreadmill(driver, FAST)
+            await belt.connect()
+            await belt.start()
+            await belt.set_speed(4.0)
+            await asyncio.sleep(0.5)  # heartbeats keep it running beyond one watchdog period
+            assert emulator.belt.running
+            # the controller goes silent (cable pulled): no stop command, no heartbeat
+            assert belt._heartbeat_task is not None
+            belt._heartbeat_task.cancel()
+            silent_at = time.monotonic()
+            await wait_for(lambda: not emulator.belt.running, timeout_s=2.0)
+            stopped_after = time.monotonic() - silent_at
+            assert emulator.belt.watchdog_tripped
+            await driver.close()
+            return stopped_after
+
+    stopped_after = asyncio.run(scenario())
+    # watchdog 0.3 s, counted from the last heartbeat (at most one period before silence)
+    assert stopped_after <= 0.3 + 0.05
+
+
+def test_device_refusal_during_a_ramp_ends_in_stop_success_false() -> None:
+    async def scenario() -> None:
+        async with emulated_drive(refuse_setpoint_above_kmh=2.0) as (emulator, driver):
+            async with SafeTreadmill(driver, FAST) as belt:
+                await belt.start()
+                with pytest.raises(TreadmillRefused, match="refused"):
+                    await belt.set_speed(4.0)
+                # the last command the drive saw is the stop, and the belt is stopping
+                commands = [value for address, value in emulator.writes if address == 0]
+                assert commands[-1] == 0
+                assert not emulator.belt.running
+
+    asyncio.run(scenario())
+
+
+def test_estop_latches_and_the_run_command_is_withdrawn() -> None:
+    async def scenario() -> None:
+        async with emulated_drive() as (emulator, driver):
+            async with SafeTreadmill(driver, FAST) as belt:
+                await belt.start()
+                await belt.set_speed(4.0)
+                emulator.belt.trip(time.monotonic(), estop=True)
+                await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
+                assert "estop" in (belt.latched or "")
+                # the run command is taken away, so releasing the e-stop cannot restart it
+                await wait_for(lambda: emulator.writes[-1] == (0, 0), timeout_s=1.0)
+                emulator.belt.reset(time.monotonic())  # e-stop released at the device
+                with pytest.raises(BeltLatched):
+                    await belt.start()
+                assert not emulator.belt.running
+                await belt.reset()
+                await belt.start()
+                assert emulator.belt.running
+
+    asyncio.run(scenario())
+
+
+def test_a_drive_that_does_not_answer_is_a_clear_error() -> None:
+    async def scenario() -> None:
+        driver = open_treadmill("modbus-tcp", GENERIC, host="127.0.0.1", port=free_tcp_port())
+        with pytest.raises(TreadmillNoAnswer, match="cannot connect"):
+            await SafeTreadmill(driver).connect()
+
+    asyncio.run(scenario())
+
+
+def test_a_bad_register_map_names_the_cause(tmp_path: object) -> None:
+    from pathlib import Path
+
+    path = Path(str(tmp_path)) / "broken.toml"
+    path.write_text('protocol = "modbus"\n[modbus.command]\naddress = 0\n', encoding="utf-8")
+    with pytest.raises(TreadmillError, match="broken"):
+        open_treadmill("modbus-tcp", load_profile(path))  # fails before any socket
+    with pytest.raises(TreadmillError, match="protocol"):
+        open_treadmill("trackmaster", GENERIC)
