@@ -137,7 +137,7 @@ class Treadmill(abc.ABC):
         """Set the device's own acceleration limit; True when the device now enforces it."""
         return False
 
-    async def reset_fault(self) -> None:
+    async def reset_fault(self) -> None:  # noqa: B027  (a hook: no-op by default)
         """Clear a latched device fault (operator action) where the protocol can.
 
         Devices without a remote reset are cleared at the device; the next status read tells.

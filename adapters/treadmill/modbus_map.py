@@ -25,7 +25,7 @@ class ScaledRegister:
     units_per_kmh: float
 
     def raw(self, kmh: float) -> int:
-        return int(math.floor(kmh * self.units_per_kmh + 0.5))
+        return math.floor(kmh * self.units_per_kmh + 0.5)
 
     def kmh(self, raw: int) -> float:
         return raw / self.units_per_kmh
@@ -84,7 +84,7 @@ class ModbusRegisterMap:
 
     @property
     def watchdog_raw(self) -> int:
-        return int(round(self.watchdog_s * self.watchdog_units_per_s))
+        return round(self.watchdog_s * self.watchdog_units_per_s)
 
     def conditions(self) -> list[StatusCondition]:
         return [c for c in (self.running, self.fault, self.estop) if c is not None]
@@ -109,7 +109,7 @@ def _table(section: dict[str, Any], default: Table) -> Table:
     table = section.get("table", default)
     if table not in TABLES:
         raise ValueError(f"table must be one of {TABLES}, not {table!r}")
-    return table  # type: ignore[no-any-return]
+    return table
 
 
 def _scaled(section: dict[str, Any], default_table: Table) -> ScaledRegister:

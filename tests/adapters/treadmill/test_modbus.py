@@ -85,7 +85,7 @@ def test_start_ramp_and_read_back_reach_the_target(rtu: bool) -> None:
                 assert status.state is BeltState.RUNNING
                 assert status.actual_kmh == pytest.approx(4.0)
                 assert status.target_kmh == pytest.approx(4.0)
-            assert not emulator.belt.running
+            assert not emulator.belt.running  # leaving the context stopped it
 
     asyncio.run(scenario())
 
@@ -93,16 +93,18 @@ def test_start_ramp_and_read_back_reach_the_target(rtu: bool) -> None:
 @pytest.mark.parametrize("name", ["delta-vfd", "invertek-optidrive"])
 def test_vendor_profiles_drive_the_belt_through_their_register_maps(name: str) -> None:
     async def scenario() -> None:
-        async with emulated_drive(load_profile(name)) as (emulator, driver):
-            async with SafeTreadmill(driver, FAST) as belt:
-                await belt.start()
-                commanded = await belt.set_speed(6.0)
-                assert commanded == pytest.approx(6.0, abs=driver.resolution_kmh)
-                await wait_for(lambda: emulator.belt.actual_kmh >= commanded, timeout_s=1.0)
-                assert (await belt.status()).actual_kmh == pytest.approx(commanded, abs=0.02)
-                emulator.belt.trip(time.monotonic())
-                await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
-                assert "fault" in (belt.latched or "")
+        async with (
+            emulated_drive(load_profile(name)) as (emulator, driver),
+            SafeTreadmill(driver, FAST) as belt,
+        ):
+            await belt.start()
+            commanded = await belt.set_speed(6.0)
+            assert commanded == pytest.approx(6.0, abs=driver.resolution_kmh)
+            await wait_for(lambda: emulator.belt.actual_kmh >= commanded, timeout_s=1.0)
+            assert (await belt.status()).actual_kmh == pytest.approx(commanded, abs=0.02)
+            emulator.belt.trip(time.monotonic())
+            await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
+            assert "fault" in (belt.latched or "")
 
     asyncio.run(scenario())
 
@@ -133,37 +135,41 @@ def test_comm_loss_lets_the_drive_stop_the_belt_within_its_watchdog() -> None:
 
 def test_device_refusal_during_a_ramp_ends_in_stop_success_false() -> None:
     async def scenario() -> None:
-        async with emulated_drive(refuse_setpoint_above_kmh=2.0) as (emulator, driver):
-            async with SafeTreadmill(driver, FAST) as belt:
-                await belt.start()
-                with pytest.raises(TreadmillRefused, match="refused"):
-                    await belt.set_speed(4.0)
-                # the last command the drive saw is the stop, and the belt is stopping
-                commands = [value for address, value in emulator.writes if address == 0]
-                assert commands[-1] == 0
-                assert not emulator.belt.running
+        async with (
+            emulated_drive(refuse_setpoint_above_kmh=2.0) as (emulator, driver),
+            SafeTreadmill(driver, FAST) as belt,
+        ):
+            await belt.start()
+            with pytest.raises(TreadmillRefused, match="refused"):
+                await belt.set_speed(4.0)
+            # the last command the drive saw is the stop, and the belt is stopping
+            commands = [value for address, value in emulator.writes if address == 0]
+            assert commands[-1] == 0
+            assert not emulator.belt.running
 
     asyncio.run(scenario())
 
 
 def test_estop_latches_and_the_run_command_is_withdrawn() -> None:
     async def scenario() -> None:
-        async with emulated_drive() as (emulator, driver):
-            async with SafeTreadmill(driver, FAST) as belt:
+        async with (
+            emulated_drive() as (emulator, driver),
+            SafeTreadmill(driver, FAST) as belt,
+        ):
+            await belt.start()
+            await belt.set_speed(4.0)
+            emulator.belt.trip(time.monotonic(), estop=True)
+            await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
+            assert "estop" in (belt.latched or "")
+            # the run command is taken away, so releasing the e-stop cannot restart it
+            await wait_for(lambda: emulator.writes[-1] == (0, 0), timeout_s=1.0)
+            emulator.belt.reset(time.monotonic())  # e-stop released at the device
+            with pytest.raises(BeltLatched):
                 await belt.start()
-                await belt.set_speed(4.0)
-                emulator.belt.trip(time.monotonic(), estop=True)
-                await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
-                assert "estop" in (belt.latched or "")
-                # the run command is taken away, so releasing the e-stop cannot restart it
-                await wait_for(lambda: emulator.writes[-1] == (0, 0), timeout_s=1.0)
-                emulator.belt.reset(time.monotonic())  # e-stop released at the device
-                with pytest.raises(BeltLatched):
-                    await belt.start()
-                assert not emulator.belt.running
-                await belt.reset()
-                await belt.start()
-                assert emulator.belt.running
+            assert not emulator.belt.running
+            await belt.reset()
+            await belt.start()
+            assert emulator.belt.running
 
     asyncio.run(scenario())
 
