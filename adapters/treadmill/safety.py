@@ -138,6 +138,8 @@ class SafeTreadmill:
             await self._close_driver()
             raise
         self._commanded_kmh = status.target_kmh if status.target_kmh is not None else 0.0
+        if self._latched is not None and status.state is BeltState.RUNNING:
+            await self._emergency_stop(self._latched)
         logger.info(
             "%s connected: belt %s at %.3f km/h, device watchdog %s, %s ramp",
             self.driver.name,
@@ -207,11 +209,18 @@ class SafeTreadmill:
 
     def _observe(self, status: TreadmillStatus) -> None:
         self.last_status = status
-        if status.state.is_latched and self._latched is None:
+        if self._latched is not None:
+            return
+        if status.state.is_latched:
             self._latched = f"device reports {status.state.value}" + (
                 f" ({status.detail})" if status.detail else ""
             )
-            logger.error("%s: belt held until operator reset", self._latched)
+        elif status.state is BeltState.RUNNING and status.watchdog_armed is False:
+            # someone started it without the comm-loss stop: a crash would leave it running
+            self._latched = "belt running without the device's comm-loss watchdog"
+        else:
+            return
+        logger.error("%s: belt held until operator reset", self._latched)
 
     def _require_contact(self) -> None:
         if not self._connected:
@@ -240,6 +249,7 @@ class SafeTreadmill:
         while True:
             status = await self._read_status()
             if self._latched is not None:
+                await self._emergency_stop(self._latched)
                 raise BeltLatched(f"belt did not start: {self._latched}")
             if status.state is BeltState.RUNNING:
                 return
