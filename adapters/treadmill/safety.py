@@ -137,7 +137,9 @@ class SafeTreadmill:
         except BaseException:
             await self._close_driver()
             raise
-        self._commanded_kmh = status.target_kmh if status.target_kmh is not None else 0.0
+        # ramps start from what the device is set to (or, lacking that, what it measures)
+        known = status.target_kmh if status.target_kmh is not None else status.actual_kmh
+        self._commanded_kmh = max(0.0, known)
         if self._latched is not None and status.state is BeltState.RUNNING:
             await self._emergency_stop(self._latched)
         logger.info(
@@ -267,7 +269,7 @@ class SafeTreadmill:
         Refuses (before sending anything) a negative speed or one above the cap.
         """
         self._require_contact()
-        target = self._checked_target(kmh)
+        target = self.check_speed(kmh)
         if self._latched is not None:
             raise BeltLatched(f"not changing speed: {self._latched}")
         status = await self._read_status()
@@ -283,7 +285,8 @@ class SafeTreadmill:
         await self._ramp_to(target)
         return target
 
-    def _checked_target(self, kmh: float) -> float:
+    def check_speed(self, kmh: float) -> float:
+        """The device-resolution speed for a request, or a refusal (negative, above the cap)."""
         if not math.isfinite(kmh) or kmh < 0:
             raise TreadmillError(f"speed must be a finite number >= 0 km/h, not {kmh}")
         cap = self.limits.max_kmh

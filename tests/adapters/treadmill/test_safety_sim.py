@@ -97,7 +97,7 @@ def test_rounding_never_crosses_the_cap() -> None:
     sim = SimTreadmill(resolution_kmh=0.1 * KMH_PER_MPH)
     belt = SafeTreadmill(sim, SafetyLimits(max_kmh=4.0))
     # 4.0 km/h rounds to 4.023 on this device: above a 4.0 cap, so one step lower
-    assert belt._checked_target(4.0) == pytest.approx(3.862, abs=1e-3)
+    assert belt.check_speed(4.0) == pytest.approx(3.862, abs=1e-3)
 
 
 def test_estop_latches_until_an_operator_reset() -> None:

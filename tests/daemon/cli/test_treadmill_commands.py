@@ -1,0 +1,166 @@
+"""``mocapbench treadmill`` as a real subprocess against an emulated Modbus drive on loopback.
+
+Includes the ``kill -9`` test: the controlling process dies mid-run and the *drive's* watchdog
+must stop the belt.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mocapbench.adapters.treadmill.belt_model import BeltModel
+from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
+from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
+from mocapbench.adapters.treadmill.registry import load_profile
+from mocapbench.config import config_path
+
+WATCHDOG_S = 0.3
+CLI = [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()"]
+
+
+def _short_watchdog_profile(tmp_path: Path) -> Path:
+    text = config_path("treadmill/generic-kmh.toml").read_text(encoding="utf-8")
+    assert "timeout_s = 1.0" in text
+    path = tmp_path / "generic-short-watchdog.toml"
+    path.write_text(text.replace("timeout_s = 1.0", f"timeout_s = {WATCHDOG_S}"), encoding="utf-8")
+    return path
+
+
+async def _emulator(profile: Path) -> tuple[ModbusDriveEmulator, int]:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    emulator = ModbusDriveEmulator(
+        ModbusRegisterMap.from_profile(load_profile(profile)), BeltModel(accel_mps2=8.0)
+    )
+    await emulator.start_tcp("127.0.0.1", port)
+    return emulator, port
+
+
+async def _cli(*args: str) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        *CLI, "--log-level", "WARNING", "treadmill", *args,
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+
+
+async def _wait(condition: object, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():  # type: ignore[operator]
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.005)
+
+
+def test_kill_9_mid_run_the_drive_stops_the_belt_within_its_watchdog(tmp_path: Path) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> float:
+        emulator, port = await _emulator(profile)
+        try:
+            proc = await _cli(
+                "set-speed", "4", "--profile", str(profile), "--port", str(port), "--accel", "2"
+            )
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            await asyncio.sleep(2 * WATCHDOG_S)  # held by heartbeats beyond a watchdog period
+            assert emulator.belt.running
+            os.kill(proc.pid, signal.SIGKILL)
+            killed_at = time.monotonic()
+            await proc.wait()
+            await _wait(lambda: not emulator.belt.running, timeout_s=3.0)
+            stopped_after = time.monotonic() - killed_at
+            assert emulator.belt.watchdog_tripped
+            return stopped_after
+        finally:
+            await emulator.stop()
+
+    assert asyncio.run(scenario()) <= WATCHDOG_S + 0.05
+
+
+def test_set_speed_holds_then_ramps_down_and_stops(tmp_path: Path) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> None:
+        emulator, port = await _emulator(profile)
+        try:
+            proc = await _cli(
+                "set-speed", "6", "--hold", "0.5", "--profile", str(profile),
+                "--port", str(port), "--accel", "4",
+            )  # fmt: skip
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            assert proc.returncode == 0, err.decode()
+            text = err.decode()
+            assert "reached 6.000 km/h" in text
+            assert "stopped" in text
+            assert not emulator.belt.running
+            assert not emulator.belt.watchdog_tripped  # a clean stop, not the watchdog
+            assert max(v for a, v in emulator.writes if a == 1) == 600
+        finally:
+            await emulator.stop()
+
+    asyncio.run(scenario())
+
+
+def test_ctrl_c_ramps_down_and_stops(tmp_path: Path) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> None:
+        emulator, port = await _emulator(profile)
+        try:
+            proc = await _cli(
+                "set-speed", "4", "--profile", str(profile), "--port", str(port), "--accel", "4"
+            )
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            proc.send_signal(signal.SIGINT)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=10)
+            assert proc.returncode == 0, err.decode()
+            assert "ramping down" in err.decode()
+            assert not emulator.belt.running
+            assert not emulator.belt.watchdog_tripped
+            setpoints = [v for a, v in emulator.writes if a == 1]
+            assert setpoints[-1] == 0 and len(set(setpoints)) > 3  # ramped, not dropped
+        finally:
+            await emulator.stop()
+
+    asyncio.run(scenario())
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["set-speed", "9"], "above the speed cap of 8 km/h"),
+        (["status", "--port", "1"], "cannot connect"),
+        (["status", "--profile", "no-such-profile"], "no treadmill profile"),
+    ],
+)
+def test_user_errors_exit_2_with_one_line_and_never_start_the_belt(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> None:
+        emulator, port = await _emulator(profile)
+        try:
+            full = [*args]
+            if "--port" not in full:
+                full += ["--port", str(port)]
+            if "--profile" not in full:
+                full += ["--profile", str(profile)]
+            proc = await _cli(*full)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            assert proc.returncode == 2
+            assert message in err.decode()
+            assert "Traceback" not in err.decode()
+            assert (0, 1) not in emulator.writes  # the run command was never sent
+        finally:
+            await emulator.stop()
+
+    asyncio.run(scenario())
