@@ -21,7 +21,7 @@ from mocapbench.adapters.treadmill.canopen_emulator import Cia402DriveEmulator
 from mocapbench.adapters.treadmill.contract import BeltState
 from mocapbench.adapters.treadmill.registry import load_profile, open_treadmill
 from mocapbench.adapters.treadmill.safety import BeltLatched, SafeTreadmill, SafetyLimits
-from treadmill_helpers import wait_for
+from treadmill_helpers import SpeedSampler, max_acceleration_mps2, wait_for
 
 PROFILE = load_profile("canopen-vl")
 FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
@@ -114,3 +114,21 @@ def test_drive_fault_latches_until_reset_and_stop_false_is_a_quick_stop() -> Non
             assert not emulator.belt.running
 
     asyncio.run(scenario())
+
+
+def test_vl_mode_hands_the_acceleration_limit_to_the_drive_ramp() -> None:
+    async def scenario() -> list[tuple[float, float]]:
+        async with emulated_drive() as (emulator, driver):
+            limits = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02)
+            async with SafeTreadmill(driver, limits) as belt:
+                await belt.start()
+                # 0x6048: 2 m/s² = 7.2 km/h/s = 2160 rpm per 1 s at 300 rpm per km/h
+                assert emulator.belt.accel_mps2 == pytest.approx(2.0, rel=1e-3)
+                async with SpeedSampler(lambda: emulator.belt.actual_kmh) as sampler:
+                    await belt.set_speed(6.0)
+                    await wait_for(lambda: emulator.belt.actual_kmh >= 6.0, 2.0)
+            return sampler.samples
+
+    samples = asyncio.run(scenario())
+    # sampled from another thread's model: allow a few ms of staleness per window
+    assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1

@@ -21,7 +21,7 @@ from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
 from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
 from mocapbench.adapters.treadmill.registry import TreadmillProfile, load_profile, open_treadmill
 from mocapbench.adapters.treadmill.safety import BeltLatched, SafeTreadmill, SafetyLimits
-from treadmill_helpers import free_tcp_port, wait_for
+from treadmill_helpers import SpeedSampler, free_tcp_port, max_acceleration_mps2, wait_for
 
 FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
 GENERIC = load_profile("generic-kmh")
@@ -192,3 +192,22 @@ def test_a_bad_register_map_names_the_cause(tmp_path: object) -> None:
         open_treadmill("modbus-tcp", load_profile(path))  # fails before any socket
     with pytest.raises(TreadmillError, match="protocol"):
         open_treadmill("trackmaster", GENERIC)
+
+
+def test_measured_belt_acceleration_stays_within_the_limit_over_the_wire() -> None:
+    async def scenario() -> list[tuple[float, float]]:
+        async with emulated_drive() as (emulator, driver):
+            limits = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02)
+            async with SafeTreadmill(driver, limits) as belt:
+                await belt.start()
+                async with SpeedSampler(lambda: emulator.belt.actual_kmh) as sampler:
+                    await belt.set_speed(6.0)
+                    await wait_for(lambda: emulator.belt.actual_kmh >= 6.0, 1.0)
+                    await belt.set_speed(4.0)
+                    await belt.stop()
+            return sampler.samples
+
+    samples = asyncio.run(scenario())
+    assert max(v for _, v in samples) == pytest.approx(6.0)
+    # the drive could do 8 m/s²; the setpoint ramp holds it to 2 (over a few ramp steps)
+    assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1

@@ -46,3 +46,26 @@ def free_tcp_port() -> int:
         sock.bind(("127.0.0.1", 0))
         port: int = sock.getsockname()[1]
         return port
+
+
+class SpeedSampler:
+    """Samples a speed (km/h) every few ms in a task: ``async with SpeedSampler(f) as s: ...``."""
+
+    def __init__(self, read: Callable[[], float], period_s: float = 0.005) -> None:
+        self.read = read
+        self.period_s = period_s
+        self.samples: list[tuple[float, float]] = []
+        self._task: asyncio.Task[None] | None = None
+
+    async def _run(self) -> None:
+        while True:
+            self.samples.append((time.monotonic(), self.read()))
+            await asyncio.sleep(self.period_s)
+
+    async def __aenter__(self) -> SpeedSampler:
+        self._task = asyncio.create_task(self._run())
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        assert self._task is not None
+        self._task.cancel()

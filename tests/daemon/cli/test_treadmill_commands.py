@@ -164,3 +164,35 @@ def test_user_errors_exit_2_with_one_line_and_never_start_the_belt(
             await emulator.stop()
 
     asyncio.run(scenario())
+
+
+def test_emulate_treadmill_serves_a_drive_the_cli_can_drive() -> None:
+    import socket
+
+    async def scenario() -> None:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        server = await asyncio.create_subprocess_exec(
+            *CLI, "emulate", "treadmill", "--port", str(port), "--accel", "5",
+            stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        try:
+            assert server.stderr is not None
+            while (
+                f"127.0.0.1:{port}"
+                not in (await asyncio.wait_for(server.stderr.readline(), timeout=20)).decode()
+            ):
+                pass  # log lines before the banner
+            proc = await _cli(
+                "set-speed", "4", "--hold", "0.2", "--driver", "modbus-tcp",
+                "--port", str(port), "--accel", "4",
+            )  # fmt: skip
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            assert proc.returncode == 0, err.decode()
+            assert "reached 4.000 km/h" in err.decode()
+        finally:
+            server.send_signal(signal.SIGINT)
+            assert await asyncio.wait_for(server.wait(), timeout=10) == 0
+
+    asyncio.run(scenario())
