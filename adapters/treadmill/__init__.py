@@ -28,7 +28,7 @@ from .registry import (
     shipped_profile_names,
     treadmill_names,
 )
-from .safety import BeltLatched, ContactLost, SafetyLimits, SafeTreadmill, SpeedCapExceeded
+from .safety import BeltLatched, ContactLost, SafeTreadmill, SafetyLimits, SpeedCapExceeded
 from .steady import SteadyStateDetector
 
 __all__ = [
