@@ -108,6 +108,11 @@ class ModbusDriveEmulator:
                 await task
         self._tasks = []
 
+    async def write_holding(self, address: int, values: list[int]) -> None:
+        """Write holding registers as a panel or another master would (drive semantics apply)."""
+        assert self._server is not None, "start the emulator first"
+        await self._server.async_setValues(self.map.unit_id, 16, address, values)
+
     async def _tick(self) -> None:
         # a belt keeps moving (and its watchdog keeps counting) when nobody talks to it
         while True:
@@ -139,6 +144,8 @@ class ModbusDriveEmulator:
 
     def _apply_writes(self, address: int, values: list[int], now: float) -> ExcCodes | None:
         m = self.map
+        if any(address + i in m.holding_writes() for i in range(len(values))):
+            self.belt.contact(now)  # the frame arrived; then it takes effect (e.g. arming)
         for offset, value in enumerate(values):
             register = address + offset
             if register == m.setpoint.address:
@@ -152,8 +159,6 @@ class ModbusDriveEmulator:
             elif register == m.watchdog_address:
                 self.belt.watchdog_s = value / m.watchdog_units_per_s
             self.writes.append((register, value))
-            if register in m.holding_writes():
-                self.belt.contact(now)
         return None
 
     def _apply_command(self, value: int, now: float) -> None:

@@ -129,6 +129,12 @@ class SafeTreadmill:
                 "process would leave the belt running; refusing (require_device_watchdog=False "
                 "overrides, for a supervised bench only)"
             )
+        watchdog = self.driver.watchdog_s
+        if watchdog and self.heartbeat_period_s > watchdog / 3.0 + 1e-9:
+            raise TreadmillError(
+                f"heartbeat every {self.heartbeat_period_s:g} s cannot keep a {watchdog:g} s "
+                "device watchdog fed reliably; use at most a third of it"
+            )
         await self.driver.connect()
         self._connected = True
         try:

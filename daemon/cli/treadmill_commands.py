@@ -194,6 +194,14 @@ async def _report_until_reached(belt: SafeTreadmill, target: float, stop: asynci
     return False
 
 
+async def _report_stopped(belt: SafeTreadmill, timeout_s: float = 15.0) -> None:
+    """Wait (briefly) for the belt to come to rest, so the last line tells the truth."""
+    deadline = time.monotonic() + timeout_s
+    while (status := await belt.status()).actual_kmh > 0.05 and time.monotonic() < deadline:
+        await asyncio.sleep(0.1)
+    _say(f"stopped; belt {status.state.value}, reads {status.actual_kmh:.3f} km/h")
+
+
 @treadmill_app.command("status")
 def status_command(
     driver: DriverOpt = None,
@@ -283,7 +291,7 @@ def set_speed_command(
                 await _until(stop, asyncio.sleep(hold if hold is not None else float("inf")))
             _say("ramping down")
             await belt.stop(success=True)
-            _say(f"stopped (belt reads {(await belt.status()).actual_kmh:.3f} km/h)")
+            await _report_stopped(belt)
 
     _run(main)
 
@@ -309,7 +317,7 @@ def stop_command(
     async def main() -> None:
         async with SafeTreadmill(conn.open_driver(), conn.limits()) as belt:
             await belt.stop(success=True)
-            _say(f"stopped (belt reads {(await belt.status()).actual_kmh:.3f} km/h)")
+            await _report_stopped(belt)
 
     _run(main)
 

@@ -154,3 +154,13 @@ def test_leaving_the_context_ramps_down_and_stops() -> None:
         assert sim.belt.target_kmh == 0.0
 
     asyncio.run(scenario())
+
+
+def test_a_heartbeat_too_slow_for_the_device_watchdog_is_refused() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(watchdog_s=0.3)
+        with pytest.raises(TreadmillError, match="a third"):
+            await SafeTreadmill(sim, SafetyLimits(heartbeat_s=0.2)).connect()
+        assert not sim._connected
+
+    asyncio.run(scenario())

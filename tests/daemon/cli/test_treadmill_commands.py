@@ -196,3 +196,28 @@ def test_emulate_treadmill_serves_a_drive_the_cli_can_drive() -> None:
             assert await asyncio.wait_for(server.wait(), timeout=10) == 0
 
     asyncio.run(scenario())
+
+
+def test_stop_ramps_a_running_belt_down(tmp_path: Path) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> None:
+        emulator, port = await _emulator(profile)
+        try:
+            # a belt left running at 4 km/h by another master
+            await emulator.write_holding(1, [400])
+            await emulator.write_holding(0, [1])
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=2.0)
+            proc = await _cli(
+                "stop", "--profile", str(profile), "--port", str(port), "--accel", "4"
+            )
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            assert proc.returncode == 0, err.decode()
+            assert not emulator.belt.running
+            setpoints = [v for a, v in emulator.writes if a == 1][1:]
+            assert setpoints[-1] == 0
+            assert setpoints == sorted(setpoints, reverse=True) and len(setpoints) > 3
+        finally:
+            await emulator.stop()
+
+    asyncio.run(scenario())
