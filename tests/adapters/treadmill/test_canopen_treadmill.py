@@ -24,7 +24,7 @@ from mocapbench.adapters.treadmill.safety import BeltLatched, SafeTreadmill, Saf
 from treadmill_helpers import SpeedSampler, max_acceleration_mps2, wait_for
 
 PROFILE = load_profile("canopen-vl")
-FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
+FAST = SafetyLimits(accel_mps2=8.0, ramp_tick_s=0.02)
 
 
 @asynccontextmanager

@@ -23,7 +23,7 @@ from mocapbench.adapters.treadmill.registry import TreadmillProfile, load_profil
 from mocapbench.adapters.treadmill.safety import BeltLatched, SafeTreadmill, SafetyLimits
 from treadmill_helpers import SpeedSampler, free_tcp_port, max_acceleration_mps2, wait_for
 
-FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
+FAST = SafetyLimits(accel_mps2=8.0, ramp_tick_s=0.02)
 GENERIC = load_profile("generic-kmh")
 
 

@@ -16,7 +16,8 @@ from mocapbench.adapters.treadmill.safety import (
 from mocapbench.adapters.treadmill.sim import SimTreadmill
 from treadmill_helpers import max_acceleration_mps2, wait_for
 
-FAST = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02, heartbeat_s=0.05)
+FAST = SafetyLimits(accel_mps2=8.0, ramp_tick_s=0.02, heartbeat_s=0.05)
+RAMP = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02, heartbeat_s=0.05)
 
 
 def test_connect_never_starts_the_belt_and_start_clears_a_leftover_setpoint() -> None:
@@ -53,7 +54,7 @@ def test_measured_acceleration_never_exceeds_the_limit() -> None:
     async def scenario() -> tuple[float, list[tuple[float, float]]]:
         sim = SimTreadmill(accel_mps2=10.0)  # the belt itself could go five times faster
         samples: list[tuple[float, float]] = []
-        async with SafeTreadmill(sim, FAST) as belt:
+        async with SafeTreadmill(sim, RAMP) as belt:
             await belt.start()
 
             async def sample() -> None:

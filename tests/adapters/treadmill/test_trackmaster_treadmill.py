@@ -24,7 +24,7 @@ from mocapbench.adapters.treadmill.trackmaster import TrackmasterTreadmill
 from mocapbench.adapters.treadmill.trackmaster_emulator import TrackmasterEmulator
 from treadmill_helpers import wait_for
 
-FAST = SafetyLimits(accel_mps2=4.0, ramp_tick_s=0.02)
+FAST = SafetyLimits(accel_mps2=8.0, ramp_tick_s=0.02)
 
 
 @asynccontextmanager
