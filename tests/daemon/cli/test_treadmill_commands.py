@@ -221,3 +221,37 @@ def test_stop_ramps_a_running_belt_down(tmp_path: Path) -> None:
             await emulator.stop()
 
     asyncio.run(scenario())
+
+
+def test_kill_9_of_a_serial_controller_the_trackmaster_watchdog_stops_the_belt() -> None:
+    import tty
+
+    from mocapbench.adapters.treadmill import trackmaster_codec as codec
+    from mocapbench.adapters.treadmill.trackmaster_emulator import TrackmasterEmulator
+
+    async def scenario() -> float:
+        device_end, host_end = os.openpty()
+        tty.setraw(device_end)
+        tty.setraw(host_end)
+        emulator = TrackmasterEmulator(BeltModel(accel_mps2=8.0))
+        emulator.attach(device_end)
+        try:
+            proc = await _cli(
+                "set-speed", "4", "--driver", "trackmaster", "--serial", os.ttyname(host_end),
+                "--accel", "4",
+            )  # fmt: skip
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            await asyncio.sleep(2 * codec.WATCHDOG_S)
+            assert emulator.belt.running
+            os.kill(proc.pid, signal.SIGKILL)
+            killed_at = time.monotonic()
+            await proc.wait()
+            await _wait(lambda: not emulator.belt.running, timeout_s=3.0)
+            assert emulator.belt.watchdog_tripped
+            return time.monotonic() - killed_at
+        finally:
+            await emulator.detach()
+            os.close(device_end)
+            os.close(host_end)
+
+    assert asyncio.run(scenario()) <= 0.5 + 0.05
