@@ -35,9 +35,23 @@ class BeltModel:
     def advance(self, now: float) -> None:
         if self._last_time is None:
             self._last_time = now
-        dt = max(0.0, now - self._last_time)
-        self._last_time = now
-        self._check_watchdog(now)
+        deadline = self._watchdog_deadline()
+        if deadline is not None and deadline < now:
+            # the watchdog fired in between: the belt has been stopping since then
+            self._integrate(max(deadline, self._last_time))
+            self.running = False
+            self.watchdog_tripped = True
+        self._integrate(now)
+
+    def _watchdog_deadline(self) -> float | None:
+        if not (self.running and self.watchdog_s > 0 and self._last_contact is not None):
+            return None
+        return self._last_contact + self.watchdog_s
+
+    def _integrate(self, until: float) -> None:
+        assert self._last_time is not None
+        dt = max(0.0, until - self._last_time)
+        self._last_time = max(self._last_time, until)
         goal = self.target_kmh if self.running else 0.0
         rate = self.accel_mps2 if self.running else self.stop_decel_mps2
         step = rate * KMH_PER_MPS * dt
@@ -45,13 +59,6 @@ class BeltModel:
             self.actual_kmh = min(goal, self.actual_kmh + step)
         else:
             self.actual_kmh = max(goal, self.actual_kmh - step)
-
-    def _check_watchdog(self, now: float) -> None:
-        if not (self.running and self.watchdog_s > 0 and self._last_contact is not None):
-            return
-        if now - self._last_contact > self.watchdog_s:
-            self.running = False
-            self.watchdog_tripped = True
 
     def contact(self, now: float) -> None:
         """The host said something that feeds the watchdog."""

@@ -155,6 +155,8 @@ class ModbusTreadmill(Treadmill):
         m = self.map
         wanted = [(c.table, c.address) for c in m.conditions()]
         wanted += [(m.actual.table, m.actual.address), (m.setpoint.table, m.setpoint.address)]
+        if m.watchdog_address is not None:  # read back: a power-cycled drive may have lost it
+            wanted.append(("holding", m.watchdog_address))
         values = await self._read_many(wanted)
 
         def holds(condition: StatusCondition | None) -> bool:
@@ -174,7 +176,11 @@ class ModbusTreadmill(Treadmill):
             state=state,
             actual_kmh=m.actual.kmh(values[(m.actual.table, m.actual.address)]),
             target_kmh=m.setpoint.kmh(values[(m.setpoint.table, m.setpoint.address)]),
-            watchdog_armed=m.watchdog_address is not None,
+            watchdog_armed=(
+                None
+                if m.watchdog_address is None
+                else values[("holding", m.watchdog_address)] == m.watchdog_raw
+            ),
         )
 
 

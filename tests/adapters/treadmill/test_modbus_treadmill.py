@@ -211,3 +211,19 @@ def test_measured_belt_acceleration_stays_within_the_limit_over_the_wire() -> No
     assert max(v for _, v in samples) == pytest.approx(6.0)
     # the drive could do 8 m/s²; the setpoint ramp holds it to 2 (over a few ramp steps)
     assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1
+
+
+def test_a_drive_that_loses_its_comm_loss_timeout_is_stopped_and_held() -> None:
+    async def scenario() -> None:
+        async with (
+            emulated_drive() as (emulator, driver),
+            SafeTreadmill(driver, FAST) as belt,
+        ):
+            await belt.start()
+            await belt.set_speed(4.0)
+            await emulator.write_holding(2, [0])  # e.g. reset from the drive's keypad
+            await wait_for(lambda: belt.latched is not None, timeout_s=1.0)
+            assert "watchdog" in (belt.latched or "")
+            await wait_for(lambda: not emulator.belt.running, timeout_s=1.0)
+
+    asyncio.run(scenario())
