@@ -280,10 +280,10 @@ class CanopenTreadmill(Treadmill):
         self.node = canopen.RemoteNode(self.node_id, cia402_object_dictionary())
         self.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
         self.network.add_node(self.node)
-        self.network.nmt.send_command(0x80)  # pre-operational for configuration
+        self.node.nmt.send_command(0x80)  # this node only: pre-operational for configuration
         await self._write(MODES_OF_OPERATION, self.mode.code)
         await self._arm_watchdog()
-        self.network.nmt.send_command(0x01)  # operational
+        self.node.nmt.send_command(0x01)  # operational
         state = await self._state()
         if state in (Cia402State.SWITCH_ON_DISABLED, Cia402State.SWITCHED_ON):
             await self._write(CONTROLWORD, CW_SHUTDOWN)  # ready to switch on; motor off

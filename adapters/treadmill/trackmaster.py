@@ -192,5 +192,7 @@ class WoodwayTreadmill(TrackmasterTreadmill):
 
     name: ClassVar[str] = "woodway"
     protocol: ClassVar[str] = "woodway"
+    # The length of Woodway's "start with timer" timeout is not public; we assume Trackmaster's
+    # 0.5 s, so the heartbeat (a third of it) is frequent enough for anything longer.
     direction_digit: ClassVar[bool] = True
     status_byte_documented: ClassVar[bool] = False
