@@ -75,10 +75,8 @@ def main_options(
 
 def _register_commands() -> None:
     # Imported here so that each module can import `app`/helpers from this one.
-    from . import (
-        bvh_commands,  # noqa: F401  (export)
-        treadmill_commands,  # noqa: F401  (treadmill, emulate treadmill)
-    )
+    from . import bvh_commands  # noqa: F401  (export)
+    from .treadmill_commands import treadmill_app  # noqa: F401  (treadmill, emulate treadmill)
 
 
 def main() -> None:
