@@ -17,10 +17,13 @@ START_WITH_WATCHDOG = 0xA0  # "Communication Disconnect Stop" enabled: the only 
 START_WITHOUT_WATCHDOG = 0xA1  # never sent; an emulator accepts it to test that we refuse it
 STOP = 0xA2
 SET_SPEED = 0xA3
+SET_ELEVATION = 0xA4
 AUTO_STOP = 0xAA
 STATUS = 0xC0
 ACTUAL_SPEED = 0xC1
+ACTUAL_ELEVATION = 0xC2
 SET_SPEED_READBACK = 0xC3
+SET_ELEVATION_READBACK = 0xC4
 
 ERROR_MASTER_TIMEOUT = 0xBD  # Woodway: the watchdog stopped the belt
 ERROR_OUT_OF_RANGE = 0xBE
@@ -39,9 +42,17 @@ MPH_TENTH_KMH = 0.1 * KMH_PER_MPH
 WATCHDOG_S = 0.5  # CDS: stops the belt when no command arrives within 0.5 s
 
 #: data bytes that follow the opcode (host -> device)
-REQUEST_DATA = {SET_SPEED: 4, 0xA4: 4}
+REQUEST_DATA = {SET_SPEED: 4, SET_ELEVATION: 4}
 #: data bytes that follow the reply byte (device -> host)
-REPLY_DATA = {STATUS: 1, ACTUAL_SPEED: 4, 0xC2: 4, SET_SPEED_READBACK: 4, 0xC4: 4}
+REPLY_DATA = {
+    STATUS: 1,
+    ACTUAL_SPEED: 4,
+    ACTUAL_ELEVATION: 4,
+    SET_SPEED_READBACK: 4,
+    SET_ELEVATION_READBACK: 4,
+}
+#: accepted and acknowledged, but without effect (time, protocol, stage, reset, weight)
+ACCEPTED_NOT_IMPLEMENTED = range(0xA5, 0xAA)
 
 
 class TrackmasterCodecError(TreadmillError):

@@ -39,6 +39,7 @@ class TrackmasterEmulator:
         self.clock = clock
         self.requests: list[int] = []  # opcodes as received, for tests
         self.powered = True
+        self.elevation_tenths = 0  # the deck moves instantly here; we never command it
         self._fd: int | None = None
         self._buffer = bytearray()
         self._ticker: asyncio.Task[None] | None = None
@@ -123,7 +124,20 @@ class TrackmasterEmulator:
             return ack + codec.encode_speed(self.belt.actual_kmh)
         if opcode == codec.SET_SPEED_READBACK:
             return ack + codec.encode_speed(self.belt.target_kmh)
+        if opcode == codec.SET_ELEVATION:
+            return self._set_elevation(data)
+        if opcode in (codec.ACTUAL_ELEVATION, codec.SET_ELEVATION_READBACK):
+            return ack + f"{self.elevation_tenths:04d}".encode("ascii")
+        if opcode in codec.ACCEPTED_NOT_IMPLEMENTED:
+            return ack
         return bytes([codec.ERROR_ILLEGAL_COMMAND])
+
+    def _set_elevation(self, data: bytes) -> bytes:
+        # tenths of a percent, in 0.5 % steps (last digit 0 or 5), at most 25 %
+        if not data.isdigit() or data[-1:] not in (b"0", b"5") or int(data) > 250:
+            return bytes([codec.ERROR_OUT_OF_RANGE])
+        self.elevation_tenths = int(data)
+        return bytes([codec.reply_byte(codec.SET_ELEVATION)])
 
     def _set_speed(self, data: bytes, now: float) -> bytes:
         try:
