@@ -227,3 +227,42 @@ def test_a_drive_that_loses_its_comm_loss_timeout_is_stopped_and_held() -> None:
             await wait_for(lambda: not emulator.belt.running, timeout_s=1.0)
 
     asyncio.run(scenario())
+
+
+def test_generic_kmh_emulator_matches_the_profile_definition_for_a_plain_client() -> None:
+    """hr0 command, hr1 0.01 km/h, hr2 timeout ms, ir0 actual 0.01 km/h, ir1 status bits."""
+    from pymodbus.client import AsyncModbusTcpClient
+
+    async def scenario() -> None:
+        port = free_tcp_port()
+        emulator = ModbusDriveEmulator(
+            ModbusRegisterMap.from_profile(GENERIC), BeltModel(accel_mps2=8.0)
+        )
+        await emulator.start_tcp("127.0.0.1", port)
+        client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+        await client.connect()
+
+        async def inputs() -> list[int]:
+            return list((await client.read_input_registers(0, count=2, device_id=1)).registers)
+
+        try:
+            assert await inputs() == [0, 0]
+            await client.write_registers(0, [1, 400, 300], device_id=1)  # run, 4 km/h, 300 ms
+            await asyncio.sleep(0.2)
+            assert await inputs() == [400, 0b001]
+            await asyncio.sleep(0.3)  # silence (reads do not count): the timeout stops the belt
+            actual, status = await inputs()
+            assert status & 0b001 == 0 and actual < 400
+            await client.write_registers(0, [1], device_id=1)
+            emulator.belt.trip(time.monotonic(), estop=True)
+            assert (await inputs())[1] == 0b100
+            emulator.belt.reset(time.monotonic())
+            emulator.belt.trip(time.monotonic())
+            assert (await inputs())[1] == 0b010
+            reply = await client.read_holding_registers(0, count=3, device_id=1)
+            assert list(reply.registers) == [1, 400, 300]
+        finally:
+            client.close()
+            await emulator.stop()
+
+    asyncio.run(scenario())
