@@ -226,9 +226,21 @@ class SafeTreadmill:
         elif status.state is BeltState.RUNNING and status.watchdog_armed is False:
             # someone started it without the comm-loss stop: a crash would leave it running
             self._latched = "belt running without the device's comm-loss watchdog"
+        elif status.state is BeltState.RUNNING and self._setpoint_disagrees(status):
+            # a device that clamps or ignores setpoints is not doing what we think
+            self._latched = (
+                f"device setpoint reads {status.target_kmh:.3f} km/h, "
+                f"commanded {self._commanded_kmh:.3f}"
+            )
         else:
             return
         logger.error("%s: belt held until operator reset", self._latched)
+
+    def _setpoint_disagrees(self, status: TreadmillStatus) -> bool:
+        if status.target_kmh is None:
+            return False
+        tolerance = max(self.driver.resolution_kmh, 1e-6) * 0.5 + 1e-9
+        return abs(status.target_kmh - self._commanded_kmh) > tolerance
 
     def _require_contact(self) -> None:
         if not self._connected:

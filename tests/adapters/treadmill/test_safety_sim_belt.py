@@ -165,3 +165,16 @@ def test_a_heartbeat_too_slow_for_the_device_watchdog_is_refused() -> None:
         assert not sim._connected
 
     asyncio.run(scenario())
+
+
+def test_a_device_that_silently_clamps_the_setpoint_is_stopped_and_held() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        sim.belt.max_kmh = 3.0  # like Woodway: "excessive values are reduced" without a fault
+        async with SafeTreadmill(sim, RAMP) as belt:
+            await belt.start()
+            with pytest.raises(BeltLatched, match="setpoint reads 3.000"):
+                await belt.set_speed(4.0)
+            assert not sim.belt.running
+
+    asyncio.run(scenario())
