@@ -173,7 +173,7 @@ def test_a_device_that_silently_clamps_the_setpoint_is_stopped_and_held() -> Non
         sim.belt.max_kmh = 3.0  # like Woodway: "excessive values are reduced" without a fault
         async with SafeTreadmill(sim, RAMP) as belt:
             await belt.start()
-            with pytest.raises(BeltLatched, match="setpoint reads 3.000"):
+            with pytest.raises(BeltLatched, match=r"setpoint reads 3\.000"):
                 await belt.set_speed(4.0)
             assert not sim.belt.running
 
