@@ -139,13 +139,15 @@ class SafeTreadmill:
         self._connected = True
         try:
             self._device_ramp = await self.driver.configure_ramp(self.limits.accel_mps2)
-            status = await self._read_status()
+            async with self._lock:
+                status = await self.driver.status()
         except BaseException:
             await self._close_driver()
             raise
         # ramps start from what the device is set to (or, lacking that, what it measures)
         known = status.target_kmh if status.target_kmh is not None else status.actual_kmh
         self._commanded_kmh = max(0.0, known)
+        self._observe(status)
         if self._latched is not None and status.state is BeltState.RUNNING:
             await self._emergency_stop(self._latched)
         logger.info(
