@@ -10,7 +10,7 @@ that timer on writes only.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Collection
 from typing import Any, ClassVar
 
 from pymodbus import FramerType
@@ -76,7 +76,9 @@ class ModbusTreadmill(Treadmill):
             )
         return list(reply.registers)
 
-    async def _read_many(self, wanted: Iterable[tuple[Table, int]]) -> dict[tuple[Table, int], int]:
+    async def _read_many(
+        self, wanted: Collection[tuple[Table, int]]
+    ) -> dict[tuple[Table, int], int]:
         """Read each wanted register, nearby ones in one request."""
         values: dict[tuple[Table, int], int] = {}
         for table in ("holding", "input"):
