@@ -2,8 +2,9 @@
 
 For each driver: send a new setpoint, then read the device's state back (our ``set_speed`` +
 ``status``, which is what SafeTreadmill does per ramp step), against the peer doing the least
-the wire allows with the same library (one setpoint write + one read of it), on the same
-emulated device in the same run. Reported: median and 95th percentile, and ours/peer.
+the wire allows with the same library on the same connection (one setpoint write + one read of
+it), on the same emulated device, in alternating blocks so both see the same machine load.
+Reported: median and 95th percentile, and ours/peer.
 
 Run: ``python -m benchmarks.treadmill [--rounds N]``
 """
@@ -36,8 +37,6 @@ def _free_port() -> int:
 
 
 async def _time(rounds: int, step: Callable[[float], Awaitable[None]]) -> list[float]:
-    for i in range(5):  # warm-up
-        await step(SPEEDS[i % 2])
     samples = []
     for i in range(rounds):
         t0 = time.perf_counter()
@@ -46,20 +45,37 @@ async def _time(rounds: int, step: Callable[[float], Awaitable[None]]) -> list[f
     return samples
 
 
-async def _ours(driver: Treadmill, rounds: int) -> list[float]:
+async def _side_by_side(
+    rounds: int,
+    ours: Callable[[float], Awaitable[None]],
+    peer: Callable[[float], Awaitable[None]],
+    blocks: int = 10,
+) -> tuple[list[float], list[float]]:
+    """Alternate blocks of ours and peer, so both see the same load on a shared machine."""
+    await _time(5, ours)  # warm-up
+    await _time(5, peer)
+    ours_samples: list[float] = []
+    peer_samples: list[float] = []
+    per_block = max(1, rounds // blocks)
+    for _ in range(blocks):
+        ours_samples += await _time(per_block, ours)
+        peer_samples += await _time(per_block, peer)
+    return ours_samples, peer_samples
+
+
+def _ours(driver: Treadmill) -> Callable[[float], Awaitable[None]]:
     async def step(kmh: float) -> None:
         commanded = await driver.set_speed(kmh)
         status = await driver.status()
         assert status.target_kmh is None or abs(status.target_kmh - commanded) < 1e-6
 
-    return await _time(rounds, step)
+    return step
 
 
 async def bench_modbus(rounds: int, rtu: bool) -> tuple[list[float], list[float]]:
+    from mocapbench.adapters.treadmill.modbus_driver import ModbusTreadmill
     from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
     from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
-    from pymodbus import FramerType
-    from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 
     profile = load_profile("generic-kmh")
     port = _free_port()
@@ -68,33 +84,27 @@ async def bench_modbus(rounds: int, rtu: bool) -> tuple[list[float], list[float]
     if rtu:
         await emulator.start_rtu(url)
         driver = open_treadmill("modbus-rtu", profile, serial=url)
-        peer: AsyncModbusTcpClient | AsyncModbusSerialClient = AsyncModbusSerialClient(
-            url, framer=FramerType.RTU, timeout=1, retries=0
-        )
     else:
         await emulator.start_tcp("127.0.0.1", port)
         driver = open_treadmill("modbus-tcp", profile, host="127.0.0.1", port=port)
-        peer = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=1, retries=0)
+    assert isinstance(driver, ModbusTreadmill)
+    client = driver.client  # the peer: the same pymodbus client, called directly
+
+    async def raw(kmh: float) -> None:
+        await client.write_register(1, round(kmh * 100), device_id=1)
+        reply = await client.read_holding_registers(1, count=1, device_id=1)
+        assert reply.registers[0] == round(kmh * 100)
+
     try:
         await driver.connect()
-        ours = await _ours(driver, rounds)
-        await driver.close()
-        await peer.connect()
-
-        async def raw(kmh: float) -> None:
-            await peer.write_register(1, round(kmh * 100), device_id=1)
-            reply = await peer.read_holding_registers(1, count=1, device_id=1)
-            assert reply.registers[0] == round(kmh * 100)
-
-        theirs = await _time(rounds, raw)
-        peer.close()
-        return ours, theirs
+        return await _side_by_side(rounds, _ours(driver), raw)
     finally:
+        await driver.close()
         await emulator.stop()
 
 
 async def bench_trackmaster(rounds: int) -> tuple[list[float], list[float]]:
-    import serial
+    from mocapbench.adapters.treadmill.trackmaster import TrackmasterTreadmill
     from mocapbench.adapters.treadmill.trackmaster_emulator import TrackmasterEmulator
 
     device_end, host_end = os.openpty()
@@ -102,27 +112,24 @@ async def bench_trackmaster(rounds: int) -> tuple[list[float], list[float]]:
     tty.setraw(host_end)
     emulator = TrackmasterEmulator(BeltModel())
     emulator.attach(device_end)
-    path = os.ttyname(host_end)
-    driver = open_treadmill("trackmaster", load_profile("trackmaster"), serial=path)
+    driver = open_treadmill("trackmaster", load_profile("trackmaster"), serial=os.ttyname(host_end))
+    assert isinstance(driver, TrackmasterTreadmill)
+
+    def exchange(kmh: float) -> None:
+        link = driver._serial  # the peer: the same pyserial port, bytes by hand
+        link.write(bytes([codec.SET_SPEED]) + codec.encode_speed(kmh))
+        assert link.read(1) == bytes([codec.reply_byte(codec.SET_SPEED)])
+        link.write(bytes([codec.SET_SPEED_READBACK]))
+        assert len(link.read(5)) == 5
+
+    async def raw(kmh: float) -> None:
+        await asyncio.to_thread(exchange, kmh)
+
     try:
         await driver.connect()
-        ours = await _ours(driver, rounds)
-        await driver.close()
-        link = serial.Serial(path, 4800, timeout=0.5)
-
-        def exchange(kmh: float) -> None:
-            link.write(bytes([codec.SET_SPEED]) + codec.encode_speed(kmh))
-            assert link.read(1) == bytes([codec.reply_byte(codec.SET_SPEED)])
-            link.write(bytes([codec.SET_SPEED_READBACK]))
-            assert len(link.read(5)) == 5
-
-        async def raw(kmh: float) -> None:
-            await asyncio.to_thread(exchange, kmh)
-
-        theirs = await _time(rounds, raw)
-        link.close()
-        return ours, theirs
+        return await _side_by_side(rounds, _ours(driver), raw)
     finally:
+        await driver.close()
         await emulator.detach()
         os.close(device_end)
         os.close(host_end)
@@ -130,7 +137,7 @@ async def bench_trackmaster(rounds: int) -> tuple[list[float], list[float]]:
 
 async def bench_canopen(rounds: int) -> tuple[list[float], list[float]]:
     import canopen
-    from mocapbench.adapters.treadmill.canopen_drive import VL_TARGET, cia402_object_dictionary
+    from mocapbench.adapters.treadmill.canopen_drive import VL_TARGET, CanopenTreadmill
     from mocapbench.adapters.treadmill.canopen_emulator import Cia402DriveEmulator
 
     channel = f"bench-{uuid.uuid4().hex[:6]}"
@@ -141,26 +148,22 @@ async def bench_canopen(rounds: int) -> tuple[list[float], list[float]]:
     emulator.attach(drive_net)
     profile = load_profile("canopen-vl")
     driver = open_treadmill("canopen", profile, can_interface="virtual", can_channel=channel)
+    assert isinstance(driver, CanopenTreadmill)
+
+    def exchange(kmh: float) -> None:
+        node = driver.node  # the peer: the same canopen RemoteNode, SDO by hand
+        assert node is not None
+        node.sdo[VL_TARGET].raw = round(kmh * 300)
+        assert node.sdo[VL_TARGET].raw == round(kmh * 300)
+
+    async def raw(kmh: float) -> None:
+        await asyncio.to_thread(exchange, kmh)
+
     try:
         await driver.connect()
-        ours = await _ours(driver, rounds)
-        await driver.close()
-        peer_net = canopen.Network()
-        peer_net.NOTIFIER_CYCLE = 0.05
-        peer_net.connect(interface="virtual", channel=channel)
-        node = peer_net.add_node(canopen.RemoteNode(5, cia402_object_dictionary()))
-
-        def exchange(kmh: float) -> None:
-            node.sdo[VL_TARGET].raw = round(kmh * 300)
-            assert node.sdo[VL_TARGET].raw == round(kmh * 300)
-
-        async def raw(kmh: float) -> None:
-            await asyncio.to_thread(exchange, kmh)
-
-        theirs = await _time(rounds, raw)
-        peer_net.disconnect()
-        return ours, theirs
+        return await _side_by_side(rounds, _ours(driver), raw)
     finally:
+        await driver.close()
         emulator.detach()
         drive_net.disconnect()
 
