@@ -356,8 +356,13 @@ class SafeTreadmill:
                 raise BeltLatched(f"ramp interrupted: {self._latched}")
 
     async def _command(self, kmh: float) -> None:
-        async with self._lock:
-            self._commanded_kmh = await self.driver.set_speed(kmh)
+        async def send() -> None:
+            async with self._lock:
+                self._commanded_kmh = await self.driver.set_speed(kmh)
+
+        # a command on the wire is always recorded, even when our caller is cancelled mid-way
+        # (Ctrl-C during a ramp), or the next read-back would look like a disagreeing device
+        await asyncio.shield(send())
 
     async def stop(self, success: bool = True) -> None:
         """Stop the belt: ``success=True`` ramps down first, False stops at once (quick stop)."""

@@ -255,3 +255,32 @@ def test_kill_9_of_a_serial_controller_the_trackmaster_watchdog_stops_the_belt()
             os.close(host_end)
 
     assert asyncio.run(scenario()) <= 0.5 + 0.05
+
+
+def test_ctrl_c_during_the_ramp_up_ramps_down_without_a_quick_stop(tmp_path: Path) -> None:
+    profile = _short_watchdog_profile(tmp_path)
+
+    async def scenario() -> None:
+        emulator, port = await _emulator(profile)
+        try:
+            proc = await _cli(
+                "set-speed", "6", "--profile", str(profile), "--port", str(port), "--accel", "1"
+            )
+            await _wait(lambda: emulator.belt.actual_kmh >= 2.0, timeout_s=10.0)
+            proc.send_signal(signal.SIGINT)  # mid-ramp (0 -> 6 km/h takes 1.7 s)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=10)
+            text = err.decode()
+            assert proc.returncode == 0, text
+            assert (
+                "ramping down" in text and "held" not in text and "stop(success=False)" not in text
+            )
+            assert not emulator.belt.running and not emulator.belt.watchdog_tripped
+            setpoints = [v for a, v in emulator.writes if a == 1]
+            peak = setpoints.index(max(setpoints))
+            assert max(setpoints) < 600  # it never reached the target
+            assert setpoints[peak:] == sorted(setpoints[peak:], reverse=True)
+            assert setpoints[-1] == 0
+        finally:
+            await emulator.stop()
+
+    asyncio.run(scenario())
