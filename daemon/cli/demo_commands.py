@@ -21,8 +21,6 @@ from mocapbench.daemon.cli import app, current_settings
 from mocapbench.daemon.cli.score_commands import print_table
 from mocapbench.daemon.results import load_takes, score_document
 from mocapbench.motion.bvh import write_bvh
-from mocapbench.motion.degrade import degradation_profile
-from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore, compare_systems, score_system
 
@@ -40,6 +38,10 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the simulated subject.")] = 1,
 ) -> None:
     """Simulate the paper's protocol on four systems, score the BVH exports and compare."""
+    # the walker pulls in scipy.signal: imported here so other commands start faster
+    from mocapbench.motion.degrade import degradation_profile
+    from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
+
     out.mkdir(parents=True, exist_ok=True)
     schedule = BeltSchedule((Stage(4.0, steps), Stage(6.0, steps)))
     console.print(
