@@ -1,0 +1,466 @@
+"""NatNet client: an asyncio :class:`MocapSource` (registry name ``natnet``).
+
+Connects on the command channel (NAT_CONNECT -> server info gives the bitstream version, clock
+frequency and, from 3.0 on, the data port and multicast group), fetches the model definitions
+and turns one skeleton's bones into Frames in the canonical Z-up frame, with the hierarchy from
+the skeleton description. Data arrive by multicast (the group joined on ``local_address``) or,
+in unicast, on the command socket, kept alive with NAT_KEEPALIVE. Clock-sync echoes estimate
+the server-to-host clock offset, so the latency of a frame is host receive time minus the
+camera mid-exposure time on the host clock; without echoes it falls back to the server-side
+part (transmit - mid-exposure). A frame whose ``tracked_models_changed`` flag is set makes the
+client re-request the model definitions. Malformed datagrams are counted and skipped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import socket
+import sys
+import time
+from typing import Literal
+
+import numpy as np
+from mocapbench.adapters.mocap.source import MocapSource, SourceError, register_source
+from mocapbench.motion import Frame, Skeleton
+
+from . import codec
+from .axes import points_y_up_to_z_up, quats_y_up_to_z_up
+from .codec import (
+    Bare,
+    EchoRequest,
+    EchoResponse,
+    FrameOfData,
+    MessageId,
+    ModelDefinitions,
+    NatNetError,
+    Request,
+    Response,
+    SenderInfo,
+    ServerInfo,
+    SkeletonDescription,
+    Version,
+)
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MULTICAST_GROUP = "239.255.42.99"
+CLIENT_NATNET_VERSION = (4, 1, 0, 0)
+_CLOCK_SAMPLES = 16
+
+Address = tuple[str, int]
+
+
+class _Channel(asyncio.DatagramProtocol):
+    def __init__(self, client: NatNetSource) -> None:
+        self.client = client
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        self.client._on_datagram(data)
+
+    def error_received(self, exc: Exception) -> None:
+        logger.debug("NatNet socket error: %s", exc)
+
+
+def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list[int]]:
+    """A canonical Skeleton (Z up) from a NatNet skeleton description, and its bone ids.
+
+    Bones are ordered parents first; a bone whose parent id names no bone is the root.
+    """
+    by_id = {bone.id: bone for bone in desc.bones}
+    if len(by_id) != len(desc.bones):
+        raise SourceError(f"skeleton {desc.name!r} repeats a bone id")
+    roots = [b for b in desc.bones if b.parent_id not in by_id]
+    if len(roots) != 1:
+        raise SourceError(f"skeleton {desc.name!r} has {len(roots)} root bones, expected 1")
+    children: dict[int, list[int]] = collections.defaultdict(list)
+    for bone in desc.bones:
+        if bone is not roots[0]:
+            children[bone.parent_id].append(bone.id)
+    order: list[int] = []
+    pending = [roots[0].id]
+    while pending:  # breadth first: every parent before its children
+        bone_id = pending.pop(0)
+        order.append(bone_id)
+        pending.extend(children.get(bone_id, []))
+    if len(order) != len(desc.bones):
+        raise SourceError(f"skeleton {desc.name!r} has bones outside its hierarchy (a cycle)")
+    index = {bone_id: i for i, bone_id in enumerate(order)}
+    names = tuple(by_id[b].name for b in order)
+    parents = tuple(-1 if i == 0 else index[by_id[b].parent_id] for i, b in enumerate(order))
+    offsets = points_y_up_to_z_up(np.array([by_id[b].offset for b in order], dtype=np.float64))
+    return Skeleton(names, parents, offsets), order
+
+
+class NatNetSource(MocapSource):
+    """Frames of one skeleton from a Motive (or emulated) NatNet server.
+
+    ``multicast=None`` follows the server info (3.0+), else multicast on ``multicast_group``;
+    ``bitstream`` asks a unicast 4.x server to switch versions; ``up_axis`` is Motive's
+    streaming up axis (``y`` by default, ``z`` if Motive is set to stream Z up).
+    """
+
+    name = "natnet"
+
+    def __init__(
+        self,
+        server: str = "127.0.0.1",
+        *,
+        local_address: str = "127.0.0.1",
+        command_port: int = 1510,
+        data_port: int | None = None,
+        multicast: bool | None = None,
+        multicast_group: str | None = None,
+        skeleton: str | None = None,
+        bitstream: Version | str | None = None,
+        up_axis: Literal["y", "z"] = "y",
+        timeout_s: float = 3.0,
+        keepalive_interval_s: float = 1.0,
+        clock_sync_interval_s: float = 1.0,
+        queue_size: int = 4096,
+    ) -> None:
+        super().__init__()
+        self.server = server
+        self.local_address = local_address
+        self.command_port = command_port
+        self.data_port = data_port
+        self.multicast = multicast
+        self.multicast_group = multicast_group
+        self.skeleton_name = skeleton
+        self.requested_bitstream = (
+            Version.parse(bitstream) if isinstance(bitstream, str) else bitstream
+        )
+        if up_axis not in ("y", "z"):
+            raise SourceError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
+        self.up_axis = up_axis
+        self.timeout_s = timeout_s
+        self.keepalive_interval_s = keepalive_interval_s
+        self.clock_sync_interval_s = clock_sync_interval_s
+        self.server_info: ServerInfo | None = None
+        self.version: Version | None = None
+        self.model_definitions: ModelDefinitions | None = None
+        self.skeleton_id: int | None = None
+        self.frames_without_skeleton = 0
+        self.queue_overflows = 0
+        self.clock_offset_ns: int | None = None  # server clock minus host clock
+        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(queue_size)
+        self._command: asyncio.DatagramTransport | None = None
+        self._data: asyncio.DatagramTransport | None = None
+        self._server_info_future: asyncio.Future[ServerInfo] | None = None
+        self._models_future: asyncio.Future[ModelDefinitions] | None = None
+        self._responses: collections.deque[asyncio.Future[Response]] = collections.deque()
+        self._clock_samples: collections.deque[tuple[int, int]] = collections.deque(
+            maxlen=_CLOCK_SAMPLES
+        )
+        self._echo_sent: dict[int, int] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+        self._bone_order: np.ndarray | None = None
+        self._bone_lookup: dict[int, int] = {}
+        self._malformed_logged = False
+        self._closed = False
+
+    # -- MocapSource ------------------------------------------------------------------------
+    async def _connect(self) -> None:
+        loop = asyncio.get_running_loop()
+        command_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        command_socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        command_socket.bind((self.local_address, 0))
+        self._command, _ = await loop.create_datagram_endpoint(
+            lambda: _Channel(self), sock=command_socket
+        )
+        try:
+            await self._handshake()
+        except BaseException:
+            await self._close()
+            raise
+
+    async def _handshake(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._server_info_future = loop.create_future()
+        hello = SenderInfo(MessageId.CONNECT, "mocapbench", (0, 1, 0, 0), CLIENT_NATNET_VERSION)
+        info = await self._ask(hello, self._server_info_future, "server info")
+        self.server_info = info
+        self.version = info.natnet_version
+        logger.info("NatNet: %s %s, bitstream %s", info.app_name, info.app_version, self.version)
+        if self.multicast is None:
+            self.multicast = True if info.is_multicast is None else info.is_multicast
+        if self.multicast:
+            await self._join_multicast(info)
+        if self.requested_bitstream is not None and self.requested_bitstream != self.version:
+            await self._switch_bitstream(self.requested_bitstream)
+        if not self.multicast:
+            self._tasks.append(asyncio.create_task(self._keepalive_loop()))
+        if info.clock_frequency:
+            self._tasks.append(asyncio.create_task(self._clock_sync_loop()))
+        models = await self.request_model_definitions()
+        self._use_models(models)
+
+    async def _close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        if self._command is not None:
+            if self.server_info is not None and not self.multicast:
+                self._send(Bare(MessageId.DISCONNECT))
+            self._command.close()
+        if self._data is not None:
+            self._data.close()
+        for future in (self._server_info_future, self._models_future, *self._responses):
+            if future is not None and not future.done():
+                future.cancel()
+        try:
+            self._queue.put_nowait(None)
+        except asyncio.QueueFull:
+            self._queue.get_nowait()
+            self._queue.put_nowait(None)
+
+    async def _next_frame(self) -> Frame | None:
+        if self._closed and self._queue.empty():
+            return None
+        return await self._queue.get()
+
+    # -- requests ---------------------------------------------------------------------------
+    def _send(self, message: codec.Message) -> None:
+        assert self._command is not None
+        self._command.sendto(codec.encode(message, self.version), (self.server, self.command_port))
+
+    async def _ask(self, message: codec.Message, future: asyncio.Future, what: str):  # type: ignore[no-untyped-def]
+        # UDP may lose the request or the answer: resend a few times within the timeout
+        attempts = 3
+        for _ in range(attempts):
+            self._send(message)
+            try:
+                return await asyncio.wait_for(
+                    asyncio.shield(future), timeout=self.timeout_s / attempts
+                )
+            except TimeoutError:
+                continue
+        future.cancel()
+        raise SourceError(
+            f"no {what} from NatNet server {self.server}:{self.command_port} "
+            f"within {self.timeout_s:g} s"
+        )
+
+    async def send_command(self, command: str) -> Response:
+        """A NAT_REQUEST command string (``FrameRate``, ``TimelinePlay`` ...) and its reply."""
+        future: asyncio.Future[Response] = asyncio.get_running_loop().create_future()
+        self._responses.append(future)
+        self._send(Request(command))
+        try:
+            return await asyncio.wait_for(future, self.timeout_s)
+        except TimeoutError:
+            raise SourceError(f"no response to NatNet command {command!r}") from None
+        finally:
+            if future in self._responses:
+                self._responses.remove(future)
+
+    async def frame_rate(self) -> float:
+        return (await self.send_command("FrameRate")).as_float()
+
+    async def request_model_definitions(self) -> ModelDefinitions:
+        if self._models_future is None or self._models_future.done():
+            self._models_future = asyncio.get_running_loop().create_future()
+        return await self._ask(Bare(MessageId.REQUEST_MODELDEF), self._models_future, "models")
+
+    async def _switch_bitstream(self, version: Version) -> None:
+        if self.multicast or self.version is None or self.version.major < 4:
+            raise SourceError("NatNet servers change the bitstream only for unicast 4.x clients")
+        reply = await self.send_command(f"Bitstream,{version}")
+        if reply.is_number and reply.as_int() != 0:
+            raise SourceError(f"NatNet server refused bitstream {version}")
+        self.version = version
+
+    async def _join_multicast(self, info: ServerInfo) -> None:
+        group = self.multicast_group or info.multicast_group or DEFAULT_MULTICAST_GROUP
+        port = self.data_port or info.data_port or 1511
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        try:
+            # binding the group address keeps other traffic to the port out (Linux, macOS)
+            sock.bind((group if sys.platform != "win32" else "", port))
+            membership = socket.inet_aton(group) + socket.inet_aton(self.local_address)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+        except OSError as exc:
+            sock.close()
+            raise SourceError(
+                f"cannot join NatNet multicast {group}:{port} on {self.local_address}: {exc}"
+            ) from None
+        self.multicast_group, self.data_port = group, port
+        loop = asyncio.get_running_loop()
+        self._data, _ = await loop.create_datagram_endpoint(lambda: _Channel(self), sock=sock)
+
+    async def _keepalive_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.keepalive_interval_s)
+            self._send(Bare(MessageId.KEEPALIVE))
+
+    async def _clock_sync_loop(self) -> None:
+        while True:
+            sent = time.monotonic_ns()
+            self._echo_sent[sent] = sent
+            if len(self._echo_sent) > _CLOCK_SAMPLES:
+                self._echo_sent.pop(next(iter(self._echo_sent)))
+            self._send(EchoRequest(sent))
+            await asyncio.sleep(self.clock_sync_interval_s)
+
+    # -- receiving --------------------------------------------------------------------------
+    def _on_datagram(self, data: bytes) -> None:
+        host_ns = time.monotonic_ns()
+        try:
+            message_id, payload = codec.split_header(data)
+            if message_id == MessageId.FRAMEOFDATA:
+                if self.version is not None:
+                    self._on_frame(codec.decode_frame(payload, self.version), host_ns)
+                return
+            message = codec.decode(data, self.version)
+        except NatNetError as exc:
+            self._count_malformed(exc)
+            return
+        self._on_message(message, host_ns)
+
+    def _count_malformed(self, exc: NatNetError) -> None:
+        self.health.observe_malformed()
+        if not self._malformed_logged:
+            self._malformed_logged = True
+            logger.warning("NatNet: malformed datagram skipped (%s); counting further ones", exc)
+
+    def _on_message(self, message: codec.Message, host_ns: int) -> None:
+        if isinstance(message, ServerInfo):
+            if self._server_info_future is not None and not self._server_info_future.done():
+                self._server_info_future.set_result(message)
+        elif isinstance(message, ModelDefinitions):
+            if self._models_future is not None and not self._models_future.done():
+                self._models_future.set_result(message)
+            elif self.skeleton is not None:
+                try:
+                    self._use_models(message)
+                except SourceError as exc:  # keep the old skeleton rather than stop
+                    logger.warning("NatNet: new model definitions not used: %s", exc)
+        elif isinstance(message, Response):
+            while self._responses:
+                future = self._responses.popleft()
+                if not future.done():
+                    future.set_result(message)
+                    break
+        elif isinstance(message, Bare) and message.message_id == MessageId.UNRECOGNIZED_REQUEST:
+            while self._responses:
+                future = self._responses.popleft()
+                if not future.done():
+                    future.set_exception(SourceError("NatNet server did not recognise a request"))
+                    break
+        elif isinstance(message, EchoResponse):
+            self._on_echo(message, host_ns)
+
+    def _on_echo(self, echo: EchoResponse, host_ns: int) -> None:
+        sent = self._echo_sent.pop(echo.client_timestamp, None)
+        if sent is None or self.server_info is None or not self.server_info.clock_frequency:
+            return
+        server_ns = echo.server_ticks * 1_000_000_000 // self.server_info.clock_frequency
+        round_trip = host_ns - sent
+        self._clock_samples.append((round_trip, server_ns - (sent + host_ns) // 2))
+        # the sample with the shortest round trip has the least queueing asymmetry
+        self.clock_offset_ns = min(self._clock_samples)[1]
+
+    def _use_models(self, models: ModelDefinitions) -> None:
+        skeletons = models.skeletons()
+        if self.skeleton_name is not None:
+            skeletons = [s for s in skeletons if s.name == self.skeleton_name]
+        if not skeletons:
+            wanted = f" named {self.skeleton_name!r}" if self.skeleton_name else ""
+            raise SourceError(f"the NatNet server describes no skeleton{wanted}")
+        desc = skeletons[0]
+        skeleton, order = skeleton_from_description(desc)
+        if self.up_axis == "z":  # offsets were converted as if Y up; undo
+            skeleton = Skeleton(
+                skeleton.names,
+                skeleton.parents,
+                np.array([by.offset for by in _bones_in(desc, order)], dtype=np.float64),
+            )
+        self.model_definitions = models
+        self.skeleton = skeleton
+        self.skeleton_id = desc.id
+        self._bone_order = np.array(order)
+        self._bone_lookup = {bone_id: i for i, bone_id in enumerate(order)}
+
+    def _on_frame(self, frame: FrameOfData, host_ns: int) -> None:
+        if frame.tracked_models_changed and (
+            self._models_future is None or self._models_future.done()
+        ):
+            self._models_future = None  # the reply goes to _use_models
+            self._send(Bare(MessageId.REQUEST_MODELDEF))
+        bones = None
+        for skeleton in frame.skeletons:
+            if skeleton.id == self.skeleton_id:
+                bones = skeleton.bones
+                break
+        if bones is None or self.skeleton is None or self._bone_order is None:
+            self.frames_without_skeleton += 1
+            return
+        ids = bones["id"] & 0xFFFF  # bone ids travel as skeleton_id << 16 | bone_id
+        n = self.skeleton.n_joints
+        rows: codec.Records | None = bones
+        if len(ids) != n or not np.array_equal(ids, self._bone_order):
+            rows = self._reorder(bones, ids, n)
+        if rows is None:
+            self.frames_without_skeleton += 1
+            return
+        positions, rotations = rows["position"], rows["rotation"]
+        if self.up_axis == "y":
+            positions, rotations = points_y_up_to_z_up(positions), quats_y_up_to_z_up(rotations)
+        else:
+            positions, rotations = positions.astype(np.float64), rotations.astype(np.float64)
+        valid = (rows["params"] & codec.TRACKING_VALID) != 0
+        if self.version is not None and self.version < (2, 6):
+            valid = np.ones(n, dtype=bool)  # no tracking flag before 2.6
+        if not self.health.observe_frame(
+            frame.frame_number, host_ns, self._latency_s(frame, host_ns)
+        ):
+            return
+        item = Frame(frame.frame_number, frame.timestamp, host_ns, positions, rotations, valid)
+        try:
+            self._queue.put_nowait(item)
+        except asyncio.QueueFull:
+            self.queue_overflows += 1  # the consumer is too slow: keep the newest
+            self._queue.get_nowait()
+            self._queue.put_nowait(item)
+
+    def _reorder(self, bones: codec.Records, ids: np.ndarray, n: int) -> codec.Records | None:
+        """Bones in skeleton order when the server sent them in another order or incomplete."""
+        rows = np.zeros(n, codec.RIGID_BODY_DTYPE)  # missing bones stay invalid (params 0)
+        found = False
+        for k, bone_id in enumerate(ids.tolist()):
+            j = self._bone_lookup.get(bone_id)
+            if j is not None:
+                rows[j] = bones[k]
+                found = True
+        return rows if found else None
+
+    def _latency_s(self, frame: FrameOfData, host_ns: int) -> float | None:
+        info = self.server_info
+        if info is None or not info.clock_frequency or frame.camera_mid_exposure is None:
+            return None
+        freq = info.clock_frequency
+        if self.clock_offset_ns is not None:
+            exposure_host_ns = (
+                frame.camera_mid_exposure * 1_000_000_000 // freq - self.clock_offset_ns
+            )
+            return (host_ns - exposure_host_ns) * 1e-9
+        if frame.transmit_timestamp is None:
+            return None
+        return (frame.transmit_timestamp - frame.camera_mid_exposure) / freq
+
+
+def _bones_in(desc: SkeletonDescription, order: list[int]) -> list[codec.RigidBodyDescription]:
+    by_id = {bone.id: bone for bone in desc.bones}
+    return [by_id[b] for b in order]
+
+
+register_source(NatNetSource.name, NatNetSource)
