@@ -247,6 +247,8 @@ class FrameOfData:
     rigid_body_markers: list[Float32Array] | None = None
     #: bytes inside 4.1 size-delimited blocks that this codec does not know (newer servers)
     skipped_bytes: int = 0
+    #: the int32 after the suffix (0 from Motive), None when the datagram ends without it
+    end_of_data_tag: int | None = None
 
     @property
     def is_recording(self) -> bool:
@@ -581,6 +583,7 @@ def _decode_suffix(buf: bytes, off: int, end: int, layout: FrameLayout, frame: F
     frame.params = _U16.unpack_from(buf, off)[0]
     off += 2
     if off + 4 <= end:  # end-of-data tag (Motive sends it; OptiTrack's Python sample does not)
+        frame.end_of_data_tag = _I32.unpack_from(buf, off)[0]
         off += 4
     return off
 
@@ -1364,14 +1367,22 @@ def infer_frame_version(payload: bytes, candidates: Sequence[Version] | None = N
     """The newest bitstream whose frame layout uses exactly the bytes of ``payload``.
 
     For a lone frame with no server info to say the version (``mocapbench decode`` of a .bin).
+    Layouts that end in Motive's zero end-of-data tag are preferred: without that rule a 2.6
+    frame (float32 timestamp + tag) would read as a 2.7 frame (float64 timestamp, no tag).
     """
+    fits: list[tuple[Version, bool]] = []
     for version in candidates or _INFERENCE_ORDER:
         try:
             frame, used = decode_frame_exact(payload, version)
         except NatNetError:
             continue
         if used == len(payload) and not frame.skipped_bytes:
+            fits.append((version, frame.end_of_data_tag == 0))
+    for version, tagged in fits:
+        if tagged:
             return version
+    if fits:
+        return fits[0][0]
     raise NatNetError("no NatNet bitstream version (2.5 to 4.1) fits this frame")
 
 
