@@ -67,7 +67,8 @@ class _Channel(asyncio.DatagramProtocol):
 def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list[int]]:
     """A canonical Skeleton (Z up) from a NatNet skeleton description, and its bone ids.
 
-    Bones are ordered parents first; a bone whose parent id names no bone is the root.
+    Bones keep the server's order, moved only where a child came before its parent; a bone
+    whose parent id names no bone is the root.
     """
     by_id = {bone.id: bone for bone in desc.bones}
     if len(by_id) != len(desc.bones):
@@ -75,18 +76,18 @@ def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list
     roots = [b for b in desc.bones if b.parent_id not in by_id]
     if len(roots) != 1:
         raise SourceError(f"skeleton {desc.name!r} has {len(roots)} root bones, expected 1")
-    children: dict[int, list[int]] = collections.defaultdict(list)
-    for bone in desc.bones:
-        if bone is not roots[0]:
-            children[bone.parent_id].append(bone.id)
+    # keep the server's order where it already lists parents first; else the fewest moves
     order: list[int] = []
-    pending = [roots[0].id]
-    while pending:  # breadth first: every parent before its children
-        bone_id = pending.pop(0)
-        order.append(bone_id)
-        pending.extend(children.get(bone_id, []))
-    if len(order) != len(desc.bones):
-        raise SourceError(f"skeleton {desc.name!r} has bones outside its hierarchy (a cycle)")
+    placed: set[int] = set()
+    remaining = [b for b in desc.bones]
+    while remaining:
+        ready = [b for b in remaining if b is roots[0] or b.parent_id in placed]
+        if not ready:
+            raise SourceError(f"skeleton {desc.name!r} has bones outside its hierarchy (a cycle)")
+        first = ready[0]
+        order.append(first.id)
+        placed.add(first.id)
+        remaining.remove(first)
     index = {bone_id: i for i, bone_id in enumerate(order)}
     names = tuple(by_id[b].name for b in order)
     parents = tuple(-1 if i == 0 else index[by_id[b].parent_id] for i, b in enumerate(order))

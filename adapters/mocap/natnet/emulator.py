@@ -172,6 +172,9 @@ class NatNetEmulator:
         await self.stop()
 
     async def start(self) -> None:
+        """Bind the sockets and start streaming (a second call does nothing)."""
+        if self._command_transport is not None:
+            return
         loop = asyncio.get_running_loop()
         command_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         command_socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
