@@ -1223,9 +1223,14 @@ _SERVER_INFO_3 = struct.Struct("<QHB4s")
 
 
 def _decode_sender(message_id: int, payload: bytes) -> SenderInfo:
-    if len(payload) < _NAME_FIELD + 8:
-        raise NatNetError(f"connect/discovery payload of {len(payload)} bytes, need 264")
+    """sSender: ``char name[256]; uint8 app[4]; uint8 natnet[4]``.
+
+    Shorter payloads are accepted as a bare name: NatNet 2.x clients (and PyPI ``natnet``)
+    ping with just ``"Ping\0"``, and Motive answers them.
+    """
     name = payload[:_NAME_FIELD].split(b"\0", 1)[0].decode("utf-8", "replace")
+    if len(payload) < _NAME_FIELD + 8:
+        return SenderInfo(message_id, name)
     app = tuple(payload[256:260])
     natnet = tuple(payload[260:264])
     # OptiTrack's Python sample writes the requested version one byte late (payload[265:269]).

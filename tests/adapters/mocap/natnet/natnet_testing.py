@@ -5,6 +5,14 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
+from mocapbench.adapters.mocap.natnet import codec
+from mocapbench.adapters.mocap.natnet.codec import (
+    AnalogData,
+    AssetData,
+    FrameOfData,
+    MarkerSetData,
+    SkeletonData,
+)
 from mocapbench.motion import Frame, Skeleton
 from scipy.spatial.transform import Rotation
 
@@ -33,3 +41,37 @@ def toy_frames(n_joints: int = 6, seed: int = 0, first: int = 0) -> Iterator[Fra
         valid[i % n_joints] = i % 7 != 0  # now and then one occluded joint
         yield Frame(i, i / 120.0, 0, positions, orientations, valid)
         i += 1
+
+
+def full_frame(number: int = 42) -> FrameOfData:
+    """Every block populated, with values exactly representable in float32."""
+    rng = np.random.default_rng(number)
+
+    def f32(*shape: int) -> np.ndarray:
+        return rng.uniform(-2, 2, shape).astype(np.float32)
+
+    bodies = codec.rigid_body_records([3, 4], f32(2, 3), f32(2, 4), f32(2), [1, 0])
+    bones = codec.rigid_body_records((7 << 16) | np.arange(1, 22), f32(21, 3), f32(21, 4))
+    markers = codec.labeled_marker_records(
+        [7] * 50, range(1, 51), f32(50, 3), 0.014, codec.MODEL_SOLVED, f32(50)
+    )
+    return FrameOfData(
+        frame_number=number,
+        marker_sets=[MarkerSetData("Walker", f32(4, 3)), MarkerSetData("all", f32(2, 3))],
+        unlabeled_markers=f32(3, 3),
+        rigid_bodies=bodies,
+        skeletons=[SkeletonData(7, bones)],
+        assets=[AssetData(9, bodies[:1].copy(), markers[:3].copy())],
+        labeled_markers=markers,
+        force_plates=[AnalogData(1, [f32(2), f32(3)])],
+        devices=[AnalogData(2, [f32(4)])],
+        timecode=0x01020304,
+        timecode_subframe=5,
+        timestamp=12.5,
+        camera_mid_exposure=10_000_000,
+        camera_data_received=10_020_000,
+        transmit_timestamp=10_030_000,
+        precision_timestamp_seconds=1700000000,
+        precision_timestamp_fraction=123,
+        params=codec.IS_RECORDING | codec.TRACKED_MODELS_CHANGED,
+    )

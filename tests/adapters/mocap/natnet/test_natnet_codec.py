@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.codec import (
-    AnalogData,
-    AssetData,
     AssetDescription,
     CameraDescription,
     DeviceDescription,
@@ -19,7 +17,6 @@ from mocapbench.adapters.mocap.natnet.codec import (
     ForcePlateDescription,
     FrameOfData,
     MarkerDescription,
-    MarkerSetData,
     MarkerSetDescription,
     MessageId,
     ModelDefinitions,
@@ -30,12 +27,12 @@ from mocapbench.adapters.mocap.natnet.codec import (
     RigidBodyMarkerDescription,
     SenderInfo,
     ServerInfo,
-    SkeletonData,
     SkeletonDescription,
     UnknownDescription,
     Version,
 )
 from mocapbench.motion import MocapbenchError
+from natnet_testing import full_frame
 
 V3 = Version(3, 0)
 F32 = np.float32
@@ -138,40 +135,6 @@ def test_optitrack_python_sample_connect_is_read_with_its_offset_version():
     hello = codec.decode(datagram, None)
     assert isinstance(hello, SenderInfo)
     assert (hello.name, hello.natnet_version) == ("Ping", (4, 1, 0, 0))
-
-
-def full_frame(number: int = 42) -> FrameOfData:
-    """Every block populated, with values exactly representable in float32."""
-    rng = np.random.default_rng(number)
-
-    def f32(*shape: int) -> np.ndarray:
-        return rng.uniform(-2, 2, shape).astype(np.float32)
-
-    bodies = codec.rigid_body_records([3, 4], f32(2, 3), f32(2, 4), f32(2), [1, 0])
-    bones = codec.rigid_body_records((7 << 16) | np.arange(1, 22), f32(21, 3), f32(21, 4))
-    markers = codec.labeled_marker_records(
-        [7] * 50, range(1, 51), f32(50, 3), 0.014, codec.MODEL_SOLVED, f32(50)
-    )
-    return FrameOfData(
-        frame_number=number,
-        marker_sets=[MarkerSetData("Walker", f32(4, 3)), MarkerSetData("all", f32(2, 3))],
-        unlabeled_markers=f32(3, 3),
-        rigid_bodies=bodies,
-        skeletons=[SkeletonData(7, bones)],
-        assets=[AssetData(9, bodies[:1].copy(), markers[:3].copy())],
-        labeled_markers=markers,
-        force_plates=[AnalogData(1, [f32(2), f32(3)])],
-        devices=[AnalogData(2, [f32(4)])],
-        timecode=0x01020304,
-        timecode_subframe=5,
-        timestamp=12.5,
-        camera_mid_exposure=10_000_000,
-        camera_data_received=10_020_000,
-        transmit_timestamp=10_030_000,
-        precision_timestamp_seconds=1700000000,
-        precision_timestamp_fraction=123,
-        params=codec.IS_RECORDING | codec.TRACKED_MODELS_CHANGED,
-    )
 
 
 VERSIONS = [
