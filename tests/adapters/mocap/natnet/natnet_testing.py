@@ -75,3 +75,28 @@ def full_frame(number: int = 42) -> FrameOfData:
         precision_timestamp_fraction=123,
         params=codec.IS_RECORDING | codec.TRACKED_MODELS_CHANGED,
     )
+
+
+def mutate(packet: bytes, rng: np.random.Generator) -> bytes:
+    """One random mutation of a datagram: flip, overwrite with an extreme value, cut, splice."""
+    data = bytearray(packet)
+    kind = int(rng.integers(6))
+    if kind == 0 and data:  # flip a few bits
+        for _ in range(int(rng.integers(1, 4))):
+            data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+    elif kind == 1 and len(data) >= 4:  # an extreme int32 where a count or size may sit
+        at = int(rng.integers(len(data) - 3))
+        value = int(rng.choice([0, 1, -1, 0x7FFFFFFF, -0x80000000, 0xFFFF, 65536]))
+        data[at : at + 4] = (value & 0xFFFFFFFF).to_bytes(4, "little")
+    elif kind == 2:  # truncate
+        del data[int(rng.integers(len(data) + 1)) :]
+    elif kind == 3:  # insert random bytes
+        at = int(rng.integers(len(data) + 1))
+        data[at:at] = rng.bytes(int(rng.integers(1, 16)))
+    elif kind == 4 and len(data) > 1:  # delete a run
+        at = int(rng.integers(len(data)))
+        del data[at : at + int(rng.integers(1, 16))]
+    elif len(data) > 4:  # change one payload byte, header size kept consistent
+        data[int(rng.integers(4, len(data)))] = int(rng.integers(256))
+        data[2:4] = ((len(data) - 4) & 0xFFFF).to_bytes(2, "little")
+    return bytes(data)
