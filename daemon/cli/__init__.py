@@ -75,7 +75,10 @@ def main_options(
 
 def _register_commands() -> None:
     # Imported here so that each module can import `app`/helpers from this one.
-    from . import bvh_commands  # noqa: F401  (export)
+    from . import (
+        bvh_commands,  # noqa: F401  (export)
+        natnet_commands,  # noqa: F401  (emulate natnet)
+    )
 
 
 def main() -> None:
