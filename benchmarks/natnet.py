@@ -68,12 +68,19 @@ def natnet_0_3_decoder(version: Version) -> Callable[[bytes], Any]:
     return decode
 
 
-def per_call_us(fn: Callable[[], Any], min_time_s: float = 0.5) -> float:
-    timer = timeit.Timer(fn)
-    number, _ = timer.autorange()
-    number = max(number, int(number * min_time_s / 0.2))
-    best = min(timer.repeat(repeat=5, number=number))
-    return best / number * 1e6
+def best_us(fns: list[Callable[[], Any]], rounds: int = 21) -> list[float]:
+    """Per-call time of each function: the best of ``rounds`` interleaved rounds.
+
+    Interleaving gives every contender the same share of a busy machine's good moments;
+    the minimum is the least disturbed estimate.
+    """
+    timers = [timeit.Timer(fn) for fn in fns]
+    numbers = [max(1, t.autorange()[0] // 4) for t in timers]
+    best = [float("inf")] * len(fns)
+    for _ in range(rounds):
+        for i, (timer, number) in enumerate(zip(timers, numbers, strict=True)):
+            best[i] = min(best[i], timer.timeit(number) / number * 1e6)
+    return best
 
 
 def decode_speed() -> list[str]:
@@ -90,11 +97,13 @@ def decode_speed() -> list[str]:
     ]
     for name, datagram, version in cases:
         peer = natnet_0_3_decoder(version)
-        ours_us = per_call_us(lambda d=datagram, v=version: codec.decode(d, v))
-        objects_us = per_call_us(
-            lambda d=datagram, v=version: frame_to_json(codec.decode(d, v), None, v)  # type: ignore[arg-type]
+        ours_us, objects_us, peer_us = best_us(
+            [
+                lambda d=datagram, v=version: codec.decode(d, v),
+                lambda d=datagram, v=version: frame_to_json(codec.decode(d, v), None, v),  # type: ignore[arg-type]
+                lambda d=datagram, p=peer: p(d),
+            ]
         )
-        peer_us = per_call_us(lambda d=datagram, p=peer: p(d))
         rows.append(
             f"| {name} | {len(datagram)} | {ours_us:.1f} | {objects_us:.1f} | {peer_us:.1f} "
             f"| {peer_us / ours_us:.1f}× | {peer_us / objects_us:.1f}× |"
@@ -263,7 +272,7 @@ def loopback(seconds: float, rate_hz: float = 1000.0) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     quick = "--quick" in args
-    print("### Decode speed (best of 5, per frame)\n")
+    print("### Decode speed (per frame, best of 21 interleaved rounds)\n")
     print("\n".join(decode_speed()))
     print("\n### Mutation fuzzing\n")
     print("\n".join(fuzz(20_000 if quick else 100_000)))

@@ -131,7 +131,7 @@ _LABELED_MARKER_2_6 = np.dtype(
     [("id", "<i4"), ("position", "<f4", (3,)), ("size", "<f4"), ("params", "<u2")]
 )
 _LABELED_MARKER_2_0 = np.dtype([("id", "<i4"), ("position", "<f4", (3,)), ("size", "<f4")])
-_VEC3_DTYPE = np.dtype("<f4")
+_VEC3_RECORD = np.dtype(("<f4", (3,)))  # frombuffer expands it to shape (n, 3)
 
 # labeled-marker params bits
 OCCLUDED = 0x01
@@ -322,22 +322,23 @@ def _count(
     buf: bytes, off: int, end: int, sized: bool, min_item: int, what: str
 ) -> tuple[int, int, int]:
     """Read a block count (and its 4.1 byte size); returns count, offset, block end."""
-    if off + 4 > end:
-        raise NatNetError(f"frame ends before the {what} count (offset {off})")
-    (n,) = _I32.unpack_from(buf, off)
-    off += 4
-    block_end = -1
-    if sized:
+    if not sized:
         if off + 4 > end:
-            raise NatNetError(f"frame ends before the {what} block size (offset {off})")
-        (size,) = _I32.unpack_from(buf, off)
+            raise NatNetError(f"frame ends before the {what} count (offset {off})")
+        n = _I32.unpack_from(buf, off)[0]
         off += 4
-        if not 0 <= size <= end - off:
-            raise NatNetError(f"{what} block size {size} does not fit the frame")
-        block_end = off + size
-    if n < 0 or n * min_item > end - off:
-        raise NatNetError(f"{what} count {n} does not fit the frame (offset {off - 4})")
-    return n, off, block_end
+        if n < 0 or n * min_item > end - off:
+            raise NatNetError(f"{what} count {n} does not fit the frame (offset {off - 4})")
+        return n, off, -1
+    if off + 8 > end:
+        raise NatNetError(f"frame ends before the {what} count and size (offset {off})")
+    n, size = _I32_PAIR.unpack_from(buf, off)
+    off += 8
+    if not 0 <= size <= end - off:
+        raise NatNetError(f"{what} block size {size} does not fit the frame")
+    if n < 0 or n * min_item > size:
+        raise NatNetError(f"{what} count {n} does not fit its block of {size} bytes")
+    return n, off, off + size
 
 
 def _close_block(off: int, block_end: int, what: str, frame: FrameOfData | None = None) -> int:
@@ -372,13 +373,15 @@ def _vec3s(buf: bytes, off: int, end: int, n: int, what: str) -> Float32Array:
         return _EMPTY_VEC3
     if off + 12 * n > end:
         raise NatNetError(f"{n} {what} do not fit the frame (offset {off})")
-    return np.frombuffer(buf, _VEC3_DTYPE, 3 * n, off).reshape(n, 3)
+    return np.frombuffer(buf, _VEC3_RECORD, n, off)  # a (n, 3) float32 array
 
 
 def _rigid_bodies_2x(
     buf: bytes, off: int, end: int, n: int, layout: FrameLayout, markers_out: list[Float32Array]
 ) -> tuple[Records, int]:
     """2.x rigid bodies: variable size (inline markers with ids and sizes), one at a time."""
+    if n < 0 or n * (_RIGID_BODY_HEAD.size + 8) > end - off:
+        raise NatNetError(f"{n} rigid bodies do not fit the frame (offset {off})")
     records = np.zeros(n, RIGID_BODY_DTYPE)
     for i in range(n):
         if off + _RIGID_BODY_HEAD.size + 4 > end:
@@ -417,20 +420,24 @@ def decode_frame_exact(
     buf = bytes(payload) if not isinstance(payload, bytes) else payload
     layout = frame_layout(version)
     try:
-        return _decode_frame(buf, layout)
+        frame, off = _decode_frame(buf, 0, len(buf), layout)
+        return frame, off
     except NatNetError:
         raise
     except (struct.error, ValueError, IndexError, OverflowError) as exc:  # safety net
         raise NatNetError(f"malformed NatNet {version} frame: {exc}") from None
 
 
-def _decode_frame(buf: bytes, layout: FrameLayout) -> tuple[FrameOfData, int]:
-    end = len(buf)
+def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tuple[FrameOfData, int]:
+    """Decode ``buf[start:end]`` in place (no copy of the datagram); returns the end offset."""
     sized = layout.block_sizes
-    if end < 4:
+    if end - start < 4:
         raise NatNetError("frame of data shorter than its frame number")
-    frame = FrameOfData(_I32.unpack_from(buf, 0)[0])
-    off = 4
+    # every field given: dataclass default factories cost more than the small frames they fill
+    frame = FrameOfData(
+        _I32.unpack_from(buf, start)[0], [], _EMPTY_VEC3, _EMPTY_RB, [], [], _EMPTY_LM, [], []
+    )
+    off = start + 4
 
     n, off, block_end = _count(buf, off, end, sized, 5, "marker sets")
     if n:
@@ -549,39 +556,31 @@ def _decode_analog(buf: bytes, off: int, end: int, what: str) -> tuple[AnalogDat
     return AnalogData(analog_id, channels), off
 
 
-def _decode_suffix(buf: bytes, off: int, end: int, layout: FrameLayout, frame: FrameOfData) -> int:
-    need = (
-        8
-        + (8 if layout.timestamp_f64 else 4)
-        + (24 if layout.hires_timestamps else 0)
-        + (8 if layout.precision_timestamps else 0)
-        + 2
+@lru_cache(maxsize=64)
+def _suffix_struct(layout: FrameLayout) -> struct.Struct:
+    return struct.Struct(
+        "<II"
+        + ("d" if layout.timestamp_f64 else "f")
+        + ("QQQ" if layout.hires_timestamps else "")
+        + ("II" if layout.precision_timestamps else "")
+        + "H"
     )
-    if off + need > end:
-        raise NatNetError(f"frame ends inside its suffix ({end - off} of {need} bytes)")
-    frame.timecode, frame.timecode_subframe = _U32_PAIR.unpack_from(buf, off)
-    off += 8
-    if layout.timestamp_f64:
-        frame.timestamp = _F64.unpack_from(buf, off)[0]
-        off += 8
-    else:
-        frame.timestamp = _F32.unpack_from(buf, off)[0]
-        off += 4
+
+
+def _decode_suffix(buf: bytes, off: int, end: int, layout: FrameLayout, frame: FrameOfData) -> int:
+    suffix = _suffix_struct(layout)
+    if off + suffix.size > end:
+        raise NatNetError(f"frame ends inside its suffix ({end - off} of {suffix.size} bytes)")
+    values = suffix.unpack_from(buf, off)
+    off += suffix.size
+    frame.timecode, frame.timecode_subframe, frame.timestamp = values[:3]
     if layout.hires_timestamps:
-        (
-            frame.camera_mid_exposure,
-            frame.camera_data_received,
-            frame.transmit_timestamp,
-        ) = _U64_TRIPLE.unpack_from(buf, off)
-        off += 24
+        frame.camera_mid_exposure, frame.camera_data_received, frame.transmit_timestamp = values[
+            3:6
+        ]
     if layout.precision_timestamps:
-        (
-            frame.precision_timestamp_seconds,
-            frame.precision_timestamp_fraction,
-        ) = _U32_PAIR.unpack_from(buf, off)
-        off += 8
-    frame.params = _U16.unpack_from(buf, off)[0]
-    off += 2
+        frame.precision_timestamp_seconds, frame.precision_timestamp_fraction = values[6:8]
+    frame.params = values[-1]
     if off + 4 <= end:  # end-of-data tag (Motive sends it; OptiTrack's Python sample does not)
         frame.end_of_data_tag = _I32.unpack_from(buf, off)[0]
         off += 4
@@ -1272,7 +1271,10 @@ def split_header(datagram: bytes | bytearray | memoryview) -> tuple[int, bytes]:
 
 def decode(datagram: bytes | bytearray | memoryview, version: Version | None) -> Message:
     """Decode one datagram. Frames and model definitions need the bitstream ``version``."""
-    message_id, payload = split_header(datagram)
+    buf = datagram if isinstance(datagram, bytes) else bytes(datagram)
+    if version is not None and len(buf) >= 4 and buf[0] == MessageId.FRAMEOFDATA and not buf[1]:
+        return _decode_frame_datagram(buf, version)  # the hot path: no payload copy
+    message_id, payload = split_header(buf)
     if message_id in (MessageId.FRAMEOFDATA, MessageId.MODELDEF) and version is None:
         raise NatNetError("frame or model definitions before the bitstream version is known")
     try:
@@ -1281,6 +1283,23 @@ def decode(datagram: bytes | bytearray | memoryview, version: Version | None) ->
         raise
     except (struct.error, ValueError, IndexError, OverflowError) as exc:
         raise NatNetError(f"malformed NatNet message {message_id}: {exc}") from None
+
+
+def _decode_frame_datagram(buf: bytes, version: Version) -> FrameOfData:
+    (size,) = _U16.unpack_from(buf, 2)
+    if 4 + size > len(buf):
+        raise NatNetError(
+            f"message 7 declares {size} payload bytes but the datagram has {len(buf) - 4}"
+        )
+    try:
+        frame, _ = _decode_frame(buf, 4, 4 + size, frame_layout(version))
+    except NatNetError:
+        raise
+    except (struct.error, ValueError, IndexError, OverflowError) as exc:  # safety net
+        raise NatNetError(f"malformed NatNet {version} frame: {exc}") from None
+    if frame.skipped_bytes:
+        _SkipLog.note(f"frame {frame.frame_number}", frame.skipped_bytes)
+    return frame
 
 
 def _decode_payload(message_id: int, payload: bytes, version: Version | None) -> Message:

@@ -109,3 +109,13 @@ def test_frames_of_any_size_round_trip(n_bodies, n_bones, n_markers, number, ver
     np.testing.assert_array_equal(got.skeletons[0].bones["rotation"], bones["rotation"])
     np.testing.assert_array_equal(got.labeled_markers["position"], markers["position"])
     assert got.timestamp == pytest.approx(sent.timestamp, rel=1e-6)
+
+
+def test_a_huge_2x_bone_count_is_refused_before_any_allocation():
+    # found by the fuzz benchmark: a 2.x skeleton claiming ~1e9 bones tried to allocate 37 GiB
+    frame = FrameOfData(1, skeletons=[codec.SkeletonData(1, full_frame().rigid_bodies)])
+    payload = bytearray(codec.encode_frame(frame, Version(2, 10)))
+    bones_at = 4 + 4 + 4 + 4 + 4 + 4  # frame, 3 empty counts, skeleton count, skeleton id
+    payload[bones_at : bones_at + 4] = (1_049_681_444).to_bytes(4, "little")
+    with pytest.raises(NatNetError, match="do not fit"):
+        codec.decode_frame(bytes(payload), Version(2, 10))
