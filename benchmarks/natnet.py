@@ -19,13 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
 from mocapbench.adapters.mocap.natnet import NatNetError, codec
 from mocapbench.adapters.mocap.natnet.client import NatNetSource
 from mocapbench.adapters.mocap.natnet.codec import FrameOfData, Version
 from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 from mocapbench.adapters.mocap.natnet.wire import frame_to_json
 from mocapbench.motion import Frame, Skeleton
-from scipy.spatial.transform import Rotation
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "natnet"
 V41 = Version(4, 1)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import importlib
 from typing import Annotated
 
 import typer
+
 from mocapbench.adapters.mocap.natnet.codec import SUPPORTED_BITSTREAMS, Version
 from mocapbench.adapters.mocap.natnet.emulator import (
     DEFAULT_COMMAND_PORT,
@@ -15,6 +15,7 @@ from mocapbench.adapters.mocap.natnet.emulator import (
     NatNetEmulator,
 )
 from mocapbench.motion import MocapbenchError
+from mocapbench.motion.walker import profile_names, skeleton_names, skeleton_template, stream_frames
 
 from . import emulate_app, err_console
 
@@ -36,8 +37,12 @@ def emulate_natnet(
     command_port: Annotated[int, typer.Option(help="Command port.")] = DEFAULT_COMMAND_PORT,
     data_port: Annotated[int, typer.Option(help="Data port (multicast).")] = DEFAULT_DATA_PORT,
     host: Annotated[str, typer.Option(help="Address to serve on.")] = "127.0.0.1",
-    skeleton: Annotated[str, typer.Option(help="Walker skeleton template.")] = "optitrack",
-    profile: Annotated[str, typer.Option(help="Walker degradation profile.")] = "ideal",
+    skeleton: Annotated[
+        str, typer.Option(help=f"Walker skeleton template ({', '.join(skeleton_names())}).")
+    ] = "optitrack",
+    profile: Annotated[
+        str, typer.Option(help=f"Walker degradation profile ({', '.join(profile_names())}).")
+    ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
 ) -> None:
@@ -46,17 +51,10 @@ def emulate_natnet(
     version = Version.parse(bitstream)
     if version not in SUPPORTED_BITSTREAMS:
         raise MocapbenchError(f"--bitstream must be one of {BITSTREAM_CHOICES}, got {bitstream}")
-    try:  # the walker lands on its own branch; until then say so instead of failing
-        walker = importlib.import_module("mocapbench.motion.walker")
-    except ImportError:
-        raise MocapbenchError(
-            "the synthetic walker (mocapbench.motion.walker) is not part of this build"
-        ) from None
-    frames = walker.stream_frames(
-        speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile
-    )
+    # the walker raises its own MocapbenchError for an unknown skeleton or profile
+    frames = stream_frames(speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile)
     emulator = NatNetEmulator(
-        walker.skeleton_template(skeleton),
+        skeleton_template(skeleton),
         frames,
         bitstream=version,
         rate_hz=rate,

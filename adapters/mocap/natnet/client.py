@@ -23,6 +23,7 @@ import time
 from typing import Literal
 
 import numpy as np
+
 from mocapbench.adapters.mocap.source import MocapSource, SourceError, register_source
 from mocapbench.motion import Frame, Skeleton
 

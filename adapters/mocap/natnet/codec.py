@@ -25,8 +25,9 @@ from functools import lru_cache
 from typing import ClassVar, NamedTuple
 
 import numpy as np
-from mocapbench.motion import MocapbenchError
 from numpy.typing import NDArray
+
+from mocapbench.motion import MocapbenchError
 
 logger = logging.getLogger(__name__)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import signal
 import socket
 import subprocess
@@ -11,6 +10,7 @@ import sys
 import time
 
 import pytest
+
 from mocapbench.adapters.mocap.natnet.client import NatNetSource
 
 CLI = [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()"]
@@ -20,6 +20,17 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return int(probe.getsockname()[1])
+
+
+def test_an_unknown_walker_profile_is_one_line_and_exit_2():
+    done = subprocess.run(
+        [*CLI, "emulate", "natnet", "--profile", "nonsense", "--command-port", str(free_port())],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "nonsense" in done.stderr
 
 
 def test_an_unsupported_bitstream_is_one_line_and_exit_2():
@@ -34,10 +45,6 @@ def test_an_unsupported_bitstream_is_one_line_and_exit_2():
     assert "Traceback" not in done.stderr
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("mocapbench.motion.walker") is None,
-    reason="the synthetic walker (mocapbench.motion.walker) is not in this build",
-)
 @pytest.mark.parametrize("mode", [["--unicast"], ["--multicast", "239.255.42.98"]])
 def test_emulate_natnet_streams_the_walker_until_ctrl_c(mode):
     command_port, data_port = free_port(), free_port()

@@ -8,6 +8,9 @@ import socket
 
 import numpy as np
 import pytest
+from natnet_testing import toy_frames, toy_skeleton
+from scipy.spatial.transform import Rotation
+
 from mocapbench.adapters.mocap import source
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.axes import (
@@ -20,8 +23,6 @@ from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 from mocapbench.adapters.mocap.source import SourceError
 from mocapbench.motion import Frame
 from mocapbench.motion.rotations import Y_UP_TO_Z_UP, conjugate_by
-from natnet_testing import toy_frames, toy_skeleton
-from scipy.spatial.transform import Rotation
 
 TIMEOUT_S = 10.0
 

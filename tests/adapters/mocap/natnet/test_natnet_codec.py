@@ -7,6 +7,8 @@ import struct
 
 import numpy as np
 import pytest
+from natnet_testing import full_frame
+
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.codec import (
     AssetDescription,
@@ -32,7 +34,6 @@ from mocapbench.adapters.mocap.natnet.codec import (
     Version,
 )
 from mocapbench.motion import MocapbenchError
-from natnet_testing import full_frame
 
 V3 = Version(3, 0)
 F32 = np.float32

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from natnet_testing import full_frame, mutate
+
 from mocapbench.adapters.mocap.natnet import NatNetError, WireDecoder, codec
 from mocapbench.adapters.mocap.natnet.codec import FrameOfData, MessageId, Version
-from natnet_testing import full_frame, mutate
 
 VERSIONS = [Version(2, 5), Version(2, 10), Version(3, 0), Version(4, 0), Version(4, 1)]
 SEED_FILES = [

@@ -16,12 +16,13 @@ import time
 
 import numpy as np
 import pytest
+from natnet_testing import full_frame, toy_frames, toy_skeleton
+
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.axes import points_z_up_to_y_up, quats_z_up_to_y_up
 from mocapbench.adapters.mocap.natnet.codec import Version
 from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 from mocapbench.motion import Frame
-from natnet_testing import full_frame, toy_frames, toy_skeleton
 
 natnet = pytest.importorskip("natnet", reason="PyPI natnet 0.3.0 is a test extra")
 natnetsdk_client = pytest.importorskip("natnetsdk.NatNetClient", reason="PyPI natnetsdk 4.1.1")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+
 from mocapbench.adapters.mocap.natnet import NatNetError, WireDecoder, codec
 from mocapbench.adapters.mocap.natnet.codec import FrameOfData, Response, Version
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.codec import (
     AnalogData,
@@ -14,7 +16,6 @@ from mocapbench.adapters.mocap.natnet.codec import (
     SkeletonData,
 )
 from mocapbench.motion import Frame, Skeleton
-from scipy.spatial.transform import Rotation
 
 
 def toy_skeleton() -> Skeleton:
