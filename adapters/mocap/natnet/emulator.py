@@ -28,6 +28,7 @@ from types import TracebackType
 from typing import Any, Self
 
 import numpy as np
+
 from mocapbench.motion import Frame, Skeleton
 
 from . import codec
@@ -87,11 +88,12 @@ class _CommandProtocol(asyncio.DatagramProtocol):
 class NatNetEmulator:
     """``async with NatNetEmulator(skeleton, frames) as server: await server.serve_forever()``.
 
-    ``frames`` yields Frames of ``skeleton`` (global poses, canonical Z-up, metres); one is
-    sent every ``1 / rate_hz`` seconds on an absolute schedule (a late tick is sent at once,
-    never skipped). Port 0 binds a free port; the bound ports are ``command_port`` and
-    ``data_port`` after start. ``on_frame_sent(frame_number, monotonic_ns)`` is called after
-    each frame leaves (benchmarks measure latency with it).
+    ``frames`` yields Frames of ``skeleton`` (global poses, canonical Z-up, metres); each is
+    sent at ``frame_number / rate_hz`` on an absolute schedule (a late frame is sent at
+    once, never skipped; numbers the source skipped leave gaps in time too). Port 0 binds a
+    free port; the bound ports are ``command_port`` and ``data_port`` after start.
+    ``on_frame_sent(frame_number, monotonic_ns)`` is called after each frame leaves
+    (benchmarks measure latency with it).
     """
 
     def __init__(
@@ -239,20 +241,35 @@ class NatNetEmulator:
 
     # -- streaming ----------------------------------------------------------------------------
     async def _stream(self) -> None:
+        # Each frame is due at its own frame number's time, so a frame the source dropped
+        # leaves a gap in time as well as in numbering; a late frame goes out at once.
         loop = asyncio.get_running_loop()
         period = 1.0 / self.rate_hz
-        next_tick = loop.time()
+        origin: tuple[float, int] | None = None  # (loop time, frame number) of the schedule
+        last = 0
         while True:
-            if self.playing:
-                try:
-                    frame = next(self._frames)
-                except StopIteration:
-                    logger.info("NatNet emulator: frame source ended after %d", self.frames_sent)
-                    return
-                self._send_frame(frame)
-            next_tick += period
-            delay = next_tick - loop.time()
-            await asyncio.sleep(delay if delay > 0 else 0)
+            if not self.playing:
+                origin = None
+                await asyncio.sleep(period)
+                continue
+            try:
+                frame = next(self._frames)
+            except StopIteration:
+                logger.info("NatNet emulator: frame source ended after %d", self.frames_sent)
+                return
+            number = frame.frame_number
+            if origin is None or not 0 < number - last <= self.rate_hz:  # start or jump
+                origin = (loop.time(), number)
+            last = number
+            delay = origin[0] + (number - origin[1]) * period - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            if len(frame.position) != self.skeleton.n_joints:  # fetched before set_skeleton
+                logger.debug("NatNet emulator: frame %d does not fit the skeleton", number)
+                continue
+            self._send_frame(frame)
+            if delay <= 0:
+                await asyncio.sleep(0)  # let commands through even when behind
 
     def frame_of_data(self, frame: Frame, transmit_ticks: int) -> FrameOfData:
         """The NatNet frame that carries ``frame`` (Motive axes, bones and joint markers)."""
