@@ -24,7 +24,12 @@ from typing import Literal
 
 import numpy as np
 
-from mocapbench.adapters.mocap.source import MocapSource, SourceError, register_source
+from mocapbench.adapters.mocap.source import (
+    MocapSource,
+    SourceError,
+    StreamHealth,
+    register_source,
+)
 from mocapbench.motion import Frame, Skeleton
 
 from . import codec
@@ -96,6 +101,31 @@ def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list
     return Skeleton(names, parents, offsets), order
 
 
+class NatNetStreamHealth(StreamHealth):
+    """Stream health that follows a restart of the frame numbering.
+
+    Motive restarts its frame numbers when a looped take starts over or Motive restarts;
+    a plain out-of-order rule would then drop every later frame. A jump back by more than
+    :data:`RESTART_JUMP` frames is counted as a restart and numbering resumes from there.
+    """
+
+    RESTART_JUMP = 100
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.restarts = 0
+
+    def observe_frame(
+        self, frame_number: int, host_time_ns: int, latency_s: float | None = None
+    ) -> bool:
+        last = self._last_frame
+        if last is not None and frame_number < last - self.RESTART_JUMP:
+            self.restarts += 1
+            self._last_frame = None
+            logger.info("NatNet: frame numbers restarted at %d (were at %d)", frame_number, last)
+        return super().observe_frame(frame_number, host_time_ns, latency_s)
+
+
 class NatNetSource(MocapSource):
     """Frames of one skeleton from a Motive (or emulated) NatNet server.
 
@@ -124,6 +154,7 @@ class NatNetSource(MocapSource):
         queue_size: int = 4096,
     ) -> None:
         super().__init__()
+        self.health: NatNetStreamHealth = NatNetStreamHealth()
         self.server = server
         self.local_address = local_address
         self.command_port = command_port

@@ -19,7 +19,7 @@ from mocapbench.adapters.mocap.natnet.axes import (
     quats_y_up_to_z_up,
 )
 from mocapbench.adapters.mocap.natnet.client import NatNetSource, skeleton_from_description
-from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
+from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator, server_ticks
 from mocapbench.adapters.mocap.source import SourceError
 from mocapbench.motion import Frame
 from mocapbench.motion.rotations import Y_UP_TO_Z_UP, conjugate_by
@@ -217,5 +217,45 @@ def test_emulator_answers_commands_like_motive():
             assert (await src.send_command("NoSuchCommand")).as_int() == -1
             # multicast servers keep their bitstream
             assert (await src.send_command("Bitstream,3.0")).as_int() == -1
+
+    run(main())
+
+
+def test_mutated_frames_are_counted_and_real_frames_keep_coming():
+    from natnet_testing import mutate
+
+    async def main() -> None:
+        emulator = NatNetEmulator(
+            toy_skeleton(), toy_frames(), rate_hz=200, command_port=0, multicast_group=None
+        )
+        async with emulator, NatNetSource(command_port=emulator.command_port) as src:
+            first = await collect(src, 3)
+            client_address = next(iter(emulator.unicast_clients))
+            frame = emulator.frame_of_data(next(toy_frames()), server_ticks())
+            real = codec.encode(frame, emulator.bitstream)
+            rng = np.random.default_rng(11)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rogue:
+                for _ in range(300):
+                    rogue.sendto(mutate(real, rng), client_address)
+                    await asyncio.sleep(0)
+            later = await collect(src, 60)
+            # the emulator's own numbering goes on past the barrage (mutants are frame 0)
+            assert later[-1].frame_number > first[-1].frame_number + 20
+            assert src.health.snapshot().malformed > 0
+
+    run(main())
+
+
+def test_a_restarted_frame_numbering_is_followed():
+    async def main() -> None:
+        emulator = NatNetEmulator(
+            toy_skeleton(), toy_frames(first=50_000), rate_hz=300, command_port=0
+        )
+        async with emulator, NatNetSource(command_port=emulator.command_port) as src:
+            await collect(src, 5)
+            emulator._frames = toy_frames(first=0)  # Motive looping a take back to frame 0
+            got = await collect(src, 20)
+            assert got[-1].frame_number < 1000
+            assert src.health.restarts == 1
 
     run(main())
