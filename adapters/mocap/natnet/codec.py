@@ -22,7 +22,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple, NoReturn
 
 import numpy as np
 from numpy.typing import NDArray
@@ -277,6 +277,7 @@ class FrameLayout:
     hires_timestamps: bool
     precision_timestamps: bool
     labeled_dtype: np.dtype[np.void]
+    suffix: struct.Struct = field(compare=False)  # timecode .. params in one unpack
 
 
 @lru_cache(maxsize=64)
@@ -304,6 +305,12 @@ def frame_layout(version: Version) -> FrameLayout:
         hires_timestamps=v >= (3, 0),
         precision_timestamps=v >= (4, 0),
         labeled_dtype=np.dtype(labeled_dtype),
+        suffix=struct.Struct(
+            ("<IId" if v >= (2, 7) else "<IIf")
+            + ("QQQ" if v >= (3, 0) else "")
+            + ("II" if v >= (4, 0) else "")
+            + "H"
+        ),
     )
 
 
@@ -340,6 +347,10 @@ def _count(
     if n < 0 or n * min_item > size:
         raise NatNetError(f"{what} count {n} does not fit its block of {size} bytes")
     return n, off, off + size
+
+
+def _bad_count(n: int, off: int, what: str) -> NoReturn:
+    raise NatNetError(f"{what} count {n} does not fit the frame (offset {off - 4})")
 
 
 def _close_block(off: int, block_end: int, what: str, frame: FrameOfData | None = None) -> int:
@@ -432,6 +443,8 @@ def decode_frame_exact(
 def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tuple[FrameOfData, int]:
     """Decode ``buf[start:end]`` in place (no copy of the datagram); returns the end offset."""
     sized = layout.block_sizes
+    unpack_i32 = _I32.unpack_from
+    block_end = -1
     if end - start < 4:
         raise NatNetError("frame of data shorter than its frame number")
     # every field given: dataclass default factories cost more than the small frames they fill
@@ -440,7 +453,13 @@ def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tupl
     )
     off = start + 4
 
-    n, off, block_end = _count(buf, off, end, sized, 5, "marker sets")
+    if sized:
+        n, off, block_end = _count(buf, off, end, True, 5, "marker sets")
+    else:  # inlined: this runs for every block of every frame
+        n = unpack_i32(buf, off)[0]
+        off += 4
+        if n < 0 or n * 5 > end - off:
+            _bad_count(n, off, "marker sets")
     if n:
         for _ in range(n):
             name, off = _cstring(buf, off, end, "marker set")
@@ -454,11 +473,23 @@ def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tupl
             off += 12 * m
     off = _close_block(off, block_end, "marker sets", frame)
 
-    n, off, block_end = _count(buf, off, end, sized, 12, "unlabeled markers")
+    if sized:
+        n, off, block_end = _count(buf, off, end, True, 12, "unlabeled markers")
+    else:  # inlined: this runs for every block of every frame
+        n = unpack_i32(buf, off)[0]
+        off += 4
+        if n < 0 or n * 12 > end - off:
+            _bad_count(n, off, "unlabeled markers")
     frame.unlabeled_markers = _vec3s(buf, off, end, n, "unlabeled markers")
     off = _close_block(off + 12 * n, block_end, "unlabeled markers", frame)
 
-    n, off, block_end = _count(buf, off, end, sized, 32, "rigid bodies")
+    if sized:
+        n, off, block_end = _count(buf, off, end, True, 32, "rigid bodies")
+    else:  # inlined: this runs for every block of every frame
+        n = unpack_i32(buf, off)[0]
+        off += 4
+        if n < 0 or n * 32 > end - off:
+            _bad_count(n, off, "rigid bodies")
     if n and layout.rigid_body_markers:
         frame.rigid_body_markers = []
         frame.rigid_bodies, off = _rigid_bodies_2x(
@@ -470,7 +501,13 @@ def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tupl
     off = _close_block(off, block_end, "rigid bodies", frame)
 
     if layout.skeletons:
-        n, off, block_end = _count(buf, off, end, sized, 8, "skeletons")
+        if sized:
+            n, off, block_end = _count(buf, off, end, True, 8, "skeletons")
+        else:  # inlined: this runs for every block of every frame
+            n = unpack_i32(buf, off)[0]
+            off += 4
+            if n < 0 or n * 8 > end - off:
+                _bad_count(n, off, "skeletons")
         for _ in range(n):
             if off + 8 > end:
                 raise NatNetError(f"skeleton header does not fit the frame (offset {off})")
@@ -488,28 +525,52 @@ def _decode_frame(buf: bytes, start: int, end: int, layout: FrameLayout) -> tupl
         off = _close_block(off, block_end, "skeletons", frame)
 
     if layout.assets:
-        n, off, block_end = _count(buf, off, end, sized, 12, "assets")
+        if sized:
+            n, off, block_end = _count(buf, off, end, True, 12, "assets")
+        else:  # inlined: this runs for every block of every frame
+            n = unpack_i32(buf, off)[0]
+            off += 4
+            if n < 0 or n * 12 > end - off:
+                _bad_count(n, off, "assets")
         for _ in range(n):
             off = _decode_asset(buf, off, end, frame)
         off = _close_block(off, block_end, "assets", frame)
 
     if layout.labeled_markers:
         dtype = layout.labeled_dtype
-        n, off, block_end = _count(buf, off, end, sized, dtype.itemsize, "labeled markers")
+        if sized:
+            n, off, block_end = _count(buf, off, end, True, dtype.itemsize, "labeled markers")
+        else:  # inlined: this runs for every block of every frame
+            n = unpack_i32(buf, off)[0]
+            off += 4
+            if n < 0 or n * dtype.itemsize > end - off:
+                _bad_count(n, off, "labeled markers")
         if n:
             frame.labeled_markers = _records(buf, off, end, dtype, n, "labeled markers")
             off += n * dtype.itemsize
         off = _close_block(off, block_end, "labeled markers", frame)
 
     if layout.force_plates:
-        n, off, block_end = _count(buf, off, end, sized, 8, "force plates")
+        if sized:
+            n, off, block_end = _count(buf, off, end, True, 8, "force plates")
+        else:  # inlined: this runs for every block of every frame
+            n = unpack_i32(buf, off)[0]
+            off += 4
+            if n < 0 or n * 8 > end - off:
+                _bad_count(n, off, "force plates")
         for _ in range(n):
             plate, off = _decode_analog(buf, off, end, "force plate")
             frame.force_plates.append(plate)
         off = _close_block(off, block_end, "force plates", frame)
 
     if layout.devices:
-        n, off, block_end = _count(buf, off, end, sized, 8, "devices")
+        if sized:
+            n, off, block_end = _count(buf, off, end, True, 8, "devices")
+        else:  # inlined: this runs for every block of every frame
+            n = unpack_i32(buf, off)[0]
+            off += 4
+            if n < 0 or n * 8 > end - off:
+                _bad_count(n, off, "devices")
         for _ in range(n):
             device, off = _decode_analog(buf, off, end, "device")
             frame.devices.append(device)
@@ -557,19 +618,8 @@ def _decode_analog(buf: bytes, off: int, end: int, what: str) -> tuple[AnalogDat
     return AnalogData(analog_id, channels), off
 
 
-@lru_cache(maxsize=64)
-def _suffix_struct(layout: FrameLayout) -> struct.Struct:
-    return struct.Struct(
-        "<II"
-        + ("d" if layout.timestamp_f64 else "f")
-        + ("QQQ" if layout.hires_timestamps else "")
-        + ("II" if layout.precision_timestamps else "")
-        + "H"
-    )
-
-
 def _decode_suffix(buf: bytes, off: int, end: int, layout: FrameLayout, frame: FrameOfData) -> int:
-    suffix = _suffix_struct(layout)
+    suffix = layout.suffix
     if off + suffix.size > end:
         raise NatNetError(f"frame ends inside its suffix ({end - off} of {suffix.size} bytes)")
     values = suffix.unpack_from(buf, off)
