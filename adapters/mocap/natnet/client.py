@@ -20,7 +20,7 @@ import logging
 import socket
 import sys
 import time
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 
@@ -57,6 +57,7 @@ CLIENT_NATNET_VERSION = (4, 1, 0, 0)
 _CLOCK_SAMPLES = 16
 
 Address = tuple[str, int]
+_T = TypeVar("_T")
 
 
 class _Channel(asyncio.DatagramProtocol):
@@ -199,7 +200,13 @@ class NatNetSource(MocapSource):
         loop = asyncio.get_running_loop()
         command_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         command_socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        command_socket.bind((self.local_address, 0))
+        try:
+            command_socket.bind((self.local_address, 0))
+        except OSError as exc:
+            command_socket.close()
+            raise SourceError(
+                f"cannot open a NatNet socket on {self.local_address}: {exc}"
+            ) from None
         self._command, _ = await loop.create_datagram_endpoint(
             lambda: _Channel(self), sock=command_socket
         )
@@ -264,7 +271,7 @@ class NatNetSource(MocapSource):
         assert self._command is not None
         self._command.sendto(codec.encode(message, self.version), (self.server, self.command_port))
 
-    async def _ask(self, message: codec.Message, future: asyncio.Future, what: str):  # type: ignore[no-untyped-def]
+    async def _ask(self, message: codec.Message, future: asyncio.Future[_T], what: str) -> _T:
         # UDP may lose the request or the answer: resend a few times within the timeout
         attempts = 3
         for _ in range(attempts):
