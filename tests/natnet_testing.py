@@ -11,9 +11,19 @@ from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.codec import (
     AnalogData,
     AssetData,
+    AssetDescription,
+    CameraDescription,
+    DeviceDescription,
+    ForcePlateDescription,
     FrameOfData,
+    MarkerDescription,
     MarkerSetData,
+    MarkerSetDescription,
+    ModelDefinitions,
+    RigidBodyDescription,
+    RigidBodyMarkerDescription,
     SkeletonData,
+    SkeletonDescription,
 )
 from mocapbench.motion import Frame, Skeleton
 
@@ -101,3 +111,37 @@ def mutate(packet: bytes, rng: np.random.Generator) -> bytes:
         data[int(rng.integers(4, len(data)))] = int(rng.integers(256))
         data[2:4] = ((len(data) - 4) & 0xFFFF).to_bytes(2, "little")
     return bytes(data)
+
+
+def model_definitions() -> ModelDefinitions:
+    bone = RigidBodyDescription(
+        "Hip", 1, 0, (0.0, 0.95, 0.0), (RigidBodyMarkerDescription((0.5, 0.25, 0.0), 3, "M1"),)
+    )
+    return ModelDefinitions(
+        (
+            MarkerSetDescription("Walker", ("Walker_Hip", "Walker_Ab")),
+            RigidBodyDescription("Stick", 2, -1, (0.0, 0.0, 0.0)),
+            SkeletonDescription("Walker", 1, (bone, RigidBodyDescription("Ab", 2, 1, (0, 0.1, 0)))),
+            ForcePlateDescription(
+                1,
+                "FP-1",
+                0.5,
+                0.375,
+                (0.0, 0.0, 0.0),
+                tuple(tuple(float(i == j) for j in range(12)) for i in range(12)),
+                ((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)),
+                2,
+                1,
+                ("Fx", "Fy"),
+            ),
+            DeviceDescription(2, "EMG", "SN9", 1, 1, ("ch1",)),
+            CameraDescription("Cam 1", (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0)),
+            AssetDescription(
+                "Trained",
+                1,
+                5,
+                (RigidBodyDescription("Seg", 1, -1, (0, 0, 0)),),
+                (MarkerDescription("A", 1, (0.5, 0.5, 0.5), 0.015625, 0),),
+            ),
+        )
+    )

@@ -7,18 +7,13 @@ import struct
 
 import numpy as np
 import pytest
-from natnet_testing import full_frame
+from natnet_testing import full_frame, model_definitions
 
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.codec import (
-    AssetDescription,
-    CameraDescription,
-    DeviceDescription,
     EchoRequest,
     EchoResponse,
-    ForcePlateDescription,
     FrameOfData,
-    MarkerDescription,
     MarkerSetDescription,
     MessageId,
     ModelDefinitions,
@@ -26,7 +21,6 @@ from mocapbench.adapters.mocap.natnet.codec import (
     Request,
     Response,
     RigidBodyDescription,
-    RigidBodyMarkerDescription,
     SenderInfo,
     ServerInfo,
     SkeletonDescription,
@@ -210,40 +204,6 @@ def test_4_1_sizes_are_checked_and_unknown_trailing_bytes_skipped():
     got = codec.decode_frame(bytes(extended), version)
     assert got.skipped_bytes == 6
     np.testing.assert_array_equal(got.rigid_bodies["position"], frame.rigid_bodies["position"])
-
-
-def model_definitions() -> ModelDefinitions:
-    bone = RigidBodyDescription(
-        "Hip", 1, 0, (0.0, 0.95, 0.0), (RigidBodyMarkerDescription((0.5, 0.25, 0.0), 3, "M1"),)
-    )
-    return ModelDefinitions(
-        (
-            MarkerSetDescription("Walker", ("Walker_Hip", "Walker_Ab")),
-            RigidBodyDescription("Stick", 2, -1, (0.0, 0.0, 0.0)),
-            SkeletonDescription("Walker", 1, (bone, RigidBodyDescription("Ab", 2, 1, (0, 0.1, 0)))),
-            ForcePlateDescription(
-                1,
-                "FP-1",
-                0.5,
-                0.375,
-                (0.0, 0.0, 0.0),
-                tuple(tuple(float(i == j) for j in range(12)) for i in range(12)),
-                ((0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)),
-                2,
-                1,
-                ("Fx", "Fy"),
-            ),
-            DeviceDescription(2, "EMG", "SN9", 1, 1, ("ch1",)),
-            CameraDescription("Cam 1", (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0)),
-            AssetDescription(
-                "Trained",
-                1,
-                5,
-                (RigidBodyDescription("Seg", 1, -1, (0, 0, 0)),),
-                (MarkerDescription("A", 1, (0.5, 0.5, 0.5), 0.015625, 0),),
-            ),
-        )
-    )
 
 
 @pytest.mark.parametrize("version", [Version(3, 0), Version(4, 0), Version(4, 1)], ids=str)

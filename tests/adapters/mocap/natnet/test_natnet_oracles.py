@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from natnet_testing import full_frame, toy_frames, toy_skeleton
+from natnet_testing import full_frame, model_definitions, toy_frames, toy_skeleton
 
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.axes import points_z_up_to_y_up, quats_z_up_to_y_up
@@ -206,3 +206,68 @@ def test_optitrack_sample_client_streams_from_the_emulator_by_unicast(bitstream,
         assert [b[0] & 0xFFFF for b in got] == list(range(1, n_joints + 1))
         np.testing.assert_allclose([b[1] for b in got], positions, atol=1e-6)
         np.testing.assert_allclose([b[2] for b in got], rotations, atol=1e-6)
+
+
+def optitrack_unpackers():
+    """OptiTrack's sample decoder functions (name-mangled privates of its NatNetClient)."""
+    client = natnetsdk_client.NatNetClient()
+    return (
+        client._NatNetClient__unpack_mocap_data,
+        client._NatNetClient__unpack_data_descriptions,
+    )
+
+
+@pytest.mark.parametrize(
+    "version", [Version(2, 10), Version(3, 0), Version(4, 0), Version(4, 1)], ids=str
+)
+def test_optitrack_sample_decodes_our_frames_to_the_same_values(version, capsys):
+    unpack_frame, _ = optitrack_unpackers()
+    sent = full_frame(11)
+    payload = codec.encode_frame(sent, version)
+    used, theirs = unpack_frame(payload, len(payload), version.major, version.minor)
+    capsys.readouterr()
+    assert used == len(payload) - 4  # everything but the end-of-data tag, which it ignores
+    assert theirs.prefix_data.frame_number == 11
+    bodies = theirs.rigid_body_data.rigid_body_list
+    np.testing.assert_array_equal([b.pos for b in bodies], sent.rigid_bodies["position"])
+    assert [b.tracking_valid for b in bodies] == [True, False]
+    (skeleton,) = theirs.skeleton_data.skeleton_list
+    np.testing.assert_array_equal(
+        [b.rot for b in skeleton.rigid_body_list], sent.skeletons[0].bones["rotation"]
+    )
+    markers = theirs.labeled_marker_data.labeled_marker_list
+    np.testing.assert_array_equal([m.pos for m in markers], sent.labeled_markers["position"])
+    suffix = theirs.suffix_data
+    assert suffix.timestamp == sent.timestamp
+    assert suffix.is_recording and suffix.tracked_models_changed
+    if version >= (3, 0):
+        np.testing.assert_allclose(
+            [m.residual for m in markers], sent.labeled_markers["residual"] * 1000.0, rtol=1e-6
+        )  # the sample reports millimetres
+        assert suffix.stamp_transmit == sent.transmit_timestamp
+    if version >= (4, 0):
+        assert suffix.prec_timestamp_secs == sent.precision_timestamp_seconds
+        assert suffix.prec_timestamp_frac_secs == sent.precision_timestamp_fraction
+    if version >= (4, 1):
+        assert len(theirs.asset_data.asset_list) == 1
+
+
+@pytest.mark.parametrize("version", [Version(3, 0), Version(4, 0), Version(4, 1)], ids=str)
+def test_optitrack_sample_decodes_our_model_definitions(version, capsys):
+    _, unpack_defs = optitrack_unpackers()
+    sent = model_definitions()
+    payload = codec.encode_model_definitions(sent, version)
+    used, theirs = unpack_defs(payload, len(payload), version.major, version.minor)
+    capsys.readouterr()
+    assert used == len(payload)
+    (skeleton,) = theirs.skeleton_list
+    assert skeleton.name == b"Walker"  # the sample keeps names as bytes
+    bones = skeleton.rigid_body_description_list
+    assert [b.sz_name for b in bones] == [b"Hip", b"Ab"]
+    assert [b.parent_id for b in bones] == [0, 1]
+    if version >= (4, 0):
+        assert bones[0].rb_marker_list[0].marker_name == "M1"
+    assert theirs.force_plate_list[0].serial_number == b"FP-1"
+    assert theirs.device_list[0].name == b"EMG"
+    assert theirs.camera_list[0].name == b"Cam 1"
+    assert len(theirs.asset_list) == 1
