@@ -124,6 +124,7 @@ class NatNetEmulator:
         self.app_name = app_name
         self.on_frame_sent = on_frame_sent
         self.frames_sent = 0
+        self.send_errors = 0
         self.playing = True
         self.recording = False
         self.unicast_clients: dict[Address, float] = {}
@@ -312,8 +313,10 @@ class NatNetEmulator:
         if self._data_socket is not None and self.multicast_group is not None:
             try:
                 self._data_socket.sendto(datagram, (self.multicast_group, self.data_port))
-            except (BlockingIOError, OSError) as exc:
-                logger.warning("NatNet emulator: multicast send failed: %s", exc)
+            except OSError as exc:  # e.g. no multicast route: say it once, keep serving
+                self.send_errors += 1
+                log = logger.warning if self.send_errors == 1 else logger.debug
+                log("NatNet emulator: multicast send failed: %s", exc)
         if self.unicast_clients and self._command_transport is not None:
             now = time.monotonic()
             for address, last_seen in list(self.unicast_clients.items()):
