@@ -21,7 +21,7 @@ from mocapbench.adapters.mocap.natnet.axes import (
 from mocapbench.adapters.mocap.natnet.client import NatNetSource, skeleton_from_description
 from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator, server_ticks
 from mocapbench.adapters.mocap.source import SourceError
-from mocapbench.motion import Frame
+from mocapbench.motion import Frame, Take
 from mocapbench.motion.rotations import Y_UP_TO_Z_UP, conjugate_by
 
 TIMEOUT_S = 10.0
@@ -89,6 +89,8 @@ def test_frames_arrive_as_sent_in_the_canonical_frame(bitstream, multicast):
                 np.testing.assert_array_equal(frame.valid, original.valid)
                 assert frame.source_time == pytest.approx(original.source_time, abs=1e-4)
             assert not all(f.valid.all() for f in got)  # the occlusions made it through
+            take = Take.from_frames(src.skeleton, got)  # Frames become a Take without loss
+            np.testing.assert_array_equal(take.frame, [f.frame_number for f in got])
             health = src.health.snapshot()
             assert health.frames >= 30 and health.malformed == 0
             assert health.dropped == 0
