@@ -498,6 +498,37 @@ class NatNetSource(MocapSource):
         return (frame.transmit_timestamp - frame.camera_mid_exposure) / freq
 
 
+class _Discovery(asyncio.DatagramProtocol):
+    def __init__(self) -> None:
+        self.found: dict[Address, ServerInfo] = {}
+
+    def datagram_received(self, data: bytes, addr: Address) -> None:
+        try:
+            message = codec.decode(data, None)
+        except NatNetError:
+            return
+        if isinstance(message, ServerInfo):
+            self.found[addr] = message
+
+
+async def discover_servers(
+    address: str = "255.255.255.255", command_port: int = 1510, timeout_s: float = 1.0
+) -> dict[Address, ServerInfo]:
+    """NatNet servers answering a NAT_DISCOVERY sent to ``address`` (a broadcast address,
+    e.g. ``192.168.0.255``, or one host), by the address they answered from."""
+    loop = asyncio.get_running_loop()
+    transport, protocol = await loop.create_datagram_endpoint(
+        _Discovery, local_addr=("0.0.0.0", 0), allow_broadcast=True
+    )
+    try:
+        hello = SenderInfo(MessageId.DISCOVERY, "mocapbench", (0, 1, 0, 0), CLIENT_NATNET_VERSION)
+        transport.sendto(codec.encode(hello), (address, command_port))
+        await asyncio.sleep(timeout_s)
+    finally:
+        transport.close()
+    return dict(protocol.found)
+
+
 def _bones_in(desc: SkeletonDescription, order: list[int]) -> list[codec.RigidBodyDescription]:
     by_id = {bone.id: bone for bone in desc.bones}
     return [by_id[b] for b in order]

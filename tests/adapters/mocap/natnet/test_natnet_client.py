@@ -261,3 +261,19 @@ def test_a_restarted_frame_numbering_is_followed():
             assert src.health.restarts == 1
 
     run(main())
+
+
+def test_discovery_finds_the_emulated_server():
+    from mocapbench.adapters.mocap.natnet.client import discover_servers
+
+    async def main() -> None:
+        emulator = NatNetEmulator(
+            toy_skeleton(), toy_frames(), rate_hz=50, command_port=0, bitstream="3.1"
+        )
+        async with emulator:
+            found = await discover_servers("127.0.0.1", emulator.command_port, timeout_s=0.3)
+        ((address, info),) = found.items()
+        assert address == ("127.0.0.1", emulator.command_port)
+        assert info.app_name == "Motive" and info.natnet_version == codec.Version(3, 1)
+
+    run(main())
