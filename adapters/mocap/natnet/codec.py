@@ -964,15 +964,23 @@ def _read_description(cur: _Cursor, kind: int, version: Version) -> Description:
         matrix = tuple(
             tuple(float(v) for v in cur.take(_CAL_ROW, "calibration matrix")) for _ in range(12)
         )
-        corners = tuple(cur.vec3("force plate corner") for _ in range(4))
+        c0, c1, c2, c3 = (cur.vec3("force plate corner") for _ in range(4))
         plate_type = cur.i32("plate type")
         data_type = cur.i32("channel data type")
         n = cur.count("channel count", 1)
         names = tuple(cur.cstring("channel") for _ in range(n))
         return ForcePlateDescription(
-            plate_id, serial, width, length, origin, matrix, corners,  # type: ignore[arg-type]
-            plate_type, data_type, names,
-        )  # fmt: skip
+            plate_id,
+            serial,
+            width,
+            length,
+            origin,
+            matrix,
+            (c0, c1, c2, c3),
+            plate_type,
+            data_type,
+            names,
+        )
     if kind == DatasetType.DEVICE:
         device_id = cur.i32("device id")
         name = cur.cstring("device")
@@ -1281,12 +1289,17 @@ def _decode_sender(message_id: int, payload: bytes) -> SenderInfo:
     name = payload[:_NAME_FIELD].split(b"\0", 1)[0].decode("utf-8", "replace")
     if len(payload) < _NAME_FIELD + 8:
         return SenderInfo(message_id, name)
-    app = tuple(payload[256:260])
-    natnet = tuple(payload[260:264])
+    app = _version_bytes(payload[256:260])
+    natnet = _version_bytes(payload[260:264])
     # OptiTrack's Python sample writes the requested version one byte late (payload[265:269]).
     if app == natnet == (0, 0, 0, 0) and len(payload) >= 269 and payload[264] == 0:
-        natnet = tuple(payload[265:269])
-    return SenderInfo(message_id, name, app, natnet)  # type: ignore[arg-type]
+        natnet = _version_bytes(payload[265:269])
+    return SenderInfo(message_id, name, app, natnet)
+
+
+def _version_bytes(raw: bytes) -> VersionBytes:
+    a, b, c, d = raw
+    return (a, b, c, d)
 
 
 def _decode_server_info(payload: bytes) -> ServerInfo:
@@ -1294,7 +1307,7 @@ def _decode_server_info(payload: bytes) -> ServerInfo:
         raise NatNetError(f"server info payload of {len(payload)} bytes, need at least 264")
     # the name buffer holds stale bytes after the NUL: always cut there
     name = payload[:_NAME_FIELD].split(b"\0", 1)[0].decode("utf-8", "replace")
-    app: VersionBytes = tuple(payload[256:260])  # type: ignore[assignment]
+    app = _version_bytes(payload[256:260])
     natnet = Version(*payload[260:264])
     if natnet >= (3, 0) and len(payload) >= 264 + _SERVER_INFO_3.size:
         freq, port, multicast, group = _SERVER_INFO_3.unpack_from(payload, 264)
