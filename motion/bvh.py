@@ -21,11 +21,17 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from .errors import MocapbenchError
 from .kinematics import forward_kinematics
-from .rotations import Y_UP_TO_Z_UP, conjugate_by, euler_to_quat, rotations
+from .rotations import (
+    Y_UP_TO_Z_UP_MATRIX,
+    Y_UP_TO_Z_UP_QUAT,
+    conjugate_by,
+    euler_to_quat,
+    quat_conjugate,
+    rotations,
+)
 from .skeleton import Skeleton
 from .take import Take, TakeMeta
 
@@ -38,7 +44,6 @@ UpAxis = Literal["auto", "y", "z"]
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 _CHANNEL_BY_LOWER = {c.lower(): c for c in CHANNEL_NAMES}
-NO_ROTATION = Rotation.identity()
 
 
 class BVHError(MocapbenchError, ValueError):
@@ -347,8 +352,23 @@ def guess_up(hierarchy: _Hierarchy) -> str:
     return "z" if span[2] > span[1] else "y"
 
 
-def _axis_change(up: str) -> Rotation:
-    return Y_UP_TO_Z_UP if up == "y" else NO_ROTATION
+@dataclass(frozen=True)
+class _AxisChange:
+    """From a file's axes to the canonical ones (``quat`` None: nothing to change)."""
+
+    quat: FloatArray | None
+    matrix: FloatArray
+
+    def inverse(self) -> _AxisChange:
+        return _AxisChange(None if self.quat is None else quat_conjugate(self.quat), self.matrix.T)
+
+
+def _axis_change(up: str) -> _AxisChange:
+    return (
+        _AxisChange(Y_UP_TO_Z_UP_QUAT, Y_UP_TO_Z_UP_MATRIX)
+        if up == "y"
+        else _AxisChange(None, np.eye(3))
+    )
 
 
 # -- reading --------------------------------------------------------------------------------
@@ -434,7 +454,7 @@ def _to_take(
     values: FloatArray,
     frame_time: float,
     scale: float,
-    change: Rotation,
+    change: _AxisChange,
     meta: TakeMeta,
 ) -> Take:
     n_frames, n_joints = len(values), len(hierarchy.joints)
@@ -463,7 +483,7 @@ def _to_take(
             continue
         local[:, members] = euler_to_quat(order, euler_angles[:, members, : len(order)])
 
-    matrix = change.as_matrix() * scale
+    matrix = change.matrix * scale
     offsets = np.asarray([j.offset for j in hierarchy.joints], dtype=np.float64) @ matrix.T
     end_offsets = np.asarray([o for _, o in hierarchy.end_sites], dtype=np.float64).reshape(-1, 3)
     skeleton = Skeleton(
@@ -474,7 +494,7 @@ def _to_take(
         end_offsets @ matrix.T,
     )
     translation = translation @ matrix.T
-    rotation = local if change is NO_ROTATION else conjugate_by(local, change)
+    rotation = local if change.quat is None else conjugate_by(local, change.quat)
     extra = dict(
         meta.extra, rotation_orders=orders, channels=[j.channels for j in hierarchy.joints]
     )
@@ -534,8 +554,8 @@ def format_bvh(
             "gap-fill the take before writing BVH"
         )
     skeleton = take.skeleton
-    back = _axis_change(up).inv()
-    matrix = back.as_matrix() / METRES_PER_UNIT[units]
+    back = _axis_change(up).inverse()
+    matrix = back.matrix / METRES_PER_UNIT[units]
     with_translation = take.local_translation is not None
     out = ["HIERARCHY"]
     _write_joints(
@@ -623,10 +643,10 @@ def _write_joints(
 
 
 def _motion_columns(
-    take: Take, back: Rotation, matrix: FloatArray, with_translation: bool
+    take: Take, back: _AxisChange, matrix: FloatArray, with_translation: bool
 ) -> FloatArray:
     n_frames, n_joints = take.n_frames, take.skeleton.n_joints
-    local = take.rotation if back is NO_ROTATION else conjugate_by(take.rotation, back)
+    local = take.rotation if back.quat is None else conjugate_by(take.rotation, back.quat)
     euler = rotations(local).as_euler(ROTATION_ORDER, degrees=True).reshape(n_frames, n_joints, 3)
     root = take.root_position @ matrix.T
     parts: list[FloatArray] = []

@@ -1,16 +1,36 @@
-"""Rotation helpers on top of scipy (quaternions scalar-last, as scipy, NatNet and Vicon)."""
+"""Rotation helpers on top of scipy (quaternions scalar-last, as scipy, NatNet and Vicon).
+
+scipy's Rotation is imported when first needed: the hot paths use the numpy kernels below
+(checked against scipy in the tests), and importing scipy.spatial costs a third of a second at
+the start of every command.
+"""
 
 from __future__ import annotations
 
+import math
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
 # Y-up (x right, y up, z towards the viewer) to the canonical Z-up frame: +90 degrees about X,
 # a proper rotation, so handedness is kept: (x, y, z) -> (x, -z, y).
-Y_UP_TO_Z_UP = Rotation.from_euler("x", 90, degrees=True)
+Y_UP_TO_Z_UP_QUAT = np.array([math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)])
+Y_UP_TO_Z_UP_MATRIX = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def __getattr__(name: str) -> Any:
+    # Y_UP_TO_Z_UP, the same change as a scipy Rotation, built on first use
+    if name == "Y_UP_TO_Z_UP":
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_quat(Y_UP_TO_Z_UP_QUAT)
+    raise AttributeError(name)
 
 
 def as_quat(rotation: Rotation, shape: tuple[int, ...]) -> FloatArray:
@@ -20,12 +40,15 @@ def as_quat(rotation: Rotation, shape: tuple[int, ...]) -> FloatArray:
 
 def rotations(quat: FloatArray) -> Rotation:
     """A flat scipy Rotation over every quaternion of an ``(..., 4)`` array."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(np.asarray(quat, dtype=np.float64).reshape(-1, 4))
 
 
-def conjugate_by(quat: FloatArray, change: Rotation) -> FloatArray:
-    """Express rotations in another frame: ``C q C^-1`` for every quaternion of ``quat``."""
-    c = np.asarray(change.as_quat(), dtype=np.float64)
+def conjugate_by(quat: FloatArray, change: Rotation | FloatArray) -> FloatArray:
+    """Express rotations in another frame: ``C q C^-1`` for every quaternion of ``quat``;
+    ``change`` is a scipy Rotation or its quaternion."""
+    c = np.asarray(change.as_quat() if hasattr(change, "as_quat") else change, dtype=np.float64)
     return quat_multiply(quat_multiply(c, quat), quat_conjugate(c))
 
 
