@@ -162,3 +162,30 @@ def test_decode_stops_quietly_when_the_reader_does(tmp_path: Path) -> None:
     assert process.wait(30) == 0, stderr
     assert first["frame_counter"] == 0
     assert "Traceback" not in stderr and "stopped by the reader" in stderr
+
+
+@pytest.mark.fixtures
+def test_decode_natnet_capture_of_the_real_motive_packets(tmp_path: Path) -> None:
+    from fixture_paths import SHARED_FIXTURES, require_fixtures
+
+    natnet = require_fixtures(SHARED_FIXTURES / "natnet")
+    path = tmp_path / "motive.pcapng"
+    with open(path, "wb") as stream:
+        writer = PcapngWriter(stream)
+        server_info = (natnet / "serverinfo_packet_v3.bin").read_bytes()
+        frame = (natnet / "mocapframe_packet_v3.bin").read_bytes()
+        writer.write_udp(server_info, ("192.168.0.106", 1510), ("192.168.0.10", 51000), 1)
+        writer.write_packet(bytes(12) + b"\x08\x06" + bytes(28), 2)  # ARP: not UDP
+        writer.write_udp(b"\x07\x00\xff\xff", ("192.168.0.106", 1511), ("239.255.42.99", 1511), 3)
+        writer.write_udp(frame, ("192.168.0.106", 1511), ("239.255.42.99", 1511), 4)
+    result = run_cli("decode", "--vendor", "natnet", str(path), "--jsonl")
+    assert result.returncode == 0, result.stderr
+    frames = [o for o in map(json.loads, result.stdout.splitlines()) if o.get("frame") == 162734]
+    (decoded,) = frames
+    (body,) = decoded["rigid_bodies"]
+    assert body["id"] == 2 and body["tracking_valid"]
+    assert body["position"] == pytest.approx([0.1744466, 1.4471314, -0.7343040], abs=1e-7)
+    # PROVENANCE: transmit 1416497748722, received 1416497745808, clock 3 312 787 Hz
+    assert decoded["software_latency_ms"] == pytest.approx(2914 / 3312787 * 1000)
+    summary = json.loads(result.stderr.strip().splitlines()[-1])
+    assert (summary["not_udp"], summary["undecodable"]) == (1, 1)
