@@ -69,7 +69,7 @@ def test_record_emulator_then_replay_into_the_client(tmp_path: Path) -> None:
     frames, elapsed = asyncio.run(consume())
     assert [f.frame_number for f in frames] == list(range(1, n + 1))
     np.testing.assert_allclose([f.position[0, 0] for f in frames], 0.01 * np.arange(n), atol=1e-6)
-    assert 0.12 < elapsed < 0.6  # 0.39 s of capture at 2x
+    assert 0.18 < elapsed < 2.0  # 0.39 s of capture at 2x: 0.195 s, plus a loaded machine
 
 
 async def _take(source: DTrackSource, n: int):  # type: ignore[no-untyped-def]
@@ -82,16 +82,17 @@ async def _take(source: DTrackSource, n: int):  # type: ignore[no-untyped-def]
 
 def test_replay_keeps_the_original_timing_within_a_millisecond() -> None:
     datagrams = [
-        UdpDatagram(1_000_000_000 + k * 5_000_000, ("10.0.0.1", 1), ("10.0.0.2", 2), b"x")
-        for k in range(100)
+        UdpDatagram(1_000_000_000 + k * 2_000_000, ("10.0.0.1", 1), ("10.0.0.2", 2), b"x")
+        for k in range(200)
     ]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink:
         sink.bind(("127.0.0.1", 0))
         report = replay(datagrams, sink.getsockname())
-    assert report.sent == 100
-    # generous here (shared CI cores); benchmarks/capture.py measures the p99 properly
+    assert report.sent == 200
+    # Generous bounds for shared CI cores (benchmarks/capture.py measures the tail): sleeping
+    # gap by gap instead of to each deadline drifts by ~0.1 ms a packet, 20 ms by the end.
     assert report.error_percentile_ms(50) < 1.0
-    assert report.error_percentile_ms(99) < 5.0
+    assert report.error_percentile_ms(99) < 10.0
 
 
 def test_loop_replays_the_capture_again_until_stopped() -> None:

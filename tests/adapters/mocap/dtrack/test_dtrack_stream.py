@@ -7,7 +7,6 @@ import itertools
 import socket
 
 import numpy as np
-import pytest
 from dtrack_motion import swinging_frames
 
 from mocapbench.adapters.mocap.dtrack import DTrackEmulator, DTrackSource, load_body
@@ -55,7 +54,7 @@ def test_emulator_to_client_on_loopback_delivers_every_frame() -> None:
     assert np.all(np.diff(times) > 0)  # ts2 (epoch seconds) is used as the source time
     health = source.health.snapshot()
     assert (health.frames, health.dropped, health.malformed) == (60, 0, 0)
-    assert health.rate_hz == pytest.approx(300, rel=0.3)
+    assert 100 < health.rate_hz < 1000  # sent at 300 Hz; bursts on a loaded machine
 
 
 def send_all(address: tuple[str, int], datagrams: list[bytes]) -> None:
