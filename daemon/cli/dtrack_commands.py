@@ -5,27 +5,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import importlib
-import logging
 from typing import Annotated
 
 import typer
 
-from mocapbench.adapters.mocap.dtrack import DTrackEmulator, load_body
-from mocapbench.adapters.mocap.dtrack.body import BodyDescription
 from mocapbench.adapters.net import parse_udp_url
 from mocapbench.daemon.cli import emulate_app, err_console
-from mocapbench.motion import MocapbenchError, Skeleton
-
-logger = logging.getLogger(__name__)
-
-
-def body_for(skeleton: Skeleton) -> BodyDescription:
-    """The shipped ART-Human ids when the skeleton has its joints, else ids in joint order."""
-    shipped = load_body()
-    if shipped.skeleton.same_structure(skeleton):
-        return BodyDescription(shipped.name, skeleton, shipped.joint_ids)
-    logger.info("skeleton differs from the ART-Human description; joint ids in joint order")
-    return BodyDescription.from_skeleton(skeleton)
+from mocapbench.motion import MocapbenchError
 
 
 @emulate_app.command("dtrack")
@@ -46,6 +32,10 @@ def emulate_dtrack(
     count: Annotated[int | None, typer.Option("--count", help="Stop after N frames.")] = None,
 ) -> None:
     """Stream the synthetic walker as DTrack ASCII output (6dj ART-Human) until Ctrl-C."""
+    # imported here: every command pays for the imports of every command module
+    from mocapbench.adapters.mocap.dtrack import DTrackEmulator
+    from mocapbench.adapters.mocap.dtrack.body import body_for_skeleton
+
     if rate <= 0:
         raise MocapbenchError("--rate must be positive")
     target = parse_udp_url(to)
@@ -62,7 +52,9 @@ def emulate_dtrack(
         )
     except (KeyError, ValueError) as exc:
         raise MocapbenchError(f"walker: {exc}") from None
-    emulator = DTrackEmulator(target, body_for(template), frames, rate_hz=rate, interface=interface)
+    emulator = DTrackEmulator(
+        target, body_for_skeleton(template), frames, rate_hz=rate, interface=interface
+    )
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(emulator.run(count))
     err_console.print(f"sent {emulator.sent} frames")

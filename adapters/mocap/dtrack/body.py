@@ -47,6 +47,14 @@ class BodyDescription:
         return {joint_id: index for index, joint_id in enumerate(self.joint_ids)}
 
 
+def body_for_skeleton(skeleton: Skeleton) -> BodyDescription:
+    """The shipped ART-Human ids when ``skeleton`` has its joints, else ids in joint order."""
+    shipped = load_body()
+    if shipped.skeleton.same_structure(skeleton):
+        return BodyDescription(shipped.name, skeleton, shipped.joint_ids)
+    return BodyDescription.from_skeleton(skeleton)
+
+
 def body_path(name_or_path: str | Path) -> Path:
     """A shipped description by name (``art_human``) or a TOML file by path."""
     path = Path(name_or_path)
