@@ -81,7 +81,7 @@ class Body:
     ankle_height: float
     ball: FloatArray  # toe joint in the foot frame
     heel: FloatArray  # heel contact point in the foot frame
-    tip: FloatArray  # toe tip (end site or end-effector joint) in the toe frame
+    tip: FloatArray  # toe tip (end site, end-effector joint or a virtual one) in the toe frame
     pelvis_height: float  # standing
 
     @property
@@ -118,6 +118,10 @@ def body_from(template: Template, skeleton: Skeleton) -> Body:
     ankle_height = pelvis_height + float(hip[2]) - thigh - shank
     heel = np.array([-0.35 * ball[0], 0.0, -ankle_height])
     tip = _tip_offset(skeleton, index[left.toe])
+    if np.linalg.norm(tip) < 1e-6:
+        # no toe tip in the skeleton (Bandai's End Sites are empty): the foot still rolls
+        # over real toes, so give the contact model a tip just above the floor
+        tip = np.array([0.6 * ball[0], 0.0, -(ankle_height + ball[2]) + 0.005])
     mirror = np.array([1.0, -1.0, 1.0])
     right_hip = off[index[roles.right.thigh]]
     if not np.allclose(right_hip * mirror, hip, atol=1e-3):
@@ -222,6 +226,8 @@ class Contact:
     flat_at: float  # share of stance when the foot is flat
     heel_rise_at: float  # share of stance when the heel starts to rise
     clearance: float  # extra ankle lift in the following swing
+    tip_roll_at: float = 1.0  # share of stance when the foot rolls onto the tip of the toes
+    toe_lift: float = 0.0  # toe segment pitch at toe-off (radians, rolling over the tip)
 
 
 @dataclass
@@ -258,6 +264,7 @@ AMPLITUDE_LOADINGS = np.array(
 STRIKE_PITCH = math.radians(18.0)
 TOE_OFF_PITCH = math.radians(40.0)  # at 1.1 m/s
 TOE_OUT = math.radians(6.0)
+TOE_LIFT = math.radians(30.0)
 STEP_WIDTH = 0.10
 STEP_TIME_CV = 0.018  # stride-time CV of healthy adults is 1.5-2.5 % (Hausdorff et al. 1995)
 AMPLITUDE_CV = 0.08
@@ -371,6 +378,8 @@ class GaitPlan:
             flat_at=float(np.clip(0.16 * vary(TIMING, 0.08), 0.1, 0.22)),
             heel_rise_at=float(np.clip(0.55 * vary(TIMING, 0.04), 0.45, 0.65)),
             clearance=0.025 * vary(VIGOUR, 0.1),
+            tip_roll_at=float(np.clip(0.86 * vary(TIMING, 0.02), 0.8, 0.92)),
+            toe_lift=TOE_LIFT * vary(VIGOUR, 0.1),
         )
         heel_x = self._placement(contact) + 0.012 * (vary(PLACE, 1.0) - 1.0)
         strike_belt = float(self.belt.distance(strike)[0])
@@ -489,10 +498,18 @@ def stance_state(
     on_ball = pitch > 0
     pivot_local = np.where(on_ball[:, None], body.ball, body.heel)
     pivot_world = flat_heel + yaw_rot.apply(pivot_local - body.heel)
-    foot_rot = foot_rotation(np.full_like(t, contact.yaw), pitch)
+    yaw = np.full_like(t, contact.yaw)
+    foot_rot = foot_rotation(yaw, pitch)
+    # last, the foot rolls over the tip of the toes: the toe segment pitches about its tip,
+    # which stays on the belt, and lifts the ball of the foot before toe-off
+    tip_roll = np.clip((u - contact.tip_roll_at) / (1.0 - contact.tip_roll_at), 0.0, 1.0)
+    toe_pitch = contact.toe_lift * tip_roll**2
+    tip_world = flat_heel + yaw_rot.apply(body.ball + body.tip - body.heel)
+    ball_world = tip_world - foot_rotation(yaw, toe_pitch).apply(body.tip)
+    pivot_world = np.where((toe_pitch > 0)[:, None], ball_world, pivot_world)
     ankle = pivot_world - foot_rot.apply(pivot_local)
-    toe = np.where(on_ball, -pitch, 0.0)
-    return ankle, pitch, toe, np.full_like(t, contact.yaw)
+    toe = np.where(on_ball, toe_pitch - pitch, 0.0)
+    return ankle, pitch, toe, yaw
 
 
 def foot_rotation(yaw: FloatArray, pitch: FloatArray) -> Rotation:
@@ -575,7 +592,7 @@ def _state_vector(
 LIFT_PEAK = (3 / 8) ** 3 * (5 / 8) ** 5
 SWING_PUSH_MS2 = 40.0  # forward acceleration of the foot right after toe-off
 SWING_CATCH_MS2 = 30.0  # backward acceleration of the foot as it lands (swing retraction)
-SWING_SETTLE_S = 0.06  # the foot's rise slows over about this time after toe-off
+SWING_SETTLE_S = 0.03  # the foot's rise slows over about this time after toe-off
 PITCH_SETTLE_S = 0.012  # and its push-off rotation stops within about this time
 
 

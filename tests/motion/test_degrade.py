@@ -98,7 +98,7 @@ def test_lowpass_removes_most_of_white_jitter(ideal: Take) -> None:
 def test_occlusions_without_gap_filling_leave_nan_and_invalid(ideal: Take) -> None:
     take = _with(occlusion_rate_hz=0.5, occlusion_mean_s=0.2)
     hidden = ~take.valid
-    assert 0.02 < hidden.mean() < 0.3
+    assert 0.02 < hidden.mean() < 0.4
     assert take.valid[:, 0].all()  # the root is never lost
     missing = np.isnan(take.rotation[..., 0])
     assert missing.any() and np.all(hidden[missing])

@@ -106,8 +106,9 @@ def test_stance_foot_moves_back_at_belt_speed_within_5_percent(walk: Take, side:
     toe = _joint(walk, "toe", side)
     belt = walk.meta.extra["belt_speed_kmh"] / 3.6
     checked = 0
-    # flat foot: the ankle rides the belt; heel rise: the toe joint (the pivot) rides it
-    for point, lo, hi in ((ankle, 0.25, 0.45), (toe, 0.25, 0.95)):
+    # flat foot: the ankle rides the belt; heel rise: the toe joint (the pivot) rides it,
+    # until the foot rolls onto the tips of the toes (from 80-92 % of stance)
+    for point, lo, hi in ((ankle, 0.25, 0.45), (toe, 0.25, 0.78)):
         for idx in _stance_windows(walk, side, lo, hi):
             if len(idx) < 3:
                 continue
@@ -117,6 +118,20 @@ def test_stance_foot_moves_back_at_belt_speed_within_5_percent(walk: Take, side:
             assert np.abs(np.diff(point[idx, 1])).max() < 1e-6  # no sideways slip
             checked += 1
     assert checked > 60
+
+
+def test_toe_tip_rides_the_belt_while_the_foot_rolls_over_it(walk: Take) -> None:
+    positions, orientations = walk.global_poses()
+    tips = end_site_positions(walk.skeleton, positions, orientations)
+    toe = walk.skeleton.index("LToe")
+    tip = tips[:, walk.skeleton.end_site_parents.index(toe)]
+    belt = walk.meta.extra["belt_speed_kmh"] / 3.6
+    for idx in _stance_windows(walk, "left", 0.93, 0.99):
+        if len(idx) < 3:
+            continue
+        speed = -(tip[idx[-1], 0] - tip[idx[0], 0]) / (walk.time[idx[-1]] - walk.time[idx[0]])
+        assert speed == pytest.approx(belt[idx].mean(), rel=0.05)
+        assert np.ptp(tip[idx, 2]) < 1e-6  # and stays on it
 
 
 def test_feet_never_go_more_than_1_cm_below_the_floor(walk_of_each_skeleton: Take) -> None:
@@ -162,7 +177,7 @@ def test_oconnor_foot_vertical_velocity_peaks_once_per_stride(walk: Take) -> Non
     true = np.array(walk.meta.extra["toe_off_s"]["left"])
     assert abs(len(peaks) - len(true)) <= 1
     lag = np.array([walk.time[p] - true[np.argmin(np.abs(true - walk.time[p]))] for p in peaks])
-    assert np.all((lag > -0.02) & (lag < 0.12))  # just after toe-off (see README)
+    assert np.all(np.abs(lag) < 0.03)  # O'Connor and Zeni bracket the true toe-off
 
 
 def test_belt_speed_meta_and_ramps(walk: Take) -> None:
