@@ -45,6 +45,13 @@ def synth(
     acceleration: Annotated[
         float, typer.Option(help="Belt acceleration between stages, m/s^2.")
     ] = 0.2,
+    gap_fill: Annotated[
+        bool,
+        typer.Option(
+            "--gap-fill/--no-gap-fill",
+            help="Fill occlusion gaps as the profile does, or leave them NaN (NPZ only).",
+        ),
+    ] = True,
     units: Annotated[str, typer.Option(help="BVH units: m, cm or mm.")] = "cm",
     up: Annotated[str, typer.Option(help="BVH up axis: y or z.")] = "y",
 ) -> None:
@@ -67,6 +74,10 @@ def synth(
         tuple(Stage(v, n) for v, n in zip(speeds, counts, strict=True)), acceleration
     )
     chosen = degradation_profile(profile)
+    if not gap_fill:
+        if suffix == ".bvh":
+            raise MocapbenchError("--no-gap-fill leaves gaps, which BVH cannot carry; use .npz")
+        chosen = chosen.with_changes(gap_fill="none")
     take = synthesize(
         schedule,
         skeleton=skeleton,

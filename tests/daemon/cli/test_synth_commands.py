@@ -59,6 +59,18 @@ def test_synth_defaults_the_rate_to_the_profiles_system_rate(tmp_path: Path) -> 
         assert len(meta["toe_off_s"]["left"]) >= 3
 
 
+def test_synth_can_leave_occlusion_gaps_in_npz(tmp_path: Path) -> None:
+    out = tmp_path / "raw.npz"
+    done = run_cli(
+        "synth", "--steps", "30", "--profile", "optitrack", "--no-gap-fill", "-o", str(out)
+    )
+    assert done.returncode == 0, done.stderr
+    with np.load(out) as data:
+        assert np.isnan(data["rotation"]).any() and not data["valid"].all()
+    done = run_cli("synth", "--no-gap-fill", "-o", str(tmp_path / "raw.bvh"))
+    assert done.returncode == 2 and "use .npz" in done.stderr
+
+
 def test_synth_bandai_bvh_has_position_channels_like_the_fixture(tmp_path: Path) -> None:
     out = tmp_path / "bandai.bvh"
     assert run_cli("synth", "--steps", "4", "--skeleton", "bandai", "-o", str(out)).returncode == 0
