@@ -18,7 +18,6 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
 from scipy.spatial.transform import Rotation, Slerp
 
 from .skeleton import Skeleton
@@ -237,6 +236,9 @@ class Degrader:
         return root, rotation, translation
 
     def _filter(self, data: FloatArray, key: str, live: bool) -> FloatArray:
+        # scipy.signal costs about a second to import: only profiles that smooth pay for it
+        from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
+
         p = self.profile
         nyquist = 0.5 / self.dt
         if p.lowpass_hz <= 0 or p.lowpass_hz >= nyquist:

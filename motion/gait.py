@@ -3,18 +3,20 @@ sequence of gait events, and poses solved from foot and pelvis trajectories.
 
 How a pose is made, per frame:
 
-1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, then rolls
-   over the ball of the foot (the toe joint), and whichever point it rolls over moves backwards
-   with the belt, so the stance foot moves at belt speed by construction. In swing, the ankle,
-   foot pitch and toe angle follow quintic Hermite curves that join the toe-off state to the next
-   heel-strike state with matching velocities, plus a clearance lift.
+1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, rolls over
+   the ball of the foot (the toe joint) and at last over the tips of the toes, and whichever
+   point it rolls over moves backwards with the belt, so the stance foot moves at belt speed by
+   construction. In swing, the ankle, foot pitch and toe angle follow quintic curves that join
+   the toe-off state to the next heel-strike state with matching velocities, plus a clearance
+   lift and a floor guard.
 2. The pelvis oscillates with the gait phase (vertical bounce, sway, rotation, obliquity, tilt)
    and is lowered smoothly where a leg would otherwise be too short to reach its foot.
 3. Each leg is solved by analytic two-link inverse kinematics (knee bending forward); trunk,
    head and arms follow phase-locked patterns whose amplitudes grow with speed.
 
-Everything random (step timing, foot placement, amplitudes, slow drifts) is drawn per step from
-one seeded generator, so the same seed gives the same motion.
+Everything random (step timing, foot placement, amplitudes, the slow wandering on the belt)
+comes from one seeded generator, drawn in a fixed order, so the same seed gives the same
+motion however the frames are requested (one take or chunk by chunk).
 """
 
 from __future__ import annotations
@@ -275,7 +277,7 @@ class GaitPlan:
 
     Steps run from one foot's toe-off to the other foot's toe-off (the paper's cut). The
     duration of each step follows the cadence relation at the belt speed when it starts, with
-    a seeded, slightly persistent (AR(1)) variation.
+    a seeded, persistent variation led by the latent timing factor.
     """
 
     def __init__(
@@ -346,19 +348,18 @@ class GaitPlan:
         stance = self.stance[n]
         strike = tau + (1.0 - stance) * (tau_end - tau)
         self.contacts[self.sides[n]].append(
-            self._contact(self.sides[n], strike, tau_end, n, drift_step=n + 1)
+            self._contact(self.sides[n], strike, tau_end, step=n + 1)
         )
 
-    def _contact(
-        self, side: int, strike: float, toe_off: float, n: int, drift_step: int
-    ) -> Contact:
+    def _contact(self, side: int, strike: float, toe_off: float, step: int) -> Contact:
+        """A contact whose variation follows the latent factors of step ``step``."""
         rng = self.rng
         sign = 1.0 if side == LEFT else -1.0
         speed = float(self.belt.speed(strike)[0])
         # a faster walk pushes off harder: more heel rise at toe-off
         push = TOE_OFF_PITCH + math.radians(12.0) * (speed - 1.1)
         drift = self.wander(np.array([strike]))[0]
-        latent = self.noise.latent[min(drift_step, len(self.noise.latent) - 1)]
+        latent = self.noise.latent[min(step, len(self.noise.latent) - 1)]
 
         def vary(factor: int, spread: float) -> float:
             """1 + a relative variation led by one latent factor."""
@@ -404,11 +405,10 @@ class GaitPlan:
         """Contacts in progress at the start: the right foot is on the belt until toe-off 1
         and the left foot lands before it, so both stance lists start before the plan."""
         t0, t1 = self.toe_offs[0], self.toe_offs[1]
-        step = t1 - t0
-        stance = self.stance[0]
-        right_strike = t1 - stance * 2 * step
-        left_prev = self._contact(LEFT, t0 - stance * 2 * step, t0, 0, drift_step=0)
-        right = self._contact(RIGHT, right_strike, t1, 0, drift_step=0)
+        stance_time = self.stance[0] * 2 * (t1 - t0)
+        right_strike = t1 - stance_time
+        left_prev = self._contact(LEFT, t0 - stance_time, t0, step=0)
+        right = self._contact(RIGHT, right_strike, t1, step=0)
         self.contacts[LEFT].insert(0, left_prev)
         self.contacts[RIGHT].insert(0, right)
 
