@@ -238,6 +238,7 @@ class StepNoise:
 
     latent: list[FloatArray] = field(default_factory=list)  # TIMING, VIGOUR, LATERAL, PLACE
     amplitude: list[FloatArray] = field(default_factory=list)
+    posture: list[FloatArray] = field(default_factory=list)  # radians, see POSTURE_RMS
 
 
 # Step-to-step variation comes from a few latent factors (each AR(1) over steps, unit
@@ -261,6 +262,17 @@ AMPLITUDE_LOADINGS = np.array(
     ]
 )
 
+
+# Slow posture changes (the subject relaxes, looks about, carries the arms differently): AR(1)
+# over steps with this persistence; RMS of trunk lean, trunk side bend, head pitch, head yaw,
+# and the resting angle of the left and right arm.
+POSTURE_PERSISTENCE = 0.95
+POSTURE_RMS = np.radians([0.8, 0.5, 1.5, 1.5, 2.0, 2.0])
+# The same slow factors also move every other joint a little about all three axes, through a
+# fixed random mixing per subject (coordinated, so they add few dimensions): RMS per axis.
+# The legs only twist about their own long axes, which leaves the feet where they are.
+SYNERGY_RMS = math.radians(0.6)
+LEG_TWIST_RMS = math.radians(1.0)
 
 # Typical values (radians, metres) around which the per-step draws scatter.
 STRIKE_PITCH = math.radians(18.0)
@@ -340,6 +352,12 @@ class GaitPlan:
         self.noise.latent.append(latent)
         residual = RESIDUAL * self.rng.normal(size=len(AMPLITUDE_LOADINGS))
         self.noise.amplitude.append(1.0 + AMPLITUDE_CV * (AMPLITUDE_LOADINGS @ latent + residual))
+        rho = POSTURE_PERSISTENCE
+        before = self.noise.posture[-1] if self.noise.posture else np.zeros(len(POSTURE_RMS))
+        posture = rho * before + math.sqrt(1 - rho**2) * POSTURE_RMS * self.rng.normal(
+            size=len(POSTURE_RMS)
+        )
+        self.noise.posture.append(posture)
 
     # -- contacts --------------------------------------------------------------------------
     def _add_contact(self, n: int) -> None:
@@ -419,7 +437,7 @@ class GaitPlan:
         if drop > 0:
             for rows in (self.toe_offs, self.sides, self.stance, self.noise.latent):
                 del rows[:drop]
-            del self.noise.amplitude[:drop]
+            del self.noise.amplitude[:drop], self.noise.posture[:drop]
             self.forgotten += drop
         for contacts in self.contacts:
             old = sum(1 for c in contacts if c.toe_off < t - 3.0)
@@ -766,6 +784,12 @@ class GaitEngine:
         self.belt = BeltTrack(speed_ms, 1.0 / rate_hz, start - 3.0)
         self.rng = np.random.default_rng(seed)
         self.plan = GaitPlan(self.body, self.belt, self.rng, start, on_toe_off)
+        mixing = np.random.default_rng([seed, 0x5AFE])
+        factors = len(POSTURE_RMS)
+        self.synergy = {
+            name: mixing.normal(0.0, SYNERGY_RMS / math.sqrt(factors), size=(3, factors))
+            for name in skeleton.names
+        }
 
     # -- one chunk of frames ---------------------------------------------------------------
     def pose(self, t: FloatArray) -> Pose:
@@ -779,6 +803,7 @@ class GaitEngine:
         speed = self.belt.speed(t)
         psi = plan.phase(t)
         amp = plan.step_values(t, plan.noise.amplitude)
+        posture = plan.step_values(t, plan.noise.posture)
         drift = plan.wander(t)
         feet = [foot_path(body, plan, side, t, self.belt.distance) for side in (LEFT, RIGHT)]
 
@@ -801,19 +826,20 @@ class GaitEngine:
         )
 
         thorax_yaw = heading - 0.4 * pelvis_yaw
-        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7]
-        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll, lean)
+        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7] + posture[:, 0]
+        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll + posture[:, 1], lean)
         head_rot = _zxy(
-            heading + 0.1 * pelvis_yaw,
+            heading + 0.1 * pelvis_yaw + posture[:, 3],
             np.zeros_like(t),
-            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)),
+            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)) + posture[:, 2],
         )
 
         globals_: dict[str, Rotation] = {body.roles.pelvis: pelvis_rot}
         locals_: dict[str, Rotation] = {}
         self._trunk(globals_, locals_, pelvis_rot, thorax_rot, head_rot)
-        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp)
+        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp, posture[:, 4:6])
         self._legs(globals_, pelvis, pelvis_rot, feet)
+        self._synergies(globals_, locals_, posture / POSTURE_RMS)
         rotation = self._local_rotations(globals_, locals_, len(t))
 
         skeleton = body.skeleton
@@ -822,6 +848,29 @@ class GaitEngine:
             translation[:, body.index[body.roles.pelvis]] = pelvis
             return Pose(t, np.zeros((len(t), 3)), rotation, translation, speed)
         return Pose(t, pelvis, rotation, None, speed)
+
+    def _synergies(
+        self, globals_: dict[str, Rotation], locals_: dict[str, Rotation], factors: FloatArray
+    ) -> None:
+        """Small coordinated offsets on every joint the feet do not depend on."""
+        roles = self.body.roles
+        legs = {side.foot for side in (roles.left, roles.right)}
+        toes = {side.toe for side in (roles.left, roles.right)}
+        twist_only = {n for side in (roles.left, roles.right) for n in (side.thigh, side.shank)}
+        for name, mixing in self.synergy.items():
+            if name in legs or name == roles.pelvis:
+                continue
+            offset = factors @ mixing.T
+            if name in twist_only:  # about the segment's own axis: knee and ankle stay put
+                offset[:, :2] = 0.0
+                offset[:, 2] *= LEG_TWIST_RMS / SYNERGY_RMS
+            elif name in toes:  # roll about the toes' long axis: the tip barely moves
+                offset[:, 1:] = 0.0
+            change = Rotation.from_rotvec(offset)
+            if name in globals_:
+                globals_[name] = globals_[name] * change
+            elif name in locals_:
+                locals_[name] = locals_[name] * change
 
     def _reach_caps(
         self, pelvis: FloatArray, pelvis_rot: Rotation, feet: list[FootPath]
@@ -862,14 +911,15 @@ class GaitEngine:
         psi: FloatArray,
         speed: FloatArray,
         amp: FloatArray,
+        rest: FloatArray,
     ) -> None:
         roles = self.body.roles
         swing = (10.0 + 14.0 * (speed - 1.0)) * DEG
         two_pi = 2 * math.pi
-        for side, forward_at, k in ((roles.left, 0.88, 4), (roles.right, 0.38, 5)):
+        for i, (side, forward_at, k) in enumerate(((roles.left, 0.88, 4), (roles.right, 0.38, 5))):
             sign = 1.0 if side is roles.left else -1.0
             wave = np.cos(two_pi * (psi - forward_at))
-            pitch = 3.0 * DEG - swing * amp[:, k] * wave
+            pitch = 3.0 * DEG + rest[:, i] - swing * amp[:, k] * wave
             elbow = (15.0 + 12.0 * (speed - 0.5) * 0.5 * (1 + wave) * amp[:, 6]) * DEG
             upper = _zxy(thorax_yaw, np.full_like(psi, sign * 6.0 * DEG), pitch)
             globals_[side.upper_arm] = upper
