@@ -272,3 +272,19 @@ def test_a_scaled_template_walks_with_its_own_leg_length() -> None:
     short = synthesize(BeltSchedule.of((4, 10)), skeleton="vicon", seed=3).meta.extra["stages"][0]
     assert stage["cadence_spm"] < short["cadence_spm"]
     assert take.global_positions()[..., 2].min() > -0.01
+
+
+def test_every_rotating_joint_varies_from_stride_to_stride(walk: Take) -> None:
+    """At the same gait event, every channel of every joint with a rotation of its own
+    differs between strides (a PCA over steps sees structure everywhere, not just noise)."""
+    events = np.array(walk.meta.extra["toe_off_s"]["left"])
+    stage = walk.meta.extra["stages"][0]
+    events = events[(events > stage["start_s"]) & (events < stage["end_s"])]
+    frames = np.searchsorted(walk.time, events)
+    vectors = walk.rotation[frames, :, :3]  # w = cos(angle / 2) barely moves for small angles
+    for j, name in enumerate(walk.skeleton.names):
+        spread = vectors[:, j].std(axis=0)
+        big = np.abs(vectors[:, j]).mean(axis=0) > 1e-3  # components not zero by design
+        assert np.all(spread[big] > 1e-4), (name, spread)
+        if name not in ("LToe", "RToe"):  # toes: a hinge plus a small roll
+            assert big.sum() >= 3, name
