@@ -3,18 +3,20 @@ sequence of gait events, and poses solved from foot and pelvis trajectories.
 
 How a pose is made, per frame:
 
-1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, then rolls
-   over the ball of the foot (the toe joint), and whichever point it rolls over moves backwards
-   with the belt, so the stance foot moves at belt speed by construction. In swing, the ankle,
-   foot pitch and toe angle follow quintic Hermite curves that join the toe-off state to the next
-   heel-strike state with matching velocities, plus a clearance lift.
+1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, rolls over
+   the ball of the foot (the toe joint) and at last over the tips of the toes, and whichever
+   point it rolls over moves backwards with the belt, so the stance foot moves at belt speed by
+   construction. In swing, the ankle, foot pitch and toe angle follow quintic curves that join
+   the toe-off state to the next heel-strike state with matching velocities, plus a clearance
+   lift and a floor guard.
 2. The pelvis oscillates with the gait phase (vertical bounce, sway, rotation, obliquity, tilt)
    and is lowered smoothly where a leg would otherwise be too short to reach its foot.
 3. Each leg is solved by analytic two-link inverse kinematics (knee bending forward); trunk,
    head and arms follow phase-locked patterns whose amplitudes grow with speed.
 
-Everything random (step timing, foot placement, amplitudes, slow drifts) is drawn per step from
-one seeded generator, so the same seed gives the same motion.
+Everything random (step timing, foot placement, amplitudes, the slow wandering on the belt)
+comes from one seeded generator, drawn in a fixed order, so the same seed gives the same
+motion however the frames are requested (one take or chunk by chunk).
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ class Body:
     ankle_height: float
     ball: FloatArray  # toe joint in the foot frame
     heel: FloatArray  # heel contact point in the foot frame
-    tip: FloatArray  # toe tip (end site or end-effector joint) in the toe frame
+    tip: FloatArray  # toe tip (end site, end-effector joint or a virtual one) in the toe frame
     pelvis_height: float  # standing
 
     @property
@@ -118,6 +120,10 @@ def body_from(template: Template, skeleton: Skeleton) -> Body:
     ankle_height = pelvis_height + float(hip[2]) - thigh - shank
     heel = np.array([-0.35 * ball[0], 0.0, -ankle_height])
     tip = _tip_offset(skeleton, index[left.toe])
+    if np.linalg.norm(tip) < 1e-6:
+        # no toe tip in the skeleton (Bandai's End Sites are empty): the foot still rolls
+        # over real toes, so give the contact model a tip just above the floor
+        tip = np.array([0.6 * ball[0], 0.0, -(ankle_height + ball[2]) + 0.005])
     mirror = np.array([1.0, -1.0, 1.0])
     right_hip = off[index[roles.right.thigh]]
     if not np.allclose(right_hip * mirror, hip, atol=1e-3):
@@ -166,6 +172,7 @@ class BeltTrack:
         self.t0 = t0
         self._v: list[float] = [self._read(t0)]
         self._s: list[float] = [0.0]
+        self._first = 0  # grid index of _v[0] (older samples are forgotten in live use)
 
     def _read(self, t: float) -> float:
         v = float(self._speed(t))
@@ -173,29 +180,34 @@ class BeltTrack:
             raise WalkerError(f"belt speed must be a non-negative number, got {v}")
         return v
 
+    def _grid(self, n: int) -> FloatArray:
+        return self.t0 + (self._first + np.arange(n, dtype=np.float64)) * self.dt
+
+    def forget_before(self, t: float) -> None:
+        """Drop samples older than ``t`` (an endless stream must not grow without bound)."""
+        drop = math.floor((t - self.t0) / self.dt) - self._first
+        drop = min(drop, len(self._v) - 2)
+        if drop > 0:
+            del self._v[:drop], self._s[:drop]
+            self._first += drop
+
     def _extend(self, t: float) -> None:
-        need = math.ceil((t - self.t0) / self.dt) + 2
+        need = math.ceil((t - self.t0) / self.dt) + 2 - self._first
         while len(self._v) < need:
-            t_next = self.t0 + len(self._v) * self.dt
+            t_next = self.t0 + (self._first + len(self._v)) * self.dt
             v = self._read(t_next)
             self._s.append(self._s[-1] + 0.5 * (v + self._v[-1]) * self.dt)
             self._v.append(v)
 
-    @property
-    def known_until(self) -> float:
-        return self.t0 + (len(self._v) - 1) * self.dt
-
     def distance(self, t: FloatArray | float) -> FloatArray:
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         self._extend(float(t_arr.max()))
-        grid = self.t0 + np.arange(len(self._s)) * self.dt
-        return np.interp(t_arr, grid, np.asarray(self._s))
+        return np.interp(t_arr, self._grid(len(self._s)), np.asarray(self._s))
 
     def speed(self, t: FloatArray | float) -> FloatArray:
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         self._extend(float(t_arr.max()))
-        grid = self.t0 + np.arange(len(self._v)) * self.dt
-        return np.interp(t_arr, grid, np.asarray(self._v))
+        return np.interp(t_arr, self._grid(len(self._v)), np.asarray(self._v))
 
 
 # -- the plan ------------------------------------------------------------------------------
@@ -216,20 +228,57 @@ class Contact:
     flat_at: float  # share of stance when the foot is flat
     heel_rise_at: float  # share of stance when the heel starts to rise
     clearance: float  # extra ankle lift in the following swing
+    tip_roll_at: float = 1.0  # share of stance when the foot rolls onto the tip of the toes
+    toe_lift: float = 0.0  # toe segment pitch at toe-off (radians, rolling over the tip)
 
 
 @dataclass
 class StepNoise:
     """Per-step random factors, one row per toe-off."""
 
+    latent: list[FloatArray] = field(default_factory=list)  # TIMING, VIGOUR, LATERAL, PLACE
     amplitude: list[FloatArray] = field(default_factory=list)
-    drift: list[FloatArray] = field(default_factory=list)  # x, y, heading
+    posture: list[FloatArray] = field(default_factory=list)  # radians, see POSTURE_RMS
 
+
+# Step-to-step variation comes from a few latent factors (each AR(1) over steps, unit
+# variance), as a person's strides vary in a few coordinated ways rather than in every
+# parameter independently; each parameter adds a small independent residual on top.
+TIMING, VIGOUR, LATERAL, PLACE = range(4)
+LATENT_PERSISTENCE = 0.8  # stride fluctuations are persistent (Hausdorff et al. 1995)
+RESIDUAL = 0.15  # independent part of a parameter's variation, relative to its latent part
+# loadings of the per-frame amplitude channels (bounce, sway, pelvic rotation, obliquity,
+# left arm, right arm, elbow, lean) on the latent factors
+AMPLITUDE_LOADINGS = np.array(
+    [
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.5, 0.0, 0.0],
+    ]
+)
+
+
+# Slow posture changes (the subject relaxes, looks about, carries the arms differently): AR(1)
+# over steps with this persistence; RMS of trunk lean, trunk side bend, head pitch, head yaw,
+# and the resting angle of the left and right arm.
+POSTURE_PERSISTENCE = 0.95
+POSTURE_RMS = np.radians([0.8, 0.5, 1.5, 1.5, 2.0, 2.0])
+# The same slow factors also move every other joint a little about all three axes, through a
+# fixed random mixing per subject (coordinated, so they add few dimensions): RMS per axis.
+# The legs only twist about their own long axes, which leaves the feet where they are.
+SYNERGY_RMS = math.radians(0.6)
+LEG_TWIST_RMS = math.radians(1.0)
 
 # Typical values (radians, metres) around which the per-step draws scatter.
 STRIKE_PITCH = math.radians(18.0)
 TOE_OFF_PITCH = math.radians(40.0)  # at 1.1 m/s
 TOE_OUT = math.radians(6.0)
+TOE_LIFT = math.radians(30.0)
 STEP_WIDTH = 0.10
 STEP_TIME_CV = 0.018  # stride-time CV of healthy adults is 1.5-2.5 % (Hausdorff et al. 1995)
 AMPLITUDE_CV = 0.08
@@ -240,7 +289,7 @@ class GaitPlan:
 
     Steps run from one foot's toe-off to the other foot's toe-off (the paper's cut). The
     duration of each step follows the cadence relation at the belt speed when it starts, with
-    a seeded, slightly persistent (AR(1)) variation.
+    a seeded, persistent variation led by the latent timing factor.
     """
 
     def __init__(
@@ -259,9 +308,9 @@ class GaitPlan:
         self.sides: list[int] = [LEFT]
         self.stance: list[float] = [stance_fraction(float(belt.speed(start)[0]))]
         self.contacts: tuple[list[Contact], list[Contact]] = ([], [])
+        self.forgotten = 0  # toe-offs dropped from the front of the lists (live use)
         self.noise = StepNoise()
-        self._timing_state = 0.0
-        self._drift_state = np.zeros(3)
+        self.wander = Wander(rng)
         self._draw_step_noise()
         # the feet already on the belt when the plan starts
         self._add_toe_off()
@@ -276,18 +325,17 @@ class GaitPlan:
 
     def _step_time(self, speed: float) -> float:
         cadence = cadence_steps_per_min(max(speed, 0.05), self.body.leg)
-        phi = 0.3
-        self._timing_state = phi * self._timing_state + math.sqrt(1 - phi**2) * float(
-            self.rng.normal(0.0, STEP_TIME_CV / math.sqrt(2))
-        )
-        return 60.0 / cadence * (1.0 + self._timing_state)
+        timing = float(self.noise.latent[-1][TIMING]) + RESIDUAL * float(self.rng.normal())
+        # a step is half a stride: its CV is the stride CV times sqrt(2) for independent halves
+        return 60.0 / cadence * (1.0 + STEP_TIME_CV * timing)
 
     def _add_toe_off(self) -> None:
         last = self.toe_offs[-1]
         speed = float(self.belt.speed(last)[0])
         self.toe_offs.append(last + self._step_time(speed))
         self.sides.append(1 - self.sides[-1])
-        self.stance.append(stance_fraction(speed) + float(self.rng.normal(0.0, 0.004)))
+        timing = float(self.noise.latent[-1][TIMING])
+        self.stance.append(stance_fraction(speed) + 0.004 * (timing + RESIDUAL * self.rng.normal()))
         self._draw_step_noise()
         # the belt controller hears of the step first: a ramp starting now must be known
         # before the belt's future is sampled for the next foot placement
@@ -298,14 +346,18 @@ class GaitPlan:
             self._add_contact(n - 2)
 
     def _draw_step_noise(self) -> None:
-        self.noise.amplitude.append(1.0 + self.rng.normal(0.0, AMPLITUDE_CV, size=8))
-        # slow wandering on the belt: Ornstein-Uhlenbeck per step (x, y metres; heading rad)
-        theta = 0.15
-        scale = np.array([0.03, 0.012, math.radians(1.5)])
-        self._drift_state = (1 - theta) * self._drift_state + math.sqrt(
-            2 * theta
-        ) * scale * self.rng.normal(size=3)
-        self.noise.drift.append(self._drift_state.copy())
+        phi = LATENT_PERSISTENCE
+        previous = self.noise.latent[-1] if self.noise.latent else np.zeros(4)
+        latent = phi * previous + math.sqrt(1 - phi**2) * self.rng.normal(size=4)
+        self.noise.latent.append(latent)
+        residual = RESIDUAL * self.rng.normal(size=len(AMPLITUDE_LOADINGS))
+        self.noise.amplitude.append(1.0 + AMPLITUDE_CV * (AMPLITUDE_LOADINGS @ latent + residual))
+        rho = POSTURE_PERSISTENCE
+        before = self.noise.posture[-1] if self.noise.posture else np.zeros(len(POSTURE_RMS))
+        posture = rho * before + math.sqrt(1 - rho**2) * POSTURE_RMS * self.rng.normal(
+            size=len(POSTURE_RMS)
+        )
+        self.noise.posture.append(posture)
 
     # -- contacts --------------------------------------------------------------------------
     def _add_contact(self, n: int) -> None:
@@ -314,34 +366,41 @@ class GaitPlan:
         stance = self.stance[n]
         strike = tau + (1.0 - stance) * (tau_end - tau)
         self.contacts[self.sides[n]].append(
-            self._contact(self.sides[n], strike, tau_end, n, drift_step=n + 1)
+            self._contact(self.sides[n], strike, tau_end, step=n + 1)
         )
 
-    def _contact(
-        self, side: int, strike: float, toe_off: float, n: int, drift_step: int
-    ) -> Contact:
+    def _contact(self, side: int, strike: float, toe_off: float, step: int) -> Contact:
+        """A contact whose variation follows the latent factors of step ``step``."""
         rng = self.rng
         sign = 1.0 if side == LEFT else -1.0
         speed = float(self.belt.speed(strike)[0])
         # a faster walk pushes off harder: more heel rise at toe-off
         push = TOE_OFF_PITCH + math.radians(12.0) * (speed - 1.1)
-        strike_pitch = STRIKE_PITCH * (1 + 0.1 * float(rng.normal()))
-        toe_off_pitch = push * (1 + 0.08 * float(rng.normal()))
-        drift = self.noise.drift[min(drift_step, len(self.noise.drift) - 1)]
+        drift = self.wander(np.array([strike]))[0]
+        latent = self.noise.latent[min(step, len(self.noise.latent) - 1)]
+
+        def vary(factor: int, spread: float) -> float:
+            """1 + a relative variation led by one latent factor."""
+            return 1.0 + spread * (float(latent[factor]) + RESIDUAL * float(rng.normal()))
+
+        strike_pitch = STRIKE_PITCH * vary(VIGOUR, 0.08)
+        toe_off_pitch = push * vary(VIGOUR, 0.06)
         contact = Contact(
             side=side,
             strike=strike,
             toe_off=toe_off,
             belt_constant=0.0,
-            y=float(drift[1]) + sign * (STEP_WIDTH / 2 * (1 + 0.12 * float(rng.normal()))),
-            yaw=sign * (TOE_OUT + math.radians(1.5) * float(rng.normal())),
+            y=float(drift[1]) + sign * STEP_WIDTH / 2 * vary(LATERAL, 0.12),
+            yaw=sign * TOE_OUT * vary(LATERAL, 0.2),
             strike_pitch=strike_pitch,
             toe_off_pitch=toe_off_pitch,
-            flat_at=float(np.clip(0.16 + 0.015 * rng.normal(), 0.1, 0.22)),
-            heel_rise_at=float(np.clip(0.5 + 0.02 * rng.normal(), 0.4, 0.6)),
-            clearance=0.025 * (1 + 0.12 * float(rng.normal())),
+            flat_at=float(np.clip(0.16 * vary(TIMING, 0.08), 0.1, 0.22)),
+            heel_rise_at=float(np.clip(0.55 * vary(TIMING, 0.04), 0.45, 0.65)),
+            clearance=0.025 * vary(VIGOUR, 0.1),
+            tip_roll_at=float(np.clip(0.86 * vary(TIMING, 0.02), 0.8, 0.92)),
+            toe_lift=TOE_LIFT * vary(VIGOUR, 0.1),
         )
-        heel_x = self._placement(contact) + 0.012 * float(rng.normal())
+        heel_x = self._placement(contact) + 0.012 * (vary(PLACE, 1.0) - 1.0)
         strike_belt = float(self.belt.distance(strike)[0])
         contact.belt_constant = strike_belt + heel_x + float(drift[0])
         return contact
@@ -364,19 +423,33 @@ class GaitPlan:
         """Contacts in progress at the start: the right foot is on the belt until toe-off 1
         and the left foot lands before it, so both stance lists start before the plan."""
         t0, t1 = self.toe_offs[0], self.toe_offs[1]
-        step = t1 - t0
-        stance = self.stance[0]
-        right_strike = t1 - stance * 2 * step
-        left_prev = self._contact(LEFT, t0 - stance * 2 * step, t0, 0, drift_step=0)
-        right = self._contact(RIGHT, right_strike, t1, 0, drift_step=0)
+        stance_time = self.stance[0] * 2 * (t1 - t0)
+        right_strike = t1 - stance_time
+        left_prev = self._contact(LEFT, t0 - stance_time, t0, step=0)
+        right = self._contact(RIGHT, right_strike, t1, step=0)
         self.contacts[LEFT].insert(0, left_prev)
         self.contacts[RIGHT].insert(0, right)
+
+    def forget_before(self, t: float) -> None:
+        """Drop events, contacts and step factors that ended well before ``t``."""
+        keep_from = int(np.searchsorted(self.toe_offs, t - 3.0))
+        drop = min(keep_from, len(self.toe_offs) - 8)
+        if drop > 0:
+            for rows in (self.toe_offs, self.sides, self.stance, self.noise.latent):
+                del rows[:drop]
+            del self.noise.amplitude[:drop], self.noise.posture[:drop]
+            self.forgotten += drop
+        for contacts in self.contacts:
+            old = sum(1 for c in contacts if c.toe_off < t - 3.0)
+            del contacts[: min(old, len(contacts) - 3)]
 
     # -- phase -----------------------------------------------------------------------------
     def phase(self, t: FloatArray) -> FloatArray:
         """Left-foot gait phase: an integer at every left toe-off, +1 per stride."""
         times = np.asarray(self.toe_offs)
-        values = 0.5 * np.arange(len(times))  # plan starts with a left toe-off
+        values = 0.5 * (
+            self.forgotten + np.arange(len(times))
+        )  # the plan starts with a left toe-off
         return PchipInterpolator(times, values, extrapolate=True)(t)
 
     def step_values(self, t: FloatArray, rows: list[FloatArray]) -> FloatArray:
@@ -384,6 +457,26 @@ class GaitPlan:
         times = np.asarray(self.toe_offs)
         data = np.asarray(rows[: len(times)])
         return PchipInterpolator(times, data, axis=0, extrapolate=True)(t)
+
+
+class Wander:
+    """Slow wandering of the subject on the belt: fore-aft and sideways position (m) and
+    heading (rad), each a sum of a few slow sinusoids (periods 12-50 s) with random phases.
+    Smooth at every time scale a step can see, as a person drifting on a treadmill is."""
+
+    RMS = np.array([0.025, 0.010, math.radians(1.0)])
+    COMPONENTS = 3
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        shape = (3, self.COMPONENTS)
+        self.frequency = 1.0 / rng.uniform(12.0, 50.0, size=shape)
+        self.phase = rng.uniform(0.0, 2 * math.pi, size=shape)
+        self.amplitude = (self.RMS * math.sqrt(2.0 / self.COMPONENTS))[:, None] * np.ones(shape)
+
+    def __call__(self, t: FloatArray) -> FloatArray:
+        """(N, 3): x, y, heading at times ``t``."""
+        angle = 2 * math.pi * t[:, None, None] * self.frequency + self.phase
+        return (self.amplitude * np.sin(angle)).sum(axis=2)
 
 
 def _rotate_y(v: FloatArray, angle: float) -> FloatArray:
@@ -416,17 +509,25 @@ def stance_state(
     heel_roll = 1.0 - _smoothstep(u / contact.flat_at)
     toe_roll = np.clip((u - contact.heel_rise_at) / (1.0 - contact.heel_rise_at), 0.0, 1.0)
     # toes up on the heel, flat, then the heel rises faster and faster until toe-off
-    pitch = -contact.strike_pitch * heel_roll + contact.toe_off_pitch * toe_roll**1.6
+    pitch = -contact.strike_pitch * heel_roll + contact.toe_off_pitch * toe_roll**2.2
     heel_x = contact.belt_constant - distance
     yaw_rot = Rotation.from_rotvec([0.0, 0.0, contact.yaw])
     flat_heel = np.stack([heel_x, np.full_like(t, contact.y), np.zeros_like(t)], axis=1)
     on_ball = pitch > 0
     pivot_local = np.where(on_ball[:, None], body.ball, body.heel)
     pivot_world = flat_heel + yaw_rot.apply(pivot_local - body.heel)
-    foot_rot = foot_rotation(np.full_like(t, contact.yaw), pitch)
+    yaw = np.full_like(t, contact.yaw)
+    foot_rot = foot_rotation(yaw, pitch)
+    # last, the foot rolls over the tip of the toes: the toe segment pitches about its tip,
+    # which stays on the belt, and lifts the ball of the foot before toe-off
+    tip_roll = np.clip((u - contact.tip_roll_at) / (1.0 - contact.tip_roll_at), 0.0, 1.0)
+    toe_pitch = contact.toe_lift * tip_roll**2
+    tip_world = flat_heel + yaw_rot.apply(body.ball + body.tip - body.heel)
+    ball_world = tip_world - foot_rotation(yaw, toe_pitch).apply(body.tip)
+    pivot_world = np.where((toe_pitch > 0)[:, None], ball_world, pivot_world)
     ankle = pivot_world - foot_rot.apply(pivot_local)
-    toe = np.where(on_ball, -pitch, 0.0)
-    return ankle, pitch, toe, np.full_like(t, contact.yaw)
+    toe = np.where(on_ball, toe_pitch - pitch, 0.0)
+    return ankle, pitch, toe, yaw
 
 
 def foot_rotation(yaw: FloatArray, pitch: FloatArray) -> Rotation:
@@ -509,7 +610,8 @@ def _state_vector(
 LIFT_PEAK = (3 / 8) ** 3 * (5 / 8) ** 5
 SWING_PUSH_MS2 = 40.0  # forward acceleration of the foot right after toe-off
 SWING_CATCH_MS2 = 30.0  # backward acceleration of the foot as it lands (swing retraction)
-SWING_SETTLE_S = 0.06  # the foot's rise and pitch rate decay over about this time
+SWING_SETTLE_S = 0.03  # the foot's rise slows over about this time after toe-off
+PITCH_SETTLE_S = 0.012  # and its push-off rotation stops within about this time
 
 
 def _swing(
@@ -536,7 +638,7 @@ def _swing(
     scale = duration**2
     state = _hermite5(u, s0, d0 * duration, a0 * scale, s1, d1 * duration, a1 * scale)
     state[:, 2] += leaving.clearance * u**3 * (1 - u) ** 5 / LIFT_PEAK
-    state[:, 3] = _swing_pitch(u, s0[3], d0[3] * duration, s1[3], d1[3] * duration)
+    state[:, 3] = _swing_pitch(u, s0[3], d0[3] * duration, s1[3], d1[3] * duration, duration)
     # the toes straighten during the first 40 % of swing rather than over all of it
     toe_u = np.clip(u / 0.4, 0.0, 1.0)
     state[:, 4] = s0[4] * (1 - _smoothstep(toe_u))
@@ -544,28 +646,34 @@ def _swing(
     return state[:, :3], state[:, 3], state[:, 4], state[:, 5]
 
 
-def _swing_pitch(u: FloatArray, p0: float, v0: float, p1: float, v1: float) -> FloatArray:
-    """Foot pitch in swing: back to neutral by mid-swing (the ankle dorsiflexes early, which
-    is what keeps the toes off the belt), then toes up for the heel strike."""
+def _swing_pitch(
+    u: FloatArray, p0: float, v0: float, p1: float, v1: float, duration: float
+) -> FloatArray:
+    """Foot pitch in swing (u-velocities ``v0``, ``v1``): back to neutral at ``PITCH_NEUTRAL_AT``
+    of the swing (the ankle dorsiflexes early, which keeps the toes off the belt), then toes
+    up for the heel strike."""
     one = np.ones(1)
-    mid_rate = (p1 - 0.0) / 0.5  # u-rate through neutral towards the strike angle
-    first = u < 0.5
+    via = PITCH_NEUTRAL_AT
+    mid_rate = p1 / (1.0 - via)  # u-rate through neutral towards the strike angle
+    a0 = -v0 * duration / PITCH_SETTLE_S  # the push-off rotation dies out quickly
+    first = u < via
     out = np.empty_like(u)
-    a0 = -v0 / (SWING_SETTLE_S * 2.0)
     out[first] = _hermite5(
-        u[first] / 0.5, p0 * one, v0 * 0.5 * one, a0 * one, 0.0 * one, mid_rate * 0.5 * one
+        u[first] / via, p0 * one, v0 * via * one, a0 * via**2 * one, 0.0 * one, mid_rate * via * one
     )[:, 0]
+    rest = 1.0 - via
     out[~first] = _hermite5(
-        (u[~first] - 0.5) / 0.5,
+        (u[~first] - via) / rest,
         0.0 * one,
-        mid_rate * 0.5 * one,
+        mid_rate * rest * one,
         0.0 * one,
         p1 * one,
-        v1 * 0.5 * one,
+        v1 * rest * one,
     )[:, 0]
     return out
 
 
+PITCH_NEUTRAL_AT = 0.5
 FLOOR_MARGIN = 0.006  # metres: the lowest point of a swinging foot stays about this high
 
 
@@ -668,23 +776,35 @@ class GaitEngine:
         *,
         start: float = -3.0,
         on_toe_off: Callable[[float, int], None] | None = None,
+        forget: bool = False,
     ) -> None:
         self.body = body_from(template, skeleton)
+        self.forget = forget  # live streams drop the past; a take keeps it for its ground truth
         self.rate_hz = rate_hz
         self.belt = BeltTrack(speed_ms, 1.0 / rate_hz, start - 3.0)
         self.rng = np.random.default_rng(seed)
         self.plan = GaitPlan(self.body, self.belt, self.rng, start, on_toe_off)
+        mixing = np.random.default_rng([seed, 0x5AFE])
+        factors = len(POSTURE_RMS)
+        self.synergy = {
+            name: mixing.normal(0.0, SYNERGY_RMS / math.sqrt(factors), size=(3, factors))
+            for name in skeleton.names
+        }
 
     # -- one chunk of frames ---------------------------------------------------------------
     def pose(self, t: FloatArray) -> Pose:
         """Poses at times ``t`` (ascending; later calls must not go back in time)."""
         t = np.asarray(t, dtype=np.float64)
         body, plan = self.body, self.plan
+        if self.forget:
+            plan.forget_before(float(t[0]))
+            self.belt.forget_before(float(t[0]) - 4.0)
         plan.extend_until(float(t[-1]) + 0.5)
         speed = self.belt.speed(t)
         psi = plan.phase(t)
         amp = plan.step_values(t, plan.noise.amplitude)
-        drift = plan.step_values(t, plan.noise.drift)
+        posture = plan.step_values(t, plan.noise.posture)
+        drift = plan.wander(t)
         feet = [foot_path(body, plan, side, t, self.belt.distance) for side in (LEFT, RIGHT)]
 
         heading = drift[:, 2]
@@ -706,19 +826,20 @@ class GaitEngine:
         )
 
         thorax_yaw = heading - 0.4 * pelvis_yaw
-        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7]
-        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll, lean)
+        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7] + posture[:, 0]
+        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll + posture[:, 1], lean)
         head_rot = _zxy(
-            heading + 0.1 * pelvis_yaw,
+            heading + 0.1 * pelvis_yaw + posture[:, 3],
             np.zeros_like(t),
-            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)),
+            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)) + posture[:, 2],
         )
 
         globals_: dict[str, Rotation] = {body.roles.pelvis: pelvis_rot}
         locals_: dict[str, Rotation] = {}
         self._trunk(globals_, locals_, pelvis_rot, thorax_rot, head_rot)
-        self._arms(globals_, thorax_yaw, psi, speed, amp)
+        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp, posture[:, 4:6])
         self._legs(globals_, pelvis, pelvis_rot, feet)
+        self._synergies(globals_, locals_, posture / POSTURE_RMS)
         rotation = self._local_rotations(globals_, locals_, len(t))
 
         skeleton = body.skeleton
@@ -727,6 +848,29 @@ class GaitEngine:
             translation[:, body.index[body.roles.pelvis]] = pelvis
             return Pose(t, np.zeros((len(t), 3)), rotation, translation, speed)
         return Pose(t, pelvis, rotation, None, speed)
+
+    def _synergies(
+        self, globals_: dict[str, Rotation], locals_: dict[str, Rotation], factors: FloatArray
+    ) -> None:
+        """Small coordinated offsets on every joint the feet do not depend on."""
+        roles = self.body.roles
+        legs = {side.foot for side in (roles.left, roles.right)}
+        toes = {side.toe for side in (roles.left, roles.right)}
+        twist_only = {n for side in (roles.left, roles.right) for n in (side.thigh, side.shank)}
+        for name, mixing in self.synergy.items():
+            if name in legs or name == roles.pelvis:
+                continue
+            offset = factors @ mixing.T
+            if name in twist_only:  # about the segment's own axis: knee and ankle stay put
+                offset[:, :2] = 0.0
+                offset[:, 2] *= LEG_TWIST_RMS / SYNERGY_RMS
+            elif name in toes:  # roll about the toes' long axis: the tip barely moves
+                offset[:, 1:] = 0.0
+            change = Rotation.from_rotvec(offset)
+            if name in globals_:
+                globals_[name] = globals_[name] * change
+            elif name in locals_:
+                locals_[name] = locals_[name] * change
 
     def _reach_caps(
         self, pelvis: FloatArray, pelvis_rot: Rotation, feet: list[FootPath]
@@ -762,22 +906,31 @@ class GaitEngine:
     def _arms(
         self,
         globals_: dict[str, Rotation],
+        locals_: dict[str, Rotation],
         thorax_yaw: FloatArray,
         psi: FloatArray,
         speed: FloatArray,
         amp: FloatArray,
+        rest: FloatArray,
     ) -> None:
         roles = self.body.roles
         swing = (10.0 + 14.0 * (speed - 1.0)) * DEG
         two_pi = 2 * math.pi
-        for side, forward_at, k in ((roles.left, 0.88, 4), (roles.right, 0.38, 5)):
+        for i, (side, forward_at, k) in enumerate(((roles.left, 0.88, 4), (roles.right, 0.38, 5))):
             sign = 1.0 if side is roles.left else -1.0
             wave = np.cos(two_pi * (psi - forward_at))
-            pitch = 3.0 * DEG - swing * amp[:, k] * wave
+            pitch = 3.0 * DEG + rest[:, i] - swing * amp[:, k] * wave
             elbow = (15.0 + 12.0 * (speed - 0.5) * 0.5 * (1 + wave) * amp[:, 6]) * DEG
             upper = _zxy(thorax_yaw, np.full_like(psi, sign * 6.0 * DEG), pitch)
             globals_[side.upper_arm] = upper
             globals_[side.forearm] = upper * _ry(-elbow)
+            # the shoulder girdle rides along with the arm (a little elevation and
+            # protraction), and the wrist flexes a little more as the arm swings forward
+            girdle = np.stack(
+                [sign * 2.0 * DEG * wave, np.zeros_like(psi), sign * 3.0 * DEG * wave], 1
+            )
+            locals_[side.clavicle] = Rotation.from_rotvec(girdle)
+            locals_[side.hand] = _ry(-(8.0 + 4.0 * wave) * DEG)
 
     def _legs(
         self,
