@@ -18,7 +18,6 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation, Slerp
 
 from .skeleton import Skeleton
 from .skeletons import WalkerError
@@ -228,6 +227,8 @@ class Degrader:
             rms = math.radians(p.rotation_jitter_deg) / math.sqrt(3)
             vec = self._noise(count, (n_joints, 3), self._noise_rot, rms)
             vec[:, self.fixed] = 0.0
+            from scipy.spatial.transform import Rotation
+
             flat = Rotation.from_quat(rotation.reshape(-1, 4)) * Rotation.from_rotvec(
                 vec.reshape(-1, 3)
             )
@@ -403,6 +404,8 @@ def _descendant_masks(skeleton: Skeleton) -> BoolArray:
 
 def _fill_rotation_gaps(rotation: FloatArray, time: FloatArray) -> FloatArray:
     """Slerp each joint across its NaN runs (held at the ends of the take)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     out = rotation.copy()
     for j in range(rotation.shape[1]):
         missing = np.isnan(rotation[:, j, 0])

@@ -1,4 +1,7 @@
-"""The ``mocapbench`` command. Each command group lives in a module of its own beside this one.
+"""The ``mocapbench`` command. Each command group lives in a module of its own beside this one
+(``*_commands.py``, found and imported at start). Every command pays for every module's
+imports, so a module imports what is heavy (the walker, scipy, matplotlib, hardware
+libraries) inside the command that needs it.
 
 A user error (a ``MocapbenchError``) prints one clear line and exits with status 2; only a bug
 shows a traceback.

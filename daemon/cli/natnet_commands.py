@@ -15,7 +15,8 @@ from mocapbench.adapters.mocap.natnet.emulator import (
     NatNetEmulator,
 )
 from mocapbench.motion import MocapbenchError
-from mocapbench.motion.walker import profile_names, skeleton_names, skeleton_template, stream_frames
+from mocapbench.motion.degrade import profile_names
+from mocapbench.motion.skeletons import skeleton_names
 
 from . import emulate_app, err_console
 
@@ -51,6 +52,8 @@ def emulate_natnet(
     version = Version.parse(bitstream)
     if version not in SUPPORTED_BITSTREAMS:
         raise MocapbenchError(f"--bitstream must be one of {BITSTREAM_CHOICES}, got {bitstream}")
+    from mocapbench.motion.walker import skeleton_template, stream_frames  # (imports scipy)
+
     # the walker raises its own MocapbenchError for an unknown skeleton or profile
     frames = stream_frames(speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile)
     emulator = NatNetEmulator(

@@ -12,14 +12,8 @@ import typer
 from mocapbench.daemon.cli import app
 from mocapbench.motion import MocapbenchError, Take
 from mocapbench.motion.bvh import write_bvh
-from mocapbench.motion.walker import (
-    BeltSchedule,
-    Stage,
-    degradation_profile,
-    profile_names,
-    skeleton_names,
-    synthesize,
-)
+from mocapbench.motion.degrade import profile_names
+from mocapbench.motion.skeletons import skeleton_names
 
 
 @app.command("synth")
@@ -61,6 +55,8 @@ def synth(
     ramps between stages. NPZ holds the take's arrays plus the ground truth (stages, toe-off
     and heel-strike times) as JSON in ``meta``.
     """
+    from mocapbench.motion.walker import BeltSchedule, Stage, degradation_profile, synthesize
+
     suffix = output.suffix.lower()
     if suffix not in (".bvh", ".npz"):
         raise MocapbenchError(f"output must end in .bvh or .npz, not {output.name!r}")
