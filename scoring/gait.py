@@ -116,8 +116,9 @@ def progression_axis(points: dict[str, FloatArray]) -> FloatArray:
     if np.linalg.norm(travel) > 1.0:
         return travel / np.linalg.norm(travel)
     motion = np.vstack([np.diff(np.nan_to_num(points[f"{s}_foot"][:, :2]), axis=0) for s in SIDES])
-    _, _, vt = np.linalg.svd(motion - motion.mean(axis=0), full_matrices=False)
-    axis = vt[0]
+    centred = motion - motion.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)  # 2x2: principal axis of the motion
+    axis = vectors[:, -1]
     pointing = np.nanmean(
         np.vstack([points[f"{s}_toe"][:, :2] - points[f"{s}_foot"][:, :2] for s in SIDES]), axis=0
     )

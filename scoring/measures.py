@@ -72,8 +72,10 @@ def standardise(matrix: FloatArray, min_std: float) -> tuple[FloatArray, int]:
 
 def pca_efficiency(matrix: FloatArray, params: ScoringParameters) -> PCAResult:
     scaled, dropped = standardise(matrix, params.near_constant_std)
-    singular = np.linalg.svd(scaled, compute_uv=False)
-    variance = singular**2
+    # variances along the components = eigenvalues of the steps' Gram matrix (n_steps^2, far
+    # smaller than the thousands of columns), the squared singular values of ``scaled``
+    gram = scaled @ scaled.T
+    variance = np.clip(np.linalg.eigvalsh(gram)[::-1], 0.0, None)
     ratio = variance / variance.sum() if variance.sum() > 0 else np.zeros_like(variance)
     cumulative = np.cumsum(ratio)
     needed = {
