@@ -18,8 +18,6 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
-from scipy.spatial.transform import Rotation, Slerp
 
 from .skeleton import Skeleton
 from .skeletons import WalkerError
@@ -79,8 +77,8 @@ _PROFILES = {
     "art": DegradationProfile(
         "art",
         250.0,
-        position_jitter_mm=0.2,
-        rotation_jitter_deg=0.15,
+        position_jitter_mm=0.1,
+        rotation_jitter_deg=0.07,
         lowpass_hz=12.0,
         occlusion_rate_hz=0.003,
         occlusion_mean_s=0.08,
@@ -92,7 +90,7 @@ _PROFILES = {
         "vicon",
         150.0,
         position_jitter_mm=0.3,
-        rotation_jitter_deg=0.2,
+        rotation_jitter_deg=0.25,
         lowpass_hz=10.0,
         occlusion_rate_hz=0.006,
         occlusion_mean_s=0.1,
@@ -229,6 +227,8 @@ class Degrader:
             rms = math.radians(p.rotation_jitter_deg) / math.sqrt(3)
             vec = self._noise(count, (n_joints, 3), self._noise_rot, rms)
             vec[:, self.fixed] = 0.0
+            from scipy.spatial.transform import Rotation
+
             flat = Rotation.from_quat(rotation.reshape(-1, 4)) * Rotation.from_rotvec(
                 vec.reshape(-1, 3)
             )
@@ -237,6 +237,9 @@ class Degrader:
         return root, rotation, translation
 
     def _filter(self, data: FloatArray, key: str, live: bool) -> FloatArray:
+        # scipy.signal costs about a second to import: only profiles that smooth pay for it
+        from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
+
         p = self.profile
         nyquist = 0.5 / self.dt
         if p.lowpass_hz <= 0 or p.lowpass_hz >= nyquist:
@@ -401,6 +404,8 @@ def _descendant_masks(skeleton: Skeleton) -> BoolArray:
 
 def _fill_rotation_gaps(rotation: FloatArray, time: FloatArray) -> FloatArray:
     """Slerp each joint across its NaN runs (held at the ends of the take)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     out = rotation.copy()
     for j in range(rotation.shape[1]):
         missing = np.isnan(rotation[:, j, 0])

@@ -3,18 +3,20 @@ sequence of gait events, and poses solved from foot and pelvis trajectories.
 
 How a pose is made, per frame:
 
-1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, then rolls
-   over the ball of the foot (the toe joint), and whichever point it rolls over moves backwards
-   with the belt, so the stance foot moves at belt speed by construction. In swing, the ankle,
-   foot pitch and toe angle follow quintic Hermite curves that join the toe-off state to the next
-   heel-strike state with matching velocities, plus a clearance lift.
+1. Each foot's path comes first. In stance the foot rolls over its heel, lies flat, rolls over
+   the ball of the foot (the toe joint) and at last over the tips of the toes, and whichever
+   point it rolls over moves backwards with the belt, so the stance foot moves at belt speed by
+   construction. In swing, the ankle, foot pitch and toe angle follow quintic curves that join
+   the toe-off state to the next heel-strike state with matching velocities, plus a clearance
+   lift and a floor guard.
 2. The pelvis oscillates with the gait phase (vertical bounce, sway, rotation, obliquity, tilt)
    and is lowered smoothly where a leg would otherwise be too short to reach its foot.
 3. Each leg is solved by analytic two-link inverse kinematics (knee bending forward); trunk,
    head and arms follow phase-locked patterns whose amplitudes grow with speed.
 
-Everything random (step timing, foot placement, amplitudes, slow drifts) is drawn per step from
-one seeded generator, so the same seed gives the same motion.
+Everything random (step timing, foot placement, amplitudes, the slow wandering on the belt)
+comes from one seeded generator, drawn in a fixed order, so the same seed gives the same
+motion however the frames are requested (one take or chunk by chunk).
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ class Body:
     ankle_height: float
     ball: FloatArray  # toe joint in the foot frame
     heel: FloatArray  # heel contact point in the foot frame
-    tip: FloatArray  # toe tip (end site or end-effector joint) in the toe frame
+    tip: FloatArray  # toe tip (end site, end-effector joint or a virtual one) in the toe frame
     pelvis_height: float  # standing
 
     @property
@@ -118,6 +120,10 @@ def body_from(template: Template, skeleton: Skeleton) -> Body:
     ankle_height = pelvis_height + float(hip[2]) - thigh - shank
     heel = np.array([-0.35 * ball[0], 0.0, -ankle_height])
     tip = _tip_offset(skeleton, index[left.toe])
+    if np.linalg.norm(tip) < 1e-6:
+        # no toe tip in the skeleton (Bandai's End Sites are empty): the foot still rolls
+        # over real toes, so give the contact model a tip just above the floor
+        tip = np.array([0.6 * ball[0], 0.0, -(ankle_height + ball[2]) + 0.005])
     mirror = np.array([1.0, -1.0, 1.0])
     right_hip = off[index[roles.right.thigh]]
     if not np.allclose(right_hip * mirror, hip, atol=1e-3):
@@ -222,6 +228,8 @@ class Contact:
     flat_at: float  # share of stance when the foot is flat
     heel_rise_at: float  # share of stance when the heel starts to rise
     clearance: float  # extra ankle lift in the following swing
+    tip_roll_at: float = 1.0  # share of stance when the foot rolls onto the tip of the toes
+    toe_lift: float = 0.0  # toe segment pitch at toe-off (radians, rolling over the tip)
 
 
 @dataclass
@@ -230,6 +238,7 @@ class StepNoise:
 
     latent: list[FloatArray] = field(default_factory=list)  # TIMING, VIGOUR, LATERAL, PLACE
     amplitude: list[FloatArray] = field(default_factory=list)
+    posture: list[FloatArray] = field(default_factory=list)  # radians, see POSTURE_RMS
 
 
 # Step-to-step variation comes from a few latent factors (each AR(1) over steps, unit
@@ -254,10 +263,22 @@ AMPLITUDE_LOADINGS = np.array(
 )
 
 
+# Slow posture changes (the subject relaxes, looks about, carries the arms differently): AR(1)
+# over steps with this persistence; RMS of trunk lean, trunk side bend, head pitch, head yaw,
+# and the resting angle of the left and right arm.
+POSTURE_PERSISTENCE = 0.95
+POSTURE_RMS = np.radians([0.8, 0.5, 1.5, 1.5, 2.0, 2.0])
+# The same slow factors also move every other joint a little about all three axes, through a
+# fixed random mixing per subject (coordinated, so they add few dimensions): RMS per axis.
+# The legs only twist about their own long axes, which leaves the feet where they are.
+SYNERGY_RMS = math.radians(0.6)
+LEG_TWIST_RMS = math.radians(1.0)
+
 # Typical values (radians, metres) around which the per-step draws scatter.
 STRIKE_PITCH = math.radians(18.0)
 TOE_OFF_PITCH = math.radians(40.0)  # at 1.1 m/s
 TOE_OUT = math.radians(6.0)
+TOE_LIFT = math.radians(30.0)
 STEP_WIDTH = 0.10
 STEP_TIME_CV = 0.018  # stride-time CV of healthy adults is 1.5-2.5 % (Hausdorff et al. 1995)
 AMPLITUDE_CV = 0.08
@@ -268,7 +289,7 @@ class GaitPlan:
 
     Steps run from one foot's toe-off to the other foot's toe-off (the paper's cut). The
     duration of each step follows the cadence relation at the belt speed when it starts, with
-    a seeded, slightly persistent (AR(1)) variation.
+    a seeded, persistent variation led by the latent timing factor.
     """
 
     def __init__(
@@ -331,6 +352,12 @@ class GaitPlan:
         self.noise.latent.append(latent)
         residual = RESIDUAL * self.rng.normal(size=len(AMPLITUDE_LOADINGS))
         self.noise.amplitude.append(1.0 + AMPLITUDE_CV * (AMPLITUDE_LOADINGS @ latent + residual))
+        rho = POSTURE_PERSISTENCE
+        before = self.noise.posture[-1] if self.noise.posture else np.zeros(len(POSTURE_RMS))
+        posture = rho * before + math.sqrt(1 - rho**2) * POSTURE_RMS * self.rng.normal(
+            size=len(POSTURE_RMS)
+        )
+        self.noise.posture.append(posture)
 
     # -- contacts --------------------------------------------------------------------------
     def _add_contact(self, n: int) -> None:
@@ -339,19 +366,18 @@ class GaitPlan:
         stance = self.stance[n]
         strike = tau + (1.0 - stance) * (tau_end - tau)
         self.contacts[self.sides[n]].append(
-            self._contact(self.sides[n], strike, tau_end, n, drift_step=n + 1)
+            self._contact(self.sides[n], strike, tau_end, step=n + 1)
         )
 
-    def _contact(
-        self, side: int, strike: float, toe_off: float, n: int, drift_step: int
-    ) -> Contact:
+    def _contact(self, side: int, strike: float, toe_off: float, step: int) -> Contact:
+        """A contact whose variation follows the latent factors of step ``step``."""
         rng = self.rng
         sign = 1.0 if side == LEFT else -1.0
         speed = float(self.belt.speed(strike)[0])
         # a faster walk pushes off harder: more heel rise at toe-off
         push = TOE_OFF_PITCH + math.radians(12.0) * (speed - 1.1)
         drift = self.wander(np.array([strike]))[0]
-        latent = self.noise.latent[min(drift_step, len(self.noise.latent) - 1)]
+        latent = self.noise.latent[min(step, len(self.noise.latent) - 1)]
 
         def vary(factor: int, spread: float) -> float:
             """1 + a relative variation led by one latent factor."""
@@ -371,6 +397,8 @@ class GaitPlan:
             flat_at=float(np.clip(0.16 * vary(TIMING, 0.08), 0.1, 0.22)),
             heel_rise_at=float(np.clip(0.55 * vary(TIMING, 0.04), 0.45, 0.65)),
             clearance=0.025 * vary(VIGOUR, 0.1),
+            tip_roll_at=float(np.clip(0.86 * vary(TIMING, 0.02), 0.8, 0.92)),
+            toe_lift=TOE_LIFT * vary(VIGOUR, 0.1),
         )
         heel_x = self._placement(contact) + 0.012 * (vary(PLACE, 1.0) - 1.0)
         strike_belt = float(self.belt.distance(strike)[0])
@@ -395,11 +423,10 @@ class GaitPlan:
         """Contacts in progress at the start: the right foot is on the belt until toe-off 1
         and the left foot lands before it, so both stance lists start before the plan."""
         t0, t1 = self.toe_offs[0], self.toe_offs[1]
-        step = t1 - t0
-        stance = self.stance[0]
-        right_strike = t1 - stance * 2 * step
-        left_prev = self._contact(LEFT, t0 - stance * 2 * step, t0, 0, drift_step=0)
-        right = self._contact(RIGHT, right_strike, t1, 0, drift_step=0)
+        stance_time = self.stance[0] * 2 * (t1 - t0)
+        right_strike = t1 - stance_time
+        left_prev = self._contact(LEFT, t0 - stance_time, t0, step=0)
+        right = self._contact(RIGHT, right_strike, t1, step=0)
         self.contacts[LEFT].insert(0, left_prev)
         self.contacts[RIGHT].insert(0, right)
 
@@ -410,7 +437,7 @@ class GaitPlan:
         if drop > 0:
             for rows in (self.toe_offs, self.sides, self.stance, self.noise.latent):
                 del rows[:drop]
-            del self.noise.amplitude[:drop]
+            del self.noise.amplitude[:drop], self.noise.posture[:drop]
             self.forgotten += drop
         for contacts in self.contacts:
             old = sum(1 for c in contacts if c.toe_off < t - 3.0)
@@ -489,10 +516,18 @@ def stance_state(
     on_ball = pitch > 0
     pivot_local = np.where(on_ball[:, None], body.ball, body.heel)
     pivot_world = flat_heel + yaw_rot.apply(pivot_local - body.heel)
-    foot_rot = foot_rotation(np.full_like(t, contact.yaw), pitch)
+    yaw = np.full_like(t, contact.yaw)
+    foot_rot = foot_rotation(yaw, pitch)
+    # last, the foot rolls over the tip of the toes: the toe segment pitches about its tip,
+    # which stays on the belt, and lifts the ball of the foot before toe-off
+    tip_roll = np.clip((u - contact.tip_roll_at) / (1.0 - contact.tip_roll_at), 0.0, 1.0)
+    toe_pitch = contact.toe_lift * tip_roll**2
+    tip_world = flat_heel + yaw_rot.apply(body.ball + body.tip - body.heel)
+    ball_world = tip_world - foot_rotation(yaw, toe_pitch).apply(body.tip)
+    pivot_world = np.where((toe_pitch > 0)[:, None], ball_world, pivot_world)
     ankle = pivot_world - foot_rot.apply(pivot_local)
-    toe = np.where(on_ball, -pitch, 0.0)
-    return ankle, pitch, toe, np.full_like(t, contact.yaw)
+    toe = np.where(on_ball, toe_pitch - pitch, 0.0)
+    return ankle, pitch, toe, yaw
 
 
 def foot_rotation(yaw: FloatArray, pitch: FloatArray) -> Rotation:
@@ -575,7 +610,7 @@ def _state_vector(
 LIFT_PEAK = (3 / 8) ** 3 * (5 / 8) ** 5
 SWING_PUSH_MS2 = 40.0  # forward acceleration of the foot right after toe-off
 SWING_CATCH_MS2 = 30.0  # backward acceleration of the foot as it lands (swing retraction)
-SWING_SETTLE_S = 0.06  # the foot's rise slows over about this time after toe-off
+SWING_SETTLE_S = 0.03  # the foot's rise slows over about this time after toe-off
 PITCH_SETTLE_S = 0.012  # and its push-off rotation stops within about this time
 
 
@@ -749,6 +784,12 @@ class GaitEngine:
         self.belt = BeltTrack(speed_ms, 1.0 / rate_hz, start - 3.0)
         self.rng = np.random.default_rng(seed)
         self.plan = GaitPlan(self.body, self.belt, self.rng, start, on_toe_off)
+        mixing = np.random.default_rng([seed, 0x5AFE])
+        factors = len(POSTURE_RMS)
+        self.synergy = {
+            name: mixing.normal(0.0, SYNERGY_RMS / math.sqrt(factors), size=(3, factors))
+            for name in skeleton.names
+        }
 
     # -- one chunk of frames ---------------------------------------------------------------
     def pose(self, t: FloatArray) -> Pose:
@@ -762,6 +803,7 @@ class GaitEngine:
         speed = self.belt.speed(t)
         psi = plan.phase(t)
         amp = plan.step_values(t, plan.noise.amplitude)
+        posture = plan.step_values(t, plan.noise.posture)
         drift = plan.wander(t)
         feet = [foot_path(body, plan, side, t, self.belt.distance) for side in (LEFT, RIGHT)]
 
@@ -784,19 +826,20 @@ class GaitEngine:
         )
 
         thorax_yaw = heading - 0.4 * pelvis_yaw
-        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7]
-        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll, lean)
+        lean = (2.0 + 2.5 * (speed - 1.0)) * DEG * amp[:, 7] + posture[:, 0]
+        thorax_rot = _zxy(thorax_yaw, -0.5 * pelvis_roll + posture[:, 1], lean)
         head_rot = _zxy(
-            heading + 0.1 * pelvis_yaw,
+            heading + 0.1 * pelvis_yaw + posture[:, 3],
             np.zeros_like(t),
-            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)),
+            1.0 * DEG * np.cos(2 * two_pi * (psi - 0.2)) + posture[:, 2],
         )
 
         globals_: dict[str, Rotation] = {body.roles.pelvis: pelvis_rot}
         locals_: dict[str, Rotation] = {}
         self._trunk(globals_, locals_, pelvis_rot, thorax_rot, head_rot)
-        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp)
+        self._arms(globals_, locals_, thorax_yaw, psi, speed, amp, posture[:, 4:6])
         self._legs(globals_, pelvis, pelvis_rot, feet)
+        self._synergies(globals_, locals_, posture / POSTURE_RMS)
         rotation = self._local_rotations(globals_, locals_, len(t))
 
         skeleton = body.skeleton
@@ -805,6 +848,29 @@ class GaitEngine:
             translation[:, body.index[body.roles.pelvis]] = pelvis
             return Pose(t, np.zeros((len(t), 3)), rotation, translation, speed)
         return Pose(t, pelvis, rotation, None, speed)
+
+    def _synergies(
+        self, globals_: dict[str, Rotation], locals_: dict[str, Rotation], factors: FloatArray
+    ) -> None:
+        """Small coordinated offsets on every joint the feet do not depend on."""
+        roles = self.body.roles
+        legs = {side.foot for side in (roles.left, roles.right)}
+        toes = {side.toe for side in (roles.left, roles.right)}
+        twist_only = {n for side in (roles.left, roles.right) for n in (side.thigh, side.shank)}
+        for name, mixing in self.synergy.items():
+            if name in legs or name == roles.pelvis:
+                continue
+            offset = factors @ mixing.T
+            if name in twist_only:  # about the segment's own axis: knee and ankle stay put
+                offset[:, :2] = 0.0
+                offset[:, 2] *= LEG_TWIST_RMS / SYNERGY_RMS
+            elif name in toes:  # roll about the toes' long axis: the tip barely moves
+                offset[:, 1:] = 0.0
+            change = Rotation.from_rotvec(offset)
+            if name in globals_:
+                globals_[name] = globals_[name] * change
+            elif name in locals_:
+                locals_[name] = locals_[name] * change
 
     def _reach_caps(
         self, pelvis: FloatArray, pelvis_rot: Rotation, feet: list[FootPath]
@@ -845,14 +911,15 @@ class GaitEngine:
         psi: FloatArray,
         speed: FloatArray,
         amp: FloatArray,
+        rest: FloatArray,
     ) -> None:
         roles = self.body.roles
         swing = (10.0 + 14.0 * (speed - 1.0)) * DEG
         two_pi = 2 * math.pi
-        for side, forward_at, k in ((roles.left, 0.88, 4), (roles.right, 0.38, 5)):
+        for i, (side, forward_at, k) in enumerate(((roles.left, 0.88, 4), (roles.right, 0.38, 5))):
             sign = 1.0 if side is roles.left else -1.0
             wave = np.cos(two_pi * (psi - forward_at))
-            pitch = 3.0 * DEG - swing * amp[:, k] * wave
+            pitch = 3.0 * DEG + rest[:, i] - swing * amp[:, k] * wave
             elbow = (15.0 + 12.0 * (speed - 0.5) * 0.5 * (1 + wave) * amp[:, 6]) * DEG
             upper = _zxy(thorax_yaw, np.full_like(psi, sign * 6.0 * DEG), pitch)
             globals_[side.upper_arm] = upper

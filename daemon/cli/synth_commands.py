@@ -12,14 +12,8 @@ import typer
 from mocapbench.daemon.cli import app
 from mocapbench.motion import MocapbenchError, Take
 from mocapbench.motion.bvh import write_bvh
-from mocapbench.motion.walker import (
-    BeltSchedule,
-    Stage,
-    degradation_profile,
-    profile_names,
-    skeleton_names,
-    synthesize,
-)
+from mocapbench.motion.degrade import profile_names
+from mocapbench.motion.skeletons import skeleton_names
 
 
 @app.command("synth")
@@ -45,6 +39,13 @@ def synth(
     acceleration: Annotated[
         float, typer.Option(help="Belt acceleration between stages, m/s^2.")
     ] = 0.2,
+    gap_fill: Annotated[
+        bool,
+        typer.Option(
+            "--gap-fill/--no-gap-fill",
+            help="Fill occlusion gaps as the profile does, or leave them NaN (NPZ only).",
+        ),
+    ] = True,
     units: Annotated[str, typer.Option(help="BVH units: m, cm or mm.")] = "cm",
     up: Annotated[str, typer.Option(help="BVH up axis: y or z.")] = "y",
 ) -> None:
@@ -54,6 +55,8 @@ def synth(
     ramps between stages. NPZ holds the take's arrays plus the ground truth (stages, toe-off
     and heel-strike times) as JSON in ``meta``.
     """
+    from mocapbench.motion.walker import BeltSchedule, Stage, degradation_profile, synthesize
+
     suffix = output.suffix.lower()
     if suffix not in (".bvh", ".npz"):
         raise MocapbenchError(f"output must end in .bvh or .npz, not {output.name!r}")
@@ -67,6 +70,10 @@ def synth(
         tuple(Stage(v, n) for v, n in zip(speeds, counts, strict=True)), acceleration
     )
     chosen = degradation_profile(profile)
+    if not gap_fill:
+        if suffix == ".bvh":
+            raise MocapbenchError("--no-gap-fill leaves gaps, which BVH cannot carry; use .npz")
+        chosen = chosen.with_changes(gap_fill="none")
     take = synthesize(
         schedule,
         skeleton=skeleton,
