@@ -221,12 +221,13 @@ def register_steps(steps: list[StepData], params: ScoringParameters) -> Registra
                 float(np.mean(np.sum((warped[-1].reshape(n_ref, -1) - ref_features) ** 2, 1)))
             )
         reference = np.mean(warped, axis=0)
+    if params.canonical_frames:  # the warp map itself, read at the canonical frames
+        at = linear_indices(n_ref, params.canonical_frames)
+        maps = [np.interp(at, np.arange(n_ref), m) for m in maps]
     final = [
         resample_step(apply_floor_transform(step, *transforms[k]), maps[k])
         for k, step in enumerate(steps)
     ]
-    if params.canonical_frames:
-        final = [resample_step(w, linear_indices(n_ref, params.canonical_frames)) for w in final]
     angles = np.array([t[0] for t in transforms])
     return Registration(
         tuple(final), mean_step(final, final[medoid]), medoid, angles, float(np.mean(costs))
