@@ -9,26 +9,16 @@ mocapbench's throughput in MB/s on a large synthetic file (>= 50 MB).
 from __future__ import annotations
 
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import best_of
 from mocapbench.motion.bvh import format_bvh, read_bvh, read_bvh_positions
 from mocapbench.motion.take import Take
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO.parent / "shared/fixtures/bvh/bandai-namco/dataset-2/dataset-2_walk_normal_001.bvh"
-
-
-def best_of(repeats: int, work: Callable[[], object]) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        work()
-        times.append(time.perf_counter() - started)
-    return min(times)
 
 
 def ours(path: Path) -> np.ndarray:

@@ -13,26 +13,17 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks import best_of
 from mocapbench.daemon.results import score_document
 from mocapbench.motion.bvh import read_bvh, write_bvh
 from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
 from mocapbench.scoring import pipeline
 from mocapbench.scoring.pipeline import score_system
-
-
-def best_of(repeats: int, work: Callable[[], Any]) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        work()
-        times.append(time.perf_counter() - started)
-    return min(times)
 
 
 def walk_file(folder: Path, steps: int, rate_hz: float, skeleton: str) -> Path:
