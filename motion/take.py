@@ -113,17 +113,24 @@ class Take:
 
     # -- global poses ----------------------------------------------------------------------
     def global_poses(self) -> tuple[FloatArray, FloatArray]:
-        """Global positions ``(T, J, 3)`` and rotations ``(T, J, 4)``: measured or by FK."""
+        """Global positions ``(T, J, 3)`` and rotations ``(T, J, 4)``: measured or by FK.
+
+        Computed once per take (the take is frozen; callers must not modify the arrays)."""
+        cached = self.__dict__.get("_global_poses")
+        if cached is not None:
+            return cached
         if self.position is not None and self.orientation is not None:
-            return self.position, self.orientation
-        positions, orientations = forward_kinematics(
-            self.skeleton, self.root_position, self.rotation, self.local_translation
-        )
-        if self.position is not None:
-            positions = self.position
-        if self.orientation is not None:
-            orientations = self.orientation
-        return positions, orientations
+            poses = (self.position, self.orientation)
+        else:
+            positions, orientations = forward_kinematics(
+                self.skeleton, self.root_position, self.rotation, self.local_translation
+            )
+            poses = (
+                positions if self.position is None else self.position,
+                orientations if self.orientation is None else self.orientation,
+            )
+        self.__dict__["_global_poses"] = poses  # frozen dataclass: a cache, not a field
+        return poses
 
     def global_positions(self) -> FloatArray:
         return self.global_poses()[0]
