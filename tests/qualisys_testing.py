@@ -52,10 +52,17 @@ async def running_emulator(
     rate_hz: float = 200.0,
     port: int = 0,
     skeleton: Skeleton | None = None,
+    first_frame_number: int = 1,
 ) -> AsyncIterator[QtmEmulator]:
     """An emulator on a free loopback port serving ``frames`` (default: endless toy frames)."""
     source = toy_frames() if frames is None else iter(frames)
-    emulator = QtmEmulator(skeleton or toy_skeleton(), source, rate_hz=rate_hz, port=port)
+    emulator = QtmEmulator(
+        skeleton or toy_skeleton(),
+        source,
+        rate_hz=rate_hz,
+        port=port,
+        first_frame_number=first_frame_number,
+    )
     async with emulator:
         yield emulator
 

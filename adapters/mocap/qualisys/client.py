@@ -112,6 +112,10 @@ class QualisysSource(MocapSource):
         self.connections = 0
         self.queue_overflows = 0
         self.without_skeleton = 0
+        self.measurement_restarts = 0
+        self._frame_offset = 0  # added to QTM's frame numbers after a measurement restart
+        self._last_frame: int | None = None
+        self._session_started = False
         self._index: SegmentIndex | None = None
         self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
         self._reader: asyncio.StreamReader | None = None
@@ -183,6 +187,7 @@ class QualisysSource(MocapSource):
             await self._drop_connection()
             raise
         self.connections += 1
+        self._session_started = True
         logger.info("QTM RT: streaming skeleton %r from %s", self._index_name(), self.address)
 
     def _index_name(self) -> str:
@@ -282,7 +287,7 @@ class QualisysSource(MocapSource):
                 await self._receive_until_closed()
                 await self._drop_connection()
                 if not self.reconnect:
-                    return
+                    break
                 await self._reconnect()
         except SourceError as exc:
             self._failure = exc
@@ -369,7 +374,7 @@ class QualisysSource(MocapSource):
         frame = segments_to_frame(
             skeletons.skeletons[chosen],
             index,
-            packet.frame_number,
+            self._source_frame_number(packet.frame_number),
             packet.timestamp_us * 1e-6,
             host_time_ns,
         )
@@ -379,6 +384,26 @@ class QualisysSource(MocapSource):
             self._queue.get_nowait()
             self.queue_overflows += 1
         self._queue.put_nowait(frame)
+
+    def _source_frame_number(self, qtm_frame_number: int) -> int:
+        """QTM's frame number, re-based after reconnecting to a restarted measurement (whose
+        numbers start again) so that the numbers of this source keep rising; the time QTM was
+        away is not counted as dropped frames: it cannot be told from the numbers."""
+        number = qtm_frame_number + self._frame_offset
+        first_of_session, self._session_started = self._session_started, False
+        last = self._last_frame
+        if first_of_session and last is not None and number <= last:
+            self._frame_offset += last + 1 - number
+            self.measurement_restarts += 1
+            logger.warning(
+                "QTM RT: the measurement restarted (frame %d after %d); numbering on from %d",
+                qtm_frame_number,
+                last,
+                last + 1,
+            )
+            number = last + 1
+        self._last_frame = number
+        return number
 
     def _keep_bodies(self, frame_number: int, component: SixDComponent) -> None:
         position, orientation, valid = six_d_poses(component)
