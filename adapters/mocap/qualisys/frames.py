@@ -113,14 +113,59 @@ def frame_to_six_d(frame: Frame, *, residual_mm: float | None = None) -> SixDCom
     return SixDComponent(positions, rotations, residuals)
 
 
+def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Each candidate quaternion (times 4 times its largest component) is linear in the nine
+    matrix entries: ``candidates = m.reshape(N, 9) @ LINEAR + CONSTANT``, shape (N, 4 * 4)."""
+    linear = np.zeros((9, 16))
+    constant = np.zeros(16)
+
+    def entry(candidate: int, component: int, terms: dict[tuple[int, int], float]) -> None:
+        column = 4 * candidate + component
+        for (row, col), sign in terms.items():
+            linear[3 * row + col, column] = sign
+
+    diagonal_signs = [(1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)]  # 4w², 4x², 4y², 4z²
+    squared_component = [3, 0, 1, 2]  # where w, x, y, z sit in (x, y, z, w)
+    for candidate, signs in enumerate(diagonal_signs):
+        terms = {(axis, axis): float(sign) for axis, sign in enumerate(signs)}
+        entry(candidate, squared_component[candidate], terms)
+        constant[4 * candidate + squared_component[candidate]] = 1.0
+    differences = {0: ((2, 1), (1, 2)), 1: ((0, 2), (2, 0)), 2: ((1, 0), (0, 1))}  # 4w·(x,y,z)
+    sums = {(0, 1): ((0, 1), (1, 0)), (0, 2): ((0, 2), (2, 0)), (1, 2): ((1, 2), (2, 1))}
+    for component, (plus, minus) in differences.items():
+        entry(0, component, {plus: 1.0, minus: -1.0})  # w largest: x, y, z
+        entry(component + 1, 3, {plus: 1.0, minus: -1.0})  # x/y/z largest: w
+    for (a, b), (plus, other) in sums.items():
+        entry(a + 1, b, {plus: 1.0, other: 1.0})
+        entry(b + 1, a, {plus: 1.0, other: 1.0})
+    return linear, constant
+
+
+_SHEPPERD_LINEAR, _SHEPPERD_CONSTANT = _shepperd_tables()
+
+
+def quaternions_of_matrices(matrices: np.ndarray) -> np.ndarray:
+    """Scalar-last unit quaternions of ``(N, 3, 3)`` rotation matrices.
+
+    Shepperd's method: per matrix the largest of 4w², 4x², 4y², 4z² comes from the diagonal
+    and the other components from sums and differences of off-diagonal pairs, so nothing is
+    divided by a small number. scipy's ``Rotation.from_matrix`` gives the same result (the
+    tests compare) but orthogonalises every matrix first, which cost several times the rest of
+    decoding a 24-body packet; QTM's float32 matrices are orthonormal to ~1e-7 already.
+    """
+    n = len(matrices)
+    candidates = (matrices.reshape(n, 9) @ _SHEPPERD_LINEAR + _SHEPPERD_CONSTANT).reshape(n, 4, 4)
+    squares = candidates[:, [0, 1, 2, 3], [3, 0, 1, 2]]
+    quat = candidates[np.arange(n), np.argmax(squares, axis=1)]
+    return quat / np.linalg.norm(quat, axis=1, keepdims=True)
+
+
 def six_d_poses(component: SixDComponent) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Body positions (N, 3) in metres, quaternions (N, 4) scalar-last and validity (N,)."""
-    from scipy.spatial.transform import Rotation
-
     matrices = component.rotations
     valid = np.isfinite(matrices).all(axis=(1, 2)) & np.isfinite(component.positions).all(axis=1)
     quat = np.full((len(matrices), 4), np.nan)
     if valid.any():
-        quat[valid] = Rotation.from_matrix(matrices[valid]).as_quat()
+        quat[valid] = quaternions_of_matrices(matrices[valid])
     position = np.where(valid[:, None], component.positions / MM_PER_M, np.nan)
     return position, quat, valid

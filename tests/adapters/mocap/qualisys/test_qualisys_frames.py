@@ -11,6 +11,7 @@ from mocapbench.adapters.mocap.qualisys.frames import (
     SegmentIndex,
     frame_to_segments,
     frame_to_six_d,
+    quaternions_of_matrices,
     segments_to_frame,
     six_d_poses,
 )
@@ -96,3 +97,18 @@ def test_six_d_bodies_carry_the_segment_poses():
         assert component.residuals is not None
         assert np.isnan(component.residuals[~valid]).all()
         assert (component.residuals[valid] == 0.5).all()
+
+
+def test_quaternions_of_matrices_agree_with_scipy_including_half_turns():
+    rotations = Rotation.concatenate(
+        [
+            Rotation.random(2000, random_state=3),
+            Rotation.from_rotvec(np.pi * np.eye(3)),  # w = 0: the other branches
+            Rotation.from_rotvec([[0.0, 0.0, 1e-9]]),
+            Rotation.identity(1),
+        ]
+    )
+    quat = quaternions_of_matrices(rotations.as_matrix())
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-12)
+    dots = np.abs(np.sum(quat * rotations.as_quat(), axis=1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-12)
