@@ -24,6 +24,7 @@ from mocapbench.adapters.mocap.source import MocapSource, SourceError
 from mocapbench.motion import Frame
 
 from .codec import (
+    DataPacket,
     Packet,
     PacketSplitter,
     PacketType,
@@ -356,7 +357,7 @@ class QualisysSource(MocapSource):
             with contextlib.suppress(QtmDecodeError):
                 logger.warning("QTM RT: %s reports an error: %s", self.address, decode_text(body))
 
-    def _on_data(self, packet: Any, host_time_ns: int) -> None:
+    def _on_data(self, packet: DataPacket, host_time_ns: int) -> None:
         index = self._index
         assert index is not None
         skeletons = packet.first(SkeletonComponent)

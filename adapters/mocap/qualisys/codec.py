@@ -17,7 +17,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -140,6 +140,7 @@ class RawComponent:
 
 
 Component = SixDComponent | SkeletonComponent | RawComponent
+ComponentKind = TypeVar("ComponentKind", SixDComponent, SkeletonComponent, RawComponent)
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +149,7 @@ class DataPacket:
     frame_number: int
     components: tuple[Component, ...]
 
-    def first(self, kind: type[Component], *types: int) -> Component | None:
+    def first(self, kind: type[ComponentKind], *types: int) -> ComponentKind | None:
         """The first component of class ``kind`` (and, if given, one of ``types``)."""
         for component in self.components:
             if isinstance(component, kind) and (not types or int(component.type) in types):

@@ -63,7 +63,8 @@ class CommandRefused(Exception):
 @dataclass
 class StreamRequest:
     components: tuple[str, ...]
-    divisor: int = 1
+    divisor: int = 1  # send every divisor-th frame
+    frequency_hz: int | None = None  # or about this many frames per second
     udp_target: tuple[str, int] | None = None
 
 
@@ -91,7 +92,7 @@ def parse_stream_request(arguments: list[str], peer_host: str) -> StreamRequest:
         raise CommandRefused("StreamFrames needs a frame rate and components")
     rate, *rest = arguments
     divisor = 1
-    frequency: float | None = None
+    frequency: int | None = None
     if rate.startswith("frequencydivisor:"):
         divisor = _positive_int(rate.split(":", 1)[1], "FrequencyDivisor")
     elif rate.startswith("frequency:"):
@@ -115,10 +116,7 @@ def parse_stream_request(arguments: list[str], peer_host: str) -> StreamRequest:
             raise CommandRefused(f"StreamFrames: component {word!r} is not served by the emulator")
     if not components:
         raise CommandRefused("StreamFrames: no components requested")
-    request = StreamRequest(tuple(components), divisor, udp_target)
-    if frequency is not None:
-        request.divisor = -int(frequency)  # resolved against the rate by the emulator
-    return request
+    return StreamRequest(tuple(components), divisor, frequency, udp_target)
 
 
 def _positive_int(text: str, what: str) -> int:
@@ -321,8 +319,8 @@ class QtmEmulator:
                 client.transport.write(data)
 
     def _divisor(self, stream: StreamRequest) -> int:
-        if stream.divisor < 0:  # Frequency:n
-            return max(1, round(self.rate_hz / -stream.divisor))
+        if stream.frequency_hz is not None:
+            return max(1, round(self.rate_hz / stream.frequency_hz))
         return stream.divisor
 
     # -- commands ---------------------------------------------------------------------------

@@ -180,12 +180,13 @@ def test_qtm_rt_streams_6d_and_6d_residual_bodies_we_sent():
             assert residual.residual == 0.5
 
 
-def test_qtm_rt_frequency_divisor_halves_the_stream():
+@pytest.mark.parametrize("frames", ["frequencydivisor:2", "frequency:250"])
+def test_qtm_rt_frequency_options_halve_the_stream(frames):
     async def scenario():
         async with running_emulator(SENT, rate_hz=500) as qtm:
             connection = await qtm_rt.connect(*qtm.address, version="1.25")
             try:
-                return await stream(connection, ["6d"], count=6, frames="frequencydivisor:2")
+                return await stream(connection, ["6d"], count=6, frames=frames)
             finally:
                 connection.disconnect()
 
