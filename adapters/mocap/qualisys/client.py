@@ -31,6 +31,7 @@ from .codec import (
     QtmDecodeError,
     SixDComponent,
     SkeletonComponent,
+    StreamDesyncError,
     decode_data,
     decode_packet,
     decode_text,
@@ -132,6 +133,14 @@ class QualisysSource(MocapSource):
     @property
     def address(self) -> str:
         return f"{self.host}:{self.port}"
+
+    @property
+    def udp_address(self) -> tuple[str, int] | None:
+        """The local address frames arrive at when streaming over UDP."""
+        if self._udp is None:
+            return None
+        host, port = self._udp.get_extra_info("sockname")[:2]
+        return host, port
 
     # -- MocapSource ------------------------------------------------------------------------
 
@@ -312,7 +321,9 @@ class QualisysSource(MocapSource):
             host_time_ns = time.monotonic_ns()
             try:
                 packets = splitter.feed(chunk)
-            except QtmDecodeError as exc:  # the stream cannot be resynchronised
+            except StreamDesyncError as exc:  # the stream cannot be resynchronised
+                for packet in exc.packets:
+                    self._on_packet(packet.type, packet.body, host_time_ns)
                 self._malformed(exc)
                 return
             for packet in packets:

@@ -40,6 +40,15 @@ class QtmDecodeError(MocapbenchError):
     """Bytes that are not a well-formed QTM RT packet (the message says what is wrong)."""
 
 
+class StreamDesyncError(QtmDecodeError):
+    """A packet header in a TCP stream that cannot be right; ``packets`` are the whole packets
+    that came before it in the same call."""
+
+    def __init__(self, message: str, packets: list[Packet]) -> None:
+        super().__init__(message)
+        self.packets = packets
+
+
 class PacketType(IntEnum):
     ERROR = 0
     COMMAND = 1
@@ -212,7 +221,8 @@ def decode_packet(data: bytes) -> Packet:
 
 class PacketSplitter:
     """Cuts a TCP byte stream into packets. A bad header means the stream cannot be
-    resynchronised: it raises QtmDecodeError and the connection should be dropped."""
+    resynchronised: it raises StreamDesyncError (with the good packets before it) and the
+    connection should be dropped."""
 
     def __init__(self) -> None:
         self._buffer = bytearray()
@@ -223,7 +233,11 @@ class PacketSplitter:
         packets: list[Packet] = []
         offset = 0
         while len(buffer) - offset >= PACKET_HEADER.size:
-            size, packet_type = _header(buffer, offset)
+            try:
+                size, packet_type = _header(buffer, offset)
+            except QtmDecodeError as exc:
+                del buffer[:]
+                raise StreamDesyncError(str(exc), packets) from None
             if len(buffer) - offset < size:
                 break
             packets.append(

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import itertools
 import socket
+import struct
 
 import numpy as np
 import pytest
@@ -231,3 +232,68 @@ def test_a_changed_skeleton_after_reconnecting_ends_the_stream_with_an_error():
 
     with pytest.raises(SourceError, match="changed while reconnecting"):
         run(scenario())
+
+
+def test_malformed_udp_datagrams_are_counted_and_skipped():
+    async def scenario():
+        async with running_emulator() as qtm, QualisysSource(*qtm.address, udp_port=0) as source:
+            await take(source, 3)
+            assert source.udp_address is not None
+            sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            bad = [b"\x01\x02", encode_text(PacketType.DATA, "not a data body"), b"\xff" * 40]
+            for datagram in bad:
+                sender.sendto(datagram, ("127.0.0.1", source.udp_address[1]))
+            sender.close()
+            await asyncio.sleep(0.1)
+            await take(source, 10)
+            return source.health.snapshot()
+
+    health = run(scenario())
+    assert health.malformed == 3
+    assert health.frames >= 13
+
+
+async def scripted_qtm(reader, writer, after_streaming: bytes):
+    """Greets, sets the version and serves the parameters as QTM does, then sends
+    ``after_streaming`` once StreamFrames arrives."""
+    from mocapbench.adapters.mocap.qualisys.codec import PacketSplitter
+    from mocapbench.adapters.mocap.qualisys.parameters import SkeletonDefinition, parameters_xml
+
+    definition = SkeletonDefinition.from_skeleton("walker", toy_skeleton())
+    writer.write(encode_text(PacketType.COMMAND, "QTM RT Interface connected"))
+    splitter = PacketSplitter()
+    while chunk := await reader.read(4096):
+        for packet in splitter.feed(chunk):
+            command = packet.body.rstrip(b"\0").decode().lower()
+            if command.startswith("version"):
+                writer.write(encode_text(PacketType.COMMAND, "Version set to 1.25"))
+            elif command.startswith("getparameters"):
+                xml = parameters_xml(frequency_hz=100, skeletons=[definition])
+                writer.write(encode_text(PacketType.XML, xml))
+            elif command.startswith("streamframes"):
+                writer.write(after_streaming)
+        await writer.drain()
+    writer.close()
+
+
+def test_a_broken_tcp_stream_is_counted_and_dropped():
+    from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
+
+    emulator = QtmEmulator(toy_skeleton(), iter(known_frames(10)))
+    emulator._advance()
+    good = emulator.data_packet(("global",))
+    broken = struct.pack("<II", 3, 3)  # a size smaller than the header: no way to resync
+
+    async def scenario():
+        server = await asyncio.start_server(
+            lambda r, w: scripted_qtm(r, w, good + broken), "127.0.0.1", 0
+        )
+        async with server:
+            port = server.sockets[0].getsockname()[1]
+            async with QualisysSource("127.0.0.1", port, reconnect=False) as source:
+                frames = [f async for f in source.frames()]
+                return frames, source.health.snapshot()
+
+    frames, health = run(scenario())
+    assert [f.frame_number for f in frames] == [1]
+    assert health.malformed == 1

@@ -130,3 +130,10 @@ def test_encoded_skeleton_is_what_the_struct_layout_says():
     )
     raw = codec.encode_component(SkeletonComponent((segments,)))
     assert raw == struct.pack("<IIii I3f4f", 8 + 4 + 4 + 32, 18, 1, 1, 4, 1, 2, 3, 0, 0, 0, 1)
+
+
+def test_a_bad_header_after_good_packets_hands_the_good_ones_over():
+    good = codec.encode_text(PacketType.COMMAND, "Version set to 1.25") + hand_packet()
+    with pytest.raises(codec.StreamDesyncError) as raised:
+        PacketSplitter().feed(good + struct.pack("<II", 2, 3) + b"rest")
+    assert [p.type for p in raised.value.packets] == [PacketType.COMMAND, PacketType.DATA]
