@@ -2,7 +2,7 @@
 
 from mocapbench.adapters.mocap.source import register_source
 
-from .client import BodyPoses, QualisysSource
+from .client import BodyPoses, QualisysSource, SkeletonChangedError
 from .codec import DataPacket, QtmDecodeError, decode_data, encode_data
 from .emulator import QtmEmulator
 from .parameters import QtmParameters, QtmParametersError, parameters_xml, parse_parameters
@@ -17,6 +17,7 @@ __all__ = [
     "QtmParameters",
     "QtmParametersError",
     "QualisysSource",
+    "SkeletonChangedError",
     "decode_data",
     "encode_data",
     "parameters_xml",

@@ -47,6 +47,10 @@ PROTOCOL_VERSION = "1.25"
 WELCOME = "QTM RT Interface connected"
 
 
+class SkeletonChangedError(SourceError):
+    """QTM came back with another skeleton than the stream had: frames cannot go on."""
+
+
 @dataclass(frozen=True)
 class BodyPoses:
     """The 6DOF bodies of the latest frame: names, positions (N, 3) m, quaternions (N, 4)
@@ -258,7 +262,7 @@ class QualisysSource(MocapSource):
         except QtmDecodeError as exc:
             raise SourceError(f"QTM RT: {exc}") from None
         if self.skeleton is not None and not self.skeleton.same_structure(index.skeleton):
-            raise SourceError(
+            raise SkeletonChangedError(
                 f"QTM RT: skeleton {definition.name!r} changed while reconnecting; "
                 "start a new session for the new skeleton"
             )
@@ -336,9 +340,9 @@ class QualisysSource(MocapSource):
             try:
                 await self._open_session()
                 return
+            except SkeletonChangedError:
+                raise
             except SourceError as exc:
-                if "changed while reconnecting" in str(exc):
-                    raise
                 logger.info("QTM RT: reconnecting in %.1f s (%s)", min(delay * 2, longest), exc)
                 delay = min(delay * 2, longest)
 

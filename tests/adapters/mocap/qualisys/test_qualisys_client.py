@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from qualisys_testing import known_frames, running_emulator, toy_skeleton
 
-from mocapbench.adapters.mocap.qualisys import QualisysSource
+from mocapbench.adapters.mocap.qualisys import QualisysSource, SkeletonChangedError
 from mocapbench.adapters.mocap.qualisys.codec import PacketType, encode_text
 from mocapbench.adapters.mocap.source import SourceError, open_source
 
@@ -230,7 +230,7 @@ def test_a_changed_skeleton_after_reconnecting_ends_the_stream_with_an_error():
             finally:
                 await source.__aexit__(None, None, None)
 
-    with pytest.raises(SourceError, match="changed while reconnecting"):
+    with pytest.raises(SkeletonChangedError, match="changed while reconnecting"):
         run(scenario())
 
 
