@@ -119,6 +119,7 @@ class QualisysSource(MocapSource):
         self.queue_overflows = 0
         self.without_skeleton = 0
         self.measurement_restarts = 0
+        self.no_more_data = 0  # NoMoreData packets: QTM was not measuring
         self._frame_offset = 0  # added to QTM's frame numbers after a measurement restart
         self._last_frame: int | None = None
         self._session_started = False
@@ -368,6 +369,11 @@ class QualisysSource(MocapSource):
                 self._malformed(exc)
                 return
             self._on_data(packet, host_time_ns)
+        elif packet_type == PacketType.NO_MORE_DATA:
+            # QTM's answer while no measurement runs (real time off, no file playing)
+            if self.no_more_data == 0:
+                logger.warning("QTM RT: %s is not measuring; waiting for frames", self.address)
+            self.no_more_data += 1
         elif packet_type == PacketType.ERROR:
             with contextlib.suppress(QtmDecodeError):
                 logger.warning("QTM RT: %s reports an error: %s", self.address, decode_text(body))

@@ -297,3 +297,28 @@ def test_a_broken_tcp_stream_is_counted_and_dropped():
     frames, health = run(scenario())
     assert [f.frame_number for f in frames] == [1]
     assert health.malformed == 1
+
+
+def test_no_more_data_while_qtm_is_idle_is_counted_and_frames_follow():
+    from mocapbench.adapters.mocap.qualisys.codec import encode_packet
+    from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
+
+    emulator = QtmEmulator(toy_skeleton(), iter(known_frames(10)))
+    emulator._advance()
+    idle = encode_packet(PacketType.NO_MORE_DATA, b"")
+
+    async def scenario():
+        server = await asyncio.start_server(
+            lambda r, w: scripted_qtm(r, w, idle + idle + emulator.data_packet(("global",))),
+            "127.0.0.1",
+            0,
+        )
+        async with server:
+            port = server.sockets[0].getsockname()[1]
+            async with QualisysSource("127.0.0.1", port, reconnect=False) as source:
+                frames = await take(source, 1)
+                return frames, source.no_more_data
+
+    frames, idle_packets = run(scenario())
+    assert [f.frame_number for f in frames] == [1]
+    assert idle_packets == 2
