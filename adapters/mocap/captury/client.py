@@ -1,0 +1,369 @@
+"""RemoteCaptury client: the ``captury`` source. Talks to CapturyLive as The Captury's own
+RemoteCaptury library does: TCP control connection (port 2101) for the actor descriptions and
+the stream request, poses in UDP datagrams from the server's control address (or over TCP).
+
+Frame numbers: CapturyLive sends no frame counter, only a timestamp in microseconds; the frame
+number is ``round(timestamp * rate)`` with the rate from ``capturyFramerate`` (asked for on
+connect) or the ``rate_hz`` option, so a gap in it is a dropped frame. Without either rate the
+poses are numbered in arrival order and drops cannot be seen (logged once).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from mocapbench.adapters.mocap.source import MocapSource, SourceError
+from mocapbench.motion import Frame
+
+from . import codec
+from .codec import (
+    Actor,
+    ActorContinued,
+    CapturyDecodeError,
+    Framerate,
+    PacketType,
+    Pose,
+    Request,
+    StreamFlags,
+    StreamRequest,
+    Time,
+)
+from .emulator import DEFAULT_PORT
+from .frames import pose_to_frame, skeleton_from_actor
+
+logger = logging.getLogger(__name__)
+
+KEEP_ALIVE_S = 1.0  # RemoteCaptury's streamLoop sends its time packet once a second
+BACKOFF_FIRST_S = 0.25
+BACKOFF_MAX_S = 5.0
+FRAMERATE_WAIT_S = 1.0
+
+
+class _PoseDatagrams(asyncio.DatagramProtocol):
+    def __init__(self, source: CapturySource) -> None:
+        self._source = source
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self._source._on_packet(data, time.monotonic_ns())
+
+    def error_received(self, exc: Exception) -> None:
+        # a connected UDP socket reports ICMP port-unreachable here (server gone)
+        logger.debug("Captury: UDP error %s", exc)
+
+
+class CapturySource(MocapSource):
+    """``async with CapturySource("10.0.0.5") as src: async for frame in src.frames()``.
+
+    ``actor_id`` picks the actor to follow (default: the first complete actor described);
+    ``tcp_stream`` asks for poses on the control connection instead of UDP. When the server
+    goes away the client reconnects with exponential back-off (``reconnect=False`` ends the
+    stream instead). Malformed packets are counted in ``health.malformed`` and skipped.
+    """
+
+    name = "captury"
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        *,
+        actor_id: int | None = None,
+        rate_hz: float | None = None,
+        tcp_stream: bool = False,
+        connect_timeout_s: float = 5.0,
+        reconnect: bool = True,
+        queue_size: int = 4096,
+    ) -> None:
+        super().__init__()
+        self.host = host
+        self.port = int(port)
+        self.actor_id = actor_id
+        self.rate_hz = rate_hz
+        self.tcp_stream = tcp_stream
+        self.connect_timeout_s = connect_timeout_s
+        self.reconnect = reconnect
+        self.actors: dict[int, Actor] = {}
+        self.reconnects = 0
+        self.queue_overflows = 0
+        self.unknown_packet_types: set[int] = set()
+        self.other_actor_poses = 0
+        self._partial: dict[int, Actor] = {}
+        self._actor_ready = asyncio.Event()
+        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
+        self._writer: asyncio.StreamWriter | None = None
+        self._udp: asyncio.DatagramTransport | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._closing = False
+        self._arrival_counter = 0
+        self._warned: set[str] = set()
+        self._pending = b""  # control bytes read during the handshake, not yet handled
+
+    @property
+    def actor(self) -> Actor | None:
+        return None if self.actor_id is None else self.actors.get(self.actor_id)
+
+    # ------------------------------------------------------------------ connection
+
+    async def _connect(self) -> None:
+        reader = await self._open_session()
+        self._task = asyncio.create_task(self._read_forever(reader))
+
+    async def _open_session(self) -> asyncio.StreamReader:
+        address = f"{self.host}:{self.port}"
+        try:
+            reader, writer = await asyncio.wait_for(
+                asyncio.open_connection(self.host, self.port), self.connect_timeout_s
+            )
+        except ConnectionRefusedError:
+            raise SourceError(
+                f"Captury: connection refused by {address} (is CapturyLive running, and is "
+                f"this its RemoteCaptury port, default {DEFAULT_PORT}?)"
+            ) from None
+        except (TimeoutError, OSError) as exc:
+            raise SourceError(f"Captury: cannot reach {address}: {exc or 'timed out'}") from None
+        self._writer = writer
+        self._actor_ready.clear()
+        self._write(Request(PacketType.GET_FRAMERATE))
+        try:
+            await asyncio.wait_for(
+                self._read_until(reader, self._actor_ready.is_set), self.connect_timeout_s
+            )
+            if self.rate_hz is None:  # older servers may not answer capturyGetFramerate
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(
+                        self._read_until(reader, lambda: self.rate_hz is not None),
+                        FRAMERATE_WAIT_S,
+                    )
+        except TimeoutError:
+            writer.close()
+            raise SourceError(
+                f"Captury: {address} sent no actor description within "
+                f"{self.connect_timeout_s:g} s (not a CapturyLive RemoteCaptury port, or "
+                "nobody is being tracked)"
+            ) from None
+        except CapturyDecodeError as exc:
+            writer.close()
+            raise SourceError(f"Captury: {address} does not speak RemoteCaptury ({exc})") from None
+        await self._request_stream()
+        return reader
+
+    async def _request_stream(self) -> None:
+        what = StreamFlags.POSES
+        if self.tcp_stream:
+            self._write(StreamRequest(what | StreamFlags.TCP, -1, ("0.0.0.0", 0)))
+            return
+        if self._udp is None:
+            loop = asyncio.get_running_loop()
+            self._udp, _ = await loop.create_datagram_endpoint(
+                lambda: _PoseDatagrams(self), remote_addr=(self.host, self.port)
+            )
+        local_host, local_port = self._udp.get_extra_info("sockname")[:2]
+        self._keep_alive()  # as RemoteCaptury: lets a stateful firewall pass the stream
+        self._write(StreamRequest(what, -1, (local_host, local_port)))
+
+    def _keep_alive(self) -> None:
+        if self._udp is not None:
+            self._udp.sendto(codec.encode(Time(time.monotonic_ns() // 1000)))
+
+    def _write(self, message: codec.Message) -> None:
+        if self._writer is not None:
+            self._writer.write(codec.encode(message))
+
+    async def _read_until(self, reader: asyncio.StreamReader, done: Callable[[], bool]) -> None:
+        buffer = bytearray(self._pending)
+        self._pending = b""
+        while not done():
+            chunk = await reader.read(65536)
+            if not chunk:
+                raise CapturyDecodeError("connection closed before any actor was described")
+            buffer += chunk
+            try:
+                for packet in codec.split_packets(buffer):
+                    self._on_packet(packet, time.monotonic_ns())
+            finally:
+                self._pending = bytes(buffer)
+
+    async def _read_forever(self, reader: asyncio.StreamReader) -> None:
+        while not self._closing:
+            await self._read_session(reader)
+            if self._closing or not self.reconnect:
+                break
+            logger.warning(
+                "Captury: %s:%d closed the connection; reconnecting", self.host, self.port
+            )
+            next_reader = await self._reconnect_with_backoff()
+            if next_reader is None:
+                break
+            reader = next_reader
+        self._end_stream()
+
+    async def _read_session(self, reader: asyncio.StreamReader) -> None:
+        buffer = bytearray(self._pending)
+        self._pending = b""
+        last_keep_alive = time.monotonic()
+        while True:
+            try:
+                chunk = await asyncio.wait_for(reader.read(65536), KEEP_ALIVE_S)
+            except TimeoutError:
+                chunk = None
+            except ConnectionError:
+                return
+            if time.monotonic() - last_keep_alive >= KEEP_ALIVE_S:
+                self._keep_alive()
+                last_keep_alive = time.monotonic()
+            if chunk is None:
+                continue
+            if not chunk:
+                return
+            buffer += chunk
+            try:
+                for packet in codec.split_packets(buffer):
+                    self._on_packet(packet, time.monotonic_ns())
+            except CapturyDecodeError as exc:  # a size no packet has: the stream is lost
+                self.health.observe_malformed()
+                logger.warning("Captury: unframeable TCP data (%s); reconnecting", exc)
+                return
+
+    async def _reconnect_with_backoff(self) -> asyncio.StreamReader | None:
+        delay = BACKOFF_FIRST_S
+        while not self._closing:
+            await asyncio.sleep(delay)
+            try:
+                reader = await self._open_session()
+            except SourceError as exc:
+                logger.info("Captury: reconnect failed (%s); next try in %.2g s", exc, delay)
+                delay = min(delay * 2, BACKOFF_MAX_S)
+                continue
+            self.reconnects += 1
+            logger.info("Captury: reconnected to %s:%d", self.host, self.port)
+            return reader
+        return None
+
+    async def _close(self) -> None:
+        self._closing = True
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._write(StreamRequest(StreamFlags.NOTHING, -1, ("0.0.0.0", 0)))
+            self._writer.close()
+            self._writer = None
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        self._end_stream()
+
+    def _end_stream(self) -> None:
+        if self._queue.full():
+            self._queue.get_nowait()
+        self._queue.put_nowait(None)
+
+    async def _next_frame(self) -> Frame | None:
+        return await self._queue.get()
+
+    # ------------------------------------------------------------------ packets
+
+    def _warn_once(self, key: str, message: str, *args: object) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            logger.warning(message, *args)
+
+    def _on_packet(self, data: bytes, host_time_ns: int) -> None:
+        try:
+            message = codec.decode(data)
+        except CapturyDecodeError as exc:
+            self.health.observe_malformed()
+            self._warn_once("malformed", "Captury: malformed packet skipped (%s); counting", exc)
+            return
+        if isinstance(message, Pose):
+            self._on_pose(message, host_time_ns)
+        elif isinstance(message, Actor):
+            self._on_actor(message)
+        elif isinstance(message, ActorContinued):
+            self._on_actor_continued(message)
+        elif isinstance(message, Framerate) and message.denominator > 0:
+            self.rate_hz = message.hz
+            logger.info("Captury: frame rate %d/%d", message.numerator, message.denominator)
+        elif isinstance(message, codec.UnknownPacket):
+            self._note_unknown(message.type)
+
+    def _note_unknown(self, kind: int) -> None:
+        # bounded: a broken sender must not grow this set without end
+        if kind not in self.unknown_packet_types and len(self.unknown_packet_types) < 64:
+            self.unknown_packet_types.add(kind)
+            logger.info("Captury: ignoring packet type %d", kind)
+
+    def _on_actor(self, actor: Actor) -> None:
+        if actor.complete:
+            self._actor_complete(actor)
+        else:
+            self._partial[actor.id] = actor
+
+    def _on_actor_continued(self, more: ActorContinued) -> None:
+        partial = self._partial.get(more.id)
+        if partial is None or more.start_joint != len(partial.joints):
+            self.health.observe_malformed()
+            return
+        joints = (partial.joints + more.joints)[: partial.num_joints]
+        merged = Actor(partial.id, partial.name, joints, partial.num_joints, partial.version)
+        if merged.complete:
+            del self._partial[more.id]
+            self._actor_complete(merged)
+        else:
+            self._partial[more.id] = merged
+
+    def _actor_complete(self, actor: Actor) -> None:
+        try:
+            skeleton = skeleton_from_actor(actor)
+        except ValueError as exc:  # Skeleton validates the tree (parents before children)
+            self.health.observe_malformed()
+            self._warn_once("tree", "Captury: actor %d is not a joint tree (%s)", actor.id, exc)
+            return
+        self.actors[actor.id] = actor
+        if self.actor_id is None:
+            self.actor_id = actor.id
+        if actor.id == self.actor_id:
+            self.skeleton = skeleton
+            self._actor_ready.set()
+            logger.info("Captury: actor %d %r, %d joints", actor.id, actor.name, actor.num_joints)
+
+    def frame_number(self, timestamp_us: int) -> int:
+        if self.rate_hz:
+            return round(timestamp_us * self.rate_hz * 1e-6)
+        self._warn_once("rate", "Captury: frame rate unknown; dropped frames cannot be counted")
+        self._arrival_counter += 1
+        return self._arrival_counter
+
+    def _on_pose(self, pose: Pose, host_time_ns: int) -> None:
+        actor = self.actor
+        if pose.actor != self.actor_id or actor is None:
+            self.other_actor_poses += 1
+            return
+        if len(pose.values) < 6 * actor.num_joints:
+            # a layout we do not know (e.g. root-only translations) or another actor version
+            self.health.observe_malformed()
+            self._warn_once(
+                "layout",
+                "Captury: pose of actor %d has %d values, %d joints need %d; skipped (counted)",
+                pose.actor,
+                len(pose.values),
+                actor.num_joints,
+                6 * actor.num_joints,
+            )
+            return
+        number = self.frame_number(pose.timestamp_us)
+        if not self.health.observe_frame(number, host_time_ns):
+            return
+        frame = pose_to_frame(pose, actor.num_joints, number, host_time_ns)
+        if self._queue.full():  # the consumer is too slow: keep the newest frames
+            self._queue.get_nowait()
+            self.queue_overflows += 1
+        self._queue.put_nowait(frame)
