@@ -1,0 +1,98 @@
+"""The Captury's own client (``remotecaptury``, wrapping their C++ RemoteCaptury library)
+against our emulated CapturyLive, side by side with our client on the same emulator."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+from captury_testing import take, walker
+
+from mocapbench.adapters.mocap.captury import CapturyEmulator, CapturySource
+from mocapbench.adapters.mocap.captury.codec import Pose
+from mocapbench.adapters.mocap.captury.frames import pose_to_frame, pose_values
+
+remotecaptury = pytest.importorskip("remotecaptury", reason="the oracle needs remotecaptury")
+
+RATE_HZ = 100.0
+
+
+class _EmulatorThread:
+    """The emulator on its own event loop, so the oracle's blocking calls cannot stall it."""
+
+    def __init__(self) -> None:
+        self.skeleton, self.sent = walker()
+        self.ready = threading.Event()
+        self.port = 0
+        self.ours: list[Any] = []
+        self.ours_actor: tuple[str, ...] = ()
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True)
+
+    async def _main(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        emulator = CapturyEmulator(self.skeleton, iter(self.sent), port=0, rate_hz=RATE_HZ)
+        async with emulator:
+            self.port = emulator.address[1]
+            streaming = asyncio.create_task(emulator.run())
+            async with CapturySource("127.0.0.1", self.port) as source:
+                assert source.skeleton is not None
+                self.ours_actor = source.skeleton.names
+                self.ready.set()
+                self.ours = await take(source, 150)
+            await self._stop.wait()
+            streaming.cancel()
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self.thread.join(10)
+
+
+def test_remotecaptury_receives_our_actor_and_poses() -> None:
+    server = _EmulatorThread()
+    server.thread.start()
+    assert server.ready.wait(20)
+    poses: list[tuple[int, dict[str, Any]]] = []
+    client = remotecaptury.RemoteCaptury()
+    try:
+        assert client.connect("127.0.0.1", server.port)
+        client.register_pose_callback(lambda actor_id, pose: poses.append((actor_id, pose)))
+        deadline = time.monotonic() + 10
+        while not client.get_actors() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        actors = client.get_actors()
+        assert client.start_streaming(client.CAPTURY_STREAM_POSES)
+        while len(poses) < 50 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        client.stop_streaming()
+    finally:
+        client.disconnect()
+        server.stop()
+
+    assert [(a["id"], a["name"], a["numJoints"]) for a in actors] == [(1000, "walker", 29)]
+    assert len(poses) >= 50
+    n_joints = server.skeleton.n_joints
+    ours = {f.frame_number: f for f in server.ours}
+    compared = 0
+    for actor_id, pose in poses:
+        assert actor_id == 1000 and pose["actor"] == 1000
+        index = round(pose["timestamp"] * RATE_HZ * 1e-6)
+        assert pose["timestamp"] == round(index * 1e6 / RATE_HZ)  # microseconds, as sent
+        table = np.array([[*t["translation"], *t["rotation"]] for t in pose["transforms"]])
+        assert table.shape == (n_joints, 6)
+        sent = np.array(pose_values(server.sent[index]), dtype=np.float32).reshape(n_joints, 6)
+        np.testing.assert_array_equal(table, sent)  # bit for bit what went on the wire
+        if index in ours:  # our client's frame of the same pose is the same pose
+            theirs = pose_to_frame(Pose(1000, pose["timestamp"], tuple(table.ravel())), 29, 0, 0)
+            np.testing.assert_allclose(ours[index].position, theirs.position, atol=1e-12)
+            np.testing.assert_allclose(ours[index].orientation, theirs.orientation, atol=1e-12)
+            compared += 1
+    assert compared > 10
+    assert server.ours_actor == server.skeleton.names
