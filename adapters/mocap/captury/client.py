@@ -13,11 +13,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
 import time
 from collections.abc import Callable
 from typing import Any
 
 from mocapbench.adapters.mocap.source import MocapSource, SourceError
+from mocapbench.adapters.net import RECEIVE_BUFFER_BYTES
 from mocapbench.motion import Frame
 
 from . import codec
@@ -160,11 +162,24 @@ class CapturySource(MocapSource):
         if self._udp is None:
             loop = asyncio.get_running_loop()
             self._udp, _ = await loop.create_datagram_endpoint(
-                lambda: _PoseDatagrams(self), remote_addr=(self.host, self.port)
+                lambda: _PoseDatagrams(self), sock=self._pose_socket()
             )
         local_host, local_port = self._udp.get_extra_info("sockname")[:2]
         self._keep_alive()  # as RemoteCaptury: lets a stateful firewall pass the stream
         self._write(StreamRequest(what, -1, (local_host, local_port)))
+
+    def _pose_socket(self) -> socket.socket:
+        """UDP, connected to the control address as RemoteCaptury does (only the server's
+        datagrams get in), with a large buffer so a busy consumer does not lose poses."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            sock.setblocking(False)
+            sock.connect((self.host, self.port))
+        except OSError as exc:
+            sock.close()
+            raise SourceError(f"Captury: cannot open the pose socket: {exc}") from None
+        return sock
 
     def _keep_alive(self) -> None:
         if self._udp is not None:

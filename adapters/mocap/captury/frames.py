@@ -50,12 +50,23 @@ def points_from_canonical(points_m: NDArray[np.floating]) -> FloatArray:
 
 
 def euler_to_canonical_quat(euler_deg: NDArray[np.floating]) -> FloatArray:
-    """Captury Euler angles (J, 3) in degrees -> canonical quaternions (J, 4), scalar last."""
-    from scipy.spatial.transform import Rotation
+    """Captury Euler angles (J, 3) in degrees -> canonical quaternions (J, 4), scalar last.
 
-    change = _axis_change()
-    captury = Rotation.from_euler(EULER_ORDER, np.asarray(euler_deg, dtype=np.float64), True)
-    return np.asarray((change * captury * change.inv()).as_quat(), dtype=np.float64)
+    Runs on every pose, so in closed form (the product ``qz * qy * qx`` written out; a scipy
+    Rotation costs ~100 µs for 29 joints, this ~15 µs; the tests hold it to scipy and to
+    RemoteCaptury's matrix). Conjugating by the axis change then moves the vector part like a
+    point: ``(qx, qy, qz, qw) -> (qx, -qz, qy, qw)``.
+    """
+    half = np.radians(np.asarray(euler_deg, dtype=np.float64)) * 0.5
+    cos, sin = np.cos(half), np.sin(half)
+    cx, cy, cz = cos[..., 0], cos[..., 1], cos[..., 2]
+    sx, sy, sz = sin[..., 0], sin[..., 1], sin[..., 2]
+    out = np.empty((*half.shape[:-1], 4))
+    out[..., 0] = sx * cy * cz - cx * sy * sz
+    out[..., 2] = cx * sy * cz + sx * cy * sz  # captury y -> canonical z
+    out[..., 1] = -(cx * cy * sz - sx * sy * cz)  # captury z -> canonical -y
+    out[..., 3] = cx * cy * cz + sx * sy * sz
+    return out
 
 
 def canonical_quat_to_euler(quat: NDArray[np.floating]) -> FloatArray:
