@@ -7,7 +7,9 @@ time — ours (``CapturySource``) or the official one. Each receiver reports the
 gaps (dropped), its process CPU time per pose (all threads, so the official client's C++
 receive thread counts too) and the latency from the pose's scheduled send time to the moment
 the pose is in Python (the clocks agree: CLOCK_MONOTONIC is system-wide).
-Run: ``python -m benchmarks captury [--quick] [--seconds=S] [--rate=HZ]``.
+Also: the cost of our decode alone (packet bytes -> canonical Frame, best of 7 rounds) and
+mutation fuzzing of the codec (nothing but CapturyDecodeError may escape).
+Run: ``python -m benchmarks captury [--quick] [--seconds=S] [--rate=HZ] [--cases=N]``.
 """
 
 from __future__ import annotations
@@ -153,8 +155,80 @@ def _report(which: str, result: dict[str, Any], count: int) -> tuple[float, floa
     return per_frame_us, p99
 
 
+def _seed_packets() -> list[bytes]:
+    from mocapbench.adapters.mocap.captury import codec
+    from mocapbench.adapters.mocap.captury.frames import actor_from_skeleton, pose_values
+    from mocapbench.motion.walker import skeleton_template, stream_frames
+
+    skeleton = skeleton_template("captury")
+    frame = next(stream_frames(4.0, skeleton="captury", rate_hz=100.0))
+    actor = actor_from_skeleton(skeleton, 1000, "walker")
+    return [
+        codec.encode(codec.Pose(1000, 10_000, pose_values(frame))),
+        codec.encode(codec.Pose(1000, 10_000, pose_values(frame), version=1)),
+        codec.encode(actor),
+        codec.encode(codec.Actor(1000, "w", actor.joints, actor.num_joints, 1)),
+        codec.encode(codec.StreamRequest(1, -1, ("127.0.0.1", 4000), (1, 2))),
+        codec.encode(codec.Framerate(100, 1)),
+    ]
+
+
+def decode_cost() -> None:
+    from mocapbench.adapters.mocap.captury import codec
+    from mocapbench.adapters.mocap.captury.frames import pose_to_frame
+
+    packet = _seed_packets()[0]
+    rounds = []
+    for _ in range(7):
+        started = time.perf_counter()
+        for _ in range(2000):
+            pose = codec.decode(packet)
+            assert isinstance(pose, codec.Pose)
+            pose_to_frame(pose, 29, 1, 0)
+        rounds.append((time.perf_counter() - started) / 2000 * 1e6)
+    print(f"\ndecode, 29-joint capturyPose2 -> canonical Frame: {min(rounds):.1f} µs per pose")
+
+
+def fuzz(cases: int) -> None:
+    import random
+
+    from mocapbench.adapters.mocap.captury import codec
+
+    rng = random.Random(2016)
+    seeds = _seed_packets()
+    decoded = rejected = 0
+    started = time.perf_counter()
+    for _ in range(cases):
+        data = bytearray(rng.choice(seeds))
+        for _ in range(rng.randint(1, 6)):
+            position = rng.randrange(len(data) + 1)
+            operation = rng.randrange(4)
+            if operation == 0 and data:
+                data[min(position, len(data) - 1)] = rng.randrange(256)
+            elif operation == 1:
+                del data[position : position + rng.randint(1, 32)]
+            elif operation == 2:
+                data[position:position] = bytes(rng.randrange(256) for _ in range(4))
+            else:
+                del data[position:]
+        if len(data) >= 8 and rng.random() < 0.5:  # a consistent size reaches the body decoders
+            data[4:8] = len(data).to_bytes(4, "little")
+        try:
+            codec.decode(bytes(data))
+            decoded += 1
+        except codec.CapturyDecodeError:
+            rejected += 1
+    elapsed = time.perf_counter() - started
+    print(
+        f"fuzz: {cases} mutated packets, {decoded} decoded, {rejected} CapturyDecodeError, "
+        f"nothing else escaped ({elapsed:.1f} s)"
+    )
+
+
 def main(argv: list[str]) -> None:
     quick = "--quick" in argv
+    decode_cost()
+    fuzz(int(_option(argv, "cases", 10_000 if quick else 100_000)))
     rate_hz = _option(argv, "rate", 1000.0)
     seconds = _option(argv, "seconds", 5.0 if quick else 60.0)
     count = int(rate_hz * seconds)
