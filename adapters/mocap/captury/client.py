@@ -27,6 +27,7 @@ from .codec import (
     Actor,
     ActorContinued,
     CapturyDecodeError,
+    CompressedPose,
     Framerate,
     PacketType,
     Pose,
@@ -62,9 +63,11 @@ class CapturySource(MocapSource):
     """``async with CapturySource("10.0.0.5") as src: async for frame in src.frames()``.
 
     ``actor_id`` picks the actor to follow (default: the first complete actor described);
-    ``tcp_stream`` asks for poses on the control connection instead of UDP. When the server
-    goes away the client reconnects with exponential back-off (``reconnect=False`` ends the
-    stream instead). Malformed packets are counted in ``health.malformed`` and skipped.
+    ``tcp_stream`` asks for poses on the control connection instead of UDP, ``compressed``
+    for CapturyLive's lossy packing (1/16 mm, ~0.18 degree steps; a third of the bytes).
+    When the server goes away the client reconnects with exponential back-off
+    (``reconnect=False`` ends the stream instead). Malformed packets are counted in
+    ``health.malformed`` and skipped.
     """
 
     name = "captury"
@@ -77,6 +80,7 @@ class CapturySource(MocapSource):
         actor_id: int | None = None,
         rate_hz: float | None = None,
         tcp_stream: bool = False,
+        compressed: bool = False,
         connect_timeout_s: float = 5.0,
         reconnect: bool = True,
         queue_size: int = 4096,
@@ -87,6 +91,7 @@ class CapturySource(MocapSource):
         self.actor_id = actor_id
         self.rate_hz = rate_hz
         self.tcp_stream = tcp_stream
+        self.compressed = compressed
         self.connect_timeout_s = connect_timeout_s
         self.reconnect = reconnect
         self.actors: dict[int, Actor] = {}
@@ -155,7 +160,7 @@ class CapturySource(MocapSource):
         return reader
 
     async def _request_stream(self) -> None:
-        what = StreamFlags.POSES
+        what = StreamFlags.POSES | (StreamFlags.COMPRESSED if self.compressed else 0)
         if self.tcp_stream:
             self._write(StreamRequest(what | StreamFlags.TCP, -1, ("0.0.0.0", 0)))
             return
@@ -300,6 +305,8 @@ class CapturySource(MocapSource):
             return
         if isinstance(message, Pose):
             self._on_pose(message, host_time_ns)
+        elif isinstance(message, CompressedPose):
+            self._on_compressed_pose(message, host_time_ns)
         elif isinstance(message, Actor):
             self._on_actor(message)
         elif isinstance(message, ActorContinued):
@@ -356,6 +363,20 @@ class CapturySource(MocapSource):
         self._warn_once("rate", "Captury: frame rate unknown; dropped frames cannot be counted")
         self._arrival_counter += 1
         return self._arrival_counter
+
+    def _on_compressed_pose(self, packed: CompressedPose, host_time_ns: int) -> None:
+        actor = self.actor
+        if packed.actor != self.actor_id or actor is None:
+            self.other_actor_poses += 1
+            return
+        try:
+            values = codec.decompress_values(packed.data, tuple(j.parent for j in actor.joints))
+        except CapturyDecodeError as exc:
+            self.health.observe_malformed()
+            self._warn_once("packed", "Captury: compressed pose skipped (%s); counting", exc)
+            return
+        pose = Pose(packed.actor, packed.timestamp_us, values, packed.version)
+        self._on_pose(pose, host_time_ns)
 
     def _on_pose(self, pose: Pose, host_time_ns: int) -> None:
         actor = self.actor

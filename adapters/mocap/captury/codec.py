@@ -47,6 +47,8 @@ class PacketType(enum.IntEnum):
     TIME = 17
     ACTOR_CONTINUED = 24
     POSE2 = 54
+    COMPRESSED_POSE = 65
+    COMPRESSED_POSE2 = 66
     ACTOR2 = 59
     ACTOR_CONTINUED2 = 60
     ACTORS2 = 62
@@ -190,6 +192,25 @@ class Pose:
 
 
 @dataclass(frozen=True, slots=True)
+class CompressedPose:
+    """``capturyCompressedPose``/``2``: the pose in RemoteCaptury's lossy packing, ``data``
+    kept packed because unpacking needs the actor's joint tree (:func:`decompress_values`)."""
+
+    actor: int
+    timestamp_us: int
+    num_values: int
+    data: bytes = field(repr=False)
+    version: int = 2
+    tracking_quality: int = 100
+    scaling_progress: int = 100
+    flags: int = 0
+
+    @property
+    def transform_count(self) -> int:
+        return self.num_values // 6
+
+
+@dataclass(frozen=True, slots=True)
 class Time:
     """``capturyTime`` (no id) or ``capturyTime2`` (echoes the client's ``time_id``): server
     time in microseconds. The same layouts with GET types are the client's requests."""
@@ -224,6 +245,7 @@ Message = (
     | ActorContinued
     | StreamRequest
     | Pose
+    | CompressedPose
     | Time
     | Framerate
     | UnknownPacket
@@ -349,7 +371,9 @@ def _decode_stream(kind: int, data: bytes) -> StreamRequest:
     return StreamRequest(what, camera, address, angles)
 
 
-def _decode_pose(kind: int, data: bytes) -> Pose:
+def _decode_pose(kind: int, data: bytes) -> Pose | CompressedPose:
+    if kind in (PacketType.COMPRESSED_POSE, PacketType.COMPRESSED_POSE2):
+        return _decode_compressed(kind, data)
     if kind == PacketType.POSE:
         _, _, actor, stamp, count = _POSE1.unpack_from(data)
         at, quality, progress, flags, version = _POSE1.size, 100, 100, 0, 1
@@ -364,6 +388,21 @@ def _decode_pose(kind: int, data: bytes) -> Pose:
         raise CapturyDecodeError(f"pose of actor {actor}: {count} values in {len(data) - at} bytes")
     values = struct.unpack_from(f"<{count}f", data, at)
     return Pose(actor, stamp, values, version, quality, progress, flags)
+
+
+def _decode_compressed(kind: int, data: bytes) -> CompressedPose:
+    if kind == PacketType.COMPRESSED_POSE:
+        _, _, actor, stamp, count = _POSE1.unpack_from(data)
+        at, quality, progress, flags, version = _POSE1.size, 100, 100, 0, 1
+    else:
+        _, _, actor, stamp, quality, progress, flags, _, count = _POSE2.unpack_from(data)
+        at, version = _POSE2.size, 2
+    joints = count // 6
+    if count < 6 or count % 6 or len(data) - at != compressed_size(joints):
+        raise CapturyDecodeError(
+            f"compressed pose of actor {actor}: {count} values in {len(data) - at} bytes"
+        )
+    return CompressedPose(actor, stamp, count, data[at:], version, quality, progress, flags)
 
 
 def _decode_time(kind: int, data: bytes) -> Time:
@@ -397,6 +436,8 @@ _DECODERS = {
     PacketType.STREAM: _decode_stream,
     PacketType.POSE: _decode_pose,
     PacketType.POSE2: _decode_pose,
+    PacketType.COMPRESSED_POSE: _decode_pose,
+    PacketType.COMPRESSED_POSE2: _decode_pose,
     PacketType.GET_TIME: _decode_time,
     PacketType.TIME: _decode_time,
     PacketType.GET_TIME2: _decode_time,
@@ -448,6 +489,8 @@ def encode(message: Message) -> bytes:
         return _encode_stream(message)
     if isinstance(message, Pose):
         return encode_pose(message)
+    if isinstance(message, CompressedPose):
+        return _encode_compressed(message)
     if isinstance(message, Time):
         if message.time_id is not None:
             return _packet(message.type, struct.pack("<Qi", message.timestamp_us, message.time_id))
@@ -489,3 +532,115 @@ def encode_pose(pose: Pose) -> bytes:
             count,
         )
     return head + struct.pack(f"<{count}f", *pose.values)
+
+
+def _encode_compressed(pose: CompressedPose) -> bytes:
+    if pose.version == 1:
+        size = _POSE1.size + len(pose.data)
+        head = _POSE1.pack(
+            PacketType.COMPRESSED_POSE, size, pose.actor, pose.timestamp_us, pose.num_values
+        )
+    else:
+        head = _POSE2.pack(
+            PacketType.COMPRESSED_POSE2,
+            _POSE2.size + len(pose.data),
+            pose.actor,
+            pose.timestamp_us,
+            pose.tracking_quality,
+            pose.scaling_progress,
+            pose.flags,
+            0,
+            pose.num_values,
+        )
+    return head + pose.data
+
+
+# ---------------------------------------------------------------------------- compression
+# RemoteCaptury's decompressPose(): the root position as three signed 24-bit integers, every
+# other joint's position as three signed 16-bit offsets from its parent's (decompressed)
+# position, all in 1/16 mm; then per joint one uint32 of angles: bits 0-10 rx and 11-21 ry
+# in steps of 360/2047 degrees from -180, bits 22-31 rz in steps of 180/1023 degrees from 0.
+
+POSITION_STEP_MM = 0.0625
+_XY_STEP = 360.0 / 2047
+_Z_STEP = 180.0 / 1023
+
+
+def compressed_size(n_joints: int) -> int:
+    """Bytes of packed values for ``n_joints`` (no blend shapes): 13 + 10 per further joint."""
+    return 13 + 10 * (n_joints - 1) if n_joints > 0 else 0
+
+
+def decompress_values(data: bytes, parents: tuple[int, ...]) -> tuple[float, ...]:
+    """Unpack a compressed pose of an actor whose joint ``parents`` are given (root first)."""
+    n = len(parents)
+    if len(data) != compressed_size(n):
+        raise CapturyDecodeError(f"{len(data)} packed bytes for {n} joints")
+    values = [0.0] * (6 * n)
+    at = 0
+    for j, parent in enumerate(parents):
+        if j == 0:
+            for axis in range(3):
+                raw = int.from_bytes(data[at : at + 3], "little", signed=True)
+                values[axis] = raw * POSITION_STEP_MM
+                at += 3
+        else:
+            if not 0 <= parent < j:
+                raise CapturyDecodeError(f"joint {j}: parent {parent} does not come before it")
+            dx, dy, dz = struct.unpack_from("<3h", data, at)
+            at += 6
+            base = 6 * parent
+            values[6 * j] = dx * POSITION_STEP_MM + values[base]
+            values[6 * j + 1] = dy * POSITION_STEP_MM + values[base + 1]
+            values[6 * j + 2] = dz * POSITION_STEP_MM + values[base + 2]
+        (bits,) = struct.unpack_from("<I", data, at)
+        at += 4
+        values[6 * j + 3] = (bits & 0x7FF) * _XY_STEP - 180.0
+        values[6 * j + 4] = ((bits >> 11) & 0x7FF) * _XY_STEP - 180.0
+        values[6 * j + 5] = (bits >> 22) * _Z_STEP
+    return tuple(values)
+
+
+def _wrap_degrees(angle: float) -> float:
+    return (angle + 180.0) % 360.0 - 180.0
+
+
+def compress_values(values: tuple[float, ...], parents: tuple[int, ...]) -> bytes:
+    """Pack global joint values (6 per joint) as CapturyLive's compressed pose.
+
+    rz must land in [0, 180]: a negative one is replaced by the other Euler solution of the
+    same rotation, ``(rx + 180, 180 - ry, rz + 180)``. Offsets are taken from the parent's
+    *decompressed* position, so rounding does not add up along a chain.
+    """
+    n = len(parents)
+    if len(values) < 6 * n:
+        raise CapturyDecodeError(f"{len(values)} values for {n} joints")
+    out = bytearray()
+    unpacked: list[tuple[float, float, float]] = []
+    for j, parent in enumerate(parents):
+        x, y, z, rx, ry, rz = values[6 * j : 6 * j + 6]
+        if j == 0:
+            steps = [round(v / POSITION_STEP_MM) for v in (x, y, z)]
+            for step in steps:
+                out += step.to_bytes(3, "little", signed=True)
+            unpacked.append((steps[0] * 0.0625, steps[1] * 0.0625, steps[2] * 0.0625))
+        else:
+            if not 0 <= parent < j:
+                raise CapturyDecodeError(f"joint {j}: parent {parent} does not come before it")
+            px, py, pz = unpacked[parent]
+            steps = [round((v - p) / POSITION_STEP_MM) for v, p in ((x, px), (y, py), (z, pz))]
+            try:
+                out += struct.pack("<3h", *steps)
+            except struct.error:
+                raise CapturyDecodeError(f"joint {j}: more than 2 m from its parent") from None
+            unpacked.append(
+                (px + steps[0] * 0.0625, py + steps[1] * 0.0625, pz + steps[2] * 0.0625)
+            )
+        rz = _wrap_degrees(rz)
+        if rz < 0:
+            rx, ry, rz = rx + 180.0, 180.0 - ry, rz + 180.0
+        bits_x = round((_wrap_degrees(rx) + 180.0) / _XY_STEP) % 2047
+        bits_y = round((_wrap_degrees(ry) + 180.0) / _XY_STEP) % 2047
+        bits_z = min(round(rz / _Z_STEP), 1023)
+        out += struct.pack("<I", bits_x | bits_y << 11 | bits_z << 22)
+    return bytes(out)

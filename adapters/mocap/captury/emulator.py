@@ -8,10 +8,11 @@ official client ``connect()``s its UDP socket to the server's control address, s
 datagrams from that address only — or over the TCP connection when the request has
 ``CAPTURY_STREAM_TCP``.
 
-Emulator choices the protocol leaves open: poses are ``capturyPose2`` (uncompressed, even when
-compression is asked for), the timestamp is microseconds since the emulator started counted in
-whole frame periods (so ``timestamp * rate`` is the frame index), tracking quality 100, and one
-actor with id :data:`DEFAULT_ACTOR_ID`.
+Poses are ``capturyPose2``, or ``capturyCompressedPose2`` for a client that asks for
+``CAPTURY_STREAM_COMPRESSED``. Emulator choices the protocol leaves open: the timestamp is
+microseconds since the emulator started, counted in whole frame periods (so
+``timestamp * rate`` is the frame index), tracking quality 100, and one actor with id
+:data:`DEFAULT_ACTOR_ID`.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from . import codec
 from .codec import (
     ActorCount,
     CapturyDecodeError,
+    CompressedPose,
     Framerate,
     PacketType,
     Pose,
@@ -95,6 +97,7 @@ class CapturyEmulator:
         self.port = port
         self.rate_hz = rate_hz
         self.actor = actor_from_skeleton(skeleton, actor_id, actor_name, joint_layout)
+        self.parents = skeleton.parents
         self.frame_index = 0
         self.sent = 0
         self.clients: list[_Client] = []
@@ -214,23 +217,29 @@ class CapturyEmulator:
 
     # ------------------------------------------------------------------ pose stream
 
-    def next_pose_packet(self) -> bytes | None:
+    def next_pose(self) -> Pose | None:
         frame = next(self.frames, None)
         if frame is None:
             return None
-        pose = Pose(
-            self.actor.id,
-            self.frame_timestamp_us(self.frame_index),
-            pose_values(frame),
-            flags=0,
-        )
+        pose = Pose(self.actor.id, self.frame_timestamp_us(self.frame_index), pose_values(frame))
         self.frame_index += 1
-        return codec.encode_pose(pose)
+        return pose
 
-    def _send(self, packet: bytes) -> None:
+    def _compressed(self, pose: Pose) -> bytes:
+        packed = codec.compress_values(pose.values, self.parents)
+        return codec.encode(CompressedPose(pose.actor, pose.timestamp_us, len(pose.values), packed))
+
+    def _send(self, pose: Pose) -> None:
+        packets: dict[bool, bytes] = {}  # encoded once per form, only when someone wants it
         for client in self.clients:
             if not client.streaming:
                 continue
+            compressed = bool(client.what & StreamFlags.COMPRESSED)
+            if compressed not in packets:
+                packets[compressed] = (
+                    self._compressed(pose) if compressed else codec.encode_pose(pose)
+                )
+            packet = packets[compressed]
             if client.what & StreamFlags.TCP:
                 client.writer.write(packet)
             elif client.udp_target is not None and self._udp is not None:
@@ -249,10 +258,10 @@ class CapturyEmulator:
         start = time.monotonic_ns()
         produced = 0
         while max_frames is None or produced < max_frames:
-            packet = self.next_pose_packet()
-            if packet is None:
+            pose = self.next_pose()
+            if pose is None:
                 break
-            self._send(packet)
+            self._send(pose)
             produced += 1
             self.sent = produced
             delay_ns = start + produced * period_ns - time.monotonic_ns()

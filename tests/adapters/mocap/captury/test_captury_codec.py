@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import struct
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -16,6 +17,7 @@ from mocapbench.adapters.mocap.captury.codec import (
     ActorContinued,
     ActorCount,
     CapturyDecodeError,
+    CompressedPose,
     Framerate,
     Joint,
     PacketType,
@@ -170,6 +172,7 @@ def _valid_packets() -> list[bytes]:
         codec.encode(Time(5, 1, PacketType.TIME2)),
         codec.encode(Framerate(1, 1)),
         codec.encode(ActorCount(2)),
+        codec.encode(CompressedPose(1, 5, 12, codec.compress_values((1.0,) * 12, (-1, 0)))),
     ]
 
 
@@ -205,3 +208,48 @@ def test_fuzz_mutated_packets_raise_only_the_codec_error(
     if len(data) >= 8:
         struct.pack_into("<i", data, 4, len(data))
         _decode_or_codec_error(bytes(data))
+
+
+def _equivalent_rotation_error_deg(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    from scipy.spatial.transform import Rotation
+
+    ra = Rotation.from_euler("xyz", a, degrees=True)
+    rb = Rotation.from_euler("xyz", b, degrees=True)
+    return float(np.degrees((ra.inv() * rb).magnitude()))
+
+
+def test_compressed_pose_layout_and_its_precision() -> None:
+    parents = (-1, 0, 1, 1)
+    rows = [
+        (1000.03, 950.5, -2000.0, 10.0, -20.0, 30.0),
+        (1000.0, 1050.0, -2000.0, 170.0, 45.0, -120.0),  # negative rz: the other solution
+        (1100.0, 1500.0, -1990.0, -179.9, 89.0, 0.0),
+        (900.0, 1500.0, -2010.0, 0.0, 0.0, -0.01),
+    ]
+    values = tuple(v for row in rows for v in row)
+    packed = codec.compress_values(values, parents)
+    assert len(packed) == codec.compressed_size(4) == (4 - 1) * 10 + 13  # decompressPose's check
+    # the root's x as a signed 24-bit count of 1/16 mm, little-endian
+    assert int.from_bytes(packed[:3], "little", signed=True) == round(1000.03 * 16)
+    back = codec.decompress_values(packed, parents)
+    for j in range(4):
+        got, sent = back[6 * j : 6 * j + 6], values[6 * j : 6 * j + 6]
+        assert np.abs(np.subtract(got[:3], sent[:3])).max() <= 1 / 32 + 1e-9
+        assert 0.0 <= got[5] <= 180.0
+        assert _equivalent_rotation_error_deg(got[3:], sent[3:]) < 0.2
+    message = CompressedPose(3, 77, 24, packed)
+    data = codec.encode(message)
+    assert struct.unpack_from("<ii", data) == (66, 28 + len(packed))
+    assert codec.decode(data) == message
+    v1 = CompressedPose(3, 77, 24, packed, version=1)
+    assert codec.decode(codec.encode(v1)) == v1
+
+
+def test_compressed_pose_errors() -> None:
+    with pytest.raises(CapturyDecodeError, match="2 m from its parent"):
+        codec.compress_values((0.0,) * 6 + (5000.0,) + (0.0,) * 5, (-1, 0))
+    with pytest.raises(CapturyDecodeError, match="packed bytes for 2 joints"):
+        codec.decompress_values(b"\0" * 22, (-1, 0))
+    bad = struct.pack("<iiiQBBBBi", 66, 28 + 5, 1, 0, 0, 0, 0, 0, 6) + b"\0" * 5
+    with pytest.raises(CapturyDecodeError, match="compressed pose"):
+        codec.decode(bad)

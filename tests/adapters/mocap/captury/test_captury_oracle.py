@@ -13,7 +13,7 @@ import pytest
 from captury_testing import take, walker
 
 from mocapbench.adapters.mocap.captury import CapturyEmulator, CapturySource
-from mocapbench.adapters.mocap.captury.codec import Pose
+from mocapbench.adapters.mocap.captury.codec import Pose, compress_values, decompress_values
 from mocapbench.adapters.mocap.captury.frames import pose_to_frame, pose_values
 
 remotecaptury = pytest.importorskip("remotecaptury", reason="the oracle needs remotecaptury")
@@ -72,16 +72,26 @@ def test_remotecaptury_receives_our_actor_and_poses() -> None:
         while len(poses) < 50 and time.monotonic() < deadline:
             time.sleep(0.02)
         client.stop_streaming()
+        plain = list(poses)
+        # the Python wrapper's default: compressed poses, unpacked by The Captury's C++ code
+        poses.clear()
+        assert client.start_streaming(
+            client.CAPTURY_STREAM_POSES | client.CAPTURY_STREAM_COMPRESSED
+        )
+        while len(poses) < 50 and time.monotonic() < deadline + 5:
+            time.sleep(0.02)
+        client.stop_streaming()
+        packed = list(poses)
     finally:
         client.disconnect()
         server.stop()
 
     assert [(a["id"], a["name"], a["numJoints"]) for a in actors] == [(1000, "walker", 29)]
-    assert len(poses) >= 50
+    assert len(plain) >= 50
     n_joints = server.skeleton.n_joints
     ours = {f.frame_number: f for f in server.ours}
     compared = 0
-    for actor_id, pose in poses:
+    for actor_id, pose in plain:
         assert actor_id == 1000 and pose["actor"] == 1000
         index = round(pose["timestamp"] * RATE_HZ * 1e-6)
         assert pose["timestamp"] == round(index * 1e6 / RATE_HZ)  # microseconds, as sent
@@ -96,3 +106,13 @@ def test_remotecaptury_receives_our_actor_and_poses() -> None:
             compared += 1
     assert compared > 10
     assert server.ours_actor == server.skeleton.names
+
+    assert len(packed) >= 50
+    parents = server.skeleton.parents
+    for _, pose in packed:
+        index = round(pose["timestamp"] * RATE_HZ * 1e-6)
+        table = np.array([[*t["translation"], *t["rotation"]] for t in pose["transforms"]])
+        values = pose_values(server.sent[index])
+        expected = np.array(decompress_values(compress_values(values, parents), parents))
+        # their float32 unpacking of our packing = our unpacking (float64) of it
+        np.testing.assert_allclose(table.ravel(), expected, atol=2e-3)

@@ -59,6 +59,25 @@ def test_client_receives_the_actor_and_every_pose_as_sent(tcp_stream: bool, layo
     assert (health.dropped, health.malformed, health.duplicates) == (0, 0, 0)
 
 
+def test_compressed_poses_arrive_within_the_packings_precision() -> None:
+    skeleton, sent = walker()
+
+    async def main() -> list:
+        async with CapturyEmulator(skeleton, iter(sent), port=0, rate_hz=200) as emulator:
+            streaming = asyncio.create_task(emulator.run())
+            async with CapturySource("127.0.0.1", emulator.address[1], compressed=True) as source:
+                frames = await take(source, 50)
+            streaming.cancel()
+            assert source.health.snapshot().malformed == 0
+            return frames
+
+    for frame in run(main()):
+        original = sent[frame.frame_number]
+        # 1/32 mm rounding per joint, plus float32 mm along the chain
+        np.testing.assert_allclose(frame.position, original.position, atol=1e-4)
+        assert angle_between(frame.orientation, original.orientation).max() < np.radians(0.2)
+
+
 class _Server:
     """A hand-written RemoteCaptury server: sends ``script`` on accept, then poses on request."""
 
