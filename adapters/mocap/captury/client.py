@@ -45,6 +45,7 @@ KEEP_ALIVE_S = 1.0  # RemoteCaptury's streamLoop sends its time packet once a se
 BACKOFF_FIRST_S = 0.25
 BACKOFF_MAX_S = 5.0
 FRAMERATE_WAIT_S = 1.0
+RESTART_TOLERANCE_S = 0.5  # server time this far behind host time after a reconnect: restarted
 
 
 class _PoseDatagrams(asyncio.DatagramProtocol):
@@ -107,6 +108,10 @@ class CapturySource(MocapSource):
         self._task: asyncio.Task[None] | None = None
         self._closing = False
         self._arrival_counter = 0
+        self._last_number: int | None = None
+        self._last_host_ns = 0
+        self._number_offset = 0
+        self._rebase_pending = False  # set on reconnect: the server's clock may have restarted
         self._warned: set[str] = set()
         self._pending = b""  # control bytes read during the handshake, not yet handled
 
@@ -156,6 +161,9 @@ class CapturySource(MocapSource):
         except CapturyDecodeError as exc:
             writer.close()
             raise SourceError(f"Captury: {address} does not speak RemoteCaptury ({exc})") from None
+        except OSError as exc:  # reset during the handshake
+            writer.close()
+            raise SourceError(f"Captury: {address} dropped the connection ({exc})") from None
         await self._request_stream()
         return reader
 
@@ -209,18 +217,20 @@ class CapturySource(MocapSource):
                 self._pending = bytes(buffer)
 
     async def _read_forever(self, reader: asyncio.StreamReader) -> None:
-        while not self._closing:
-            await self._read_session(reader)
-            if self._closing or not self.reconnect:
-                break
-            logger.warning(
-                "Captury: %s:%d closed the connection; reconnecting", self.host, self.port
-            )
-            next_reader = await self._reconnect_with_backoff()
-            if next_reader is None:
-                break
-            reader = next_reader
-        self._end_stream()
+        try:
+            while not self._closing:
+                await self._read_session(reader)
+                if self._closing or not self.reconnect:
+                    break
+                logger.warning(
+                    "Captury: %s:%d closed the connection; reconnecting", self.host, self.port
+                )
+                next_reader = await self._reconnect_with_backoff()
+                if next_reader is None:
+                    break
+                reader = next_reader
+        finally:  # whatever ended the session, the consumer's ``async for`` must end too
+            self._end_stream()
 
     async def _read_session(self, reader: asyncio.StreamReader) -> None:
         buffer = bytearray(self._pending)
@@ -260,6 +270,7 @@ class CapturySource(MocapSource):
                 delay = min(delay * 2, BACKOFF_MAX_S)
                 continue
             self.reconnects += 1
+            self._rebase_pending = True
             logger.info("Captury: reconnected to %s:%d", self.host, self.port)
             return reader
         return None
@@ -357,12 +368,30 @@ class CapturySource(MocapSource):
             self._actor_ready.set()
             logger.info("Captury: actor %d %r, %d joints", actor.id, actor.name, actor.num_joints)
 
-    def frame_number(self, timestamp_us: int) -> int:
-        if self.rate_hz:
-            return round(timestamp_us * self.rate_hz * 1e-6)
-        self._warn_once("rate", "Captury: frame rate unknown; dropped frames cannot be counted")
-        self._arrival_counter += 1
-        return self._arrival_counter
+    def frame_number(self, timestamp_us: int, host_time_ns: int) -> int:
+        if not self.rate_hz:
+            self._warn_once("rate", "Captury: frame rate unknown; dropped frames cannot be counted")
+            self._arrival_counter += 1
+            return self._arrival_counter
+        number = round(timestamp_us * self.rate_hz * 1e-6) + self._number_offset
+        if self._rebase_pending:
+            self._rebase_pending = False
+            number = self._rebased(number, host_time_ns)
+        return number
+
+    def _rebased(self, number: int, host_time_ns: int) -> int:
+        """The first number after a reconnect. A restarted CapturyLive counts from 0 again;
+        the host clock tells how many frames the outage took, so numbering goes on from there
+        (the outage counts as dropped frames) instead of every pose being out of order."""
+        if self._last_number is None or not self.rate_hz:
+            return number
+        elapsed_s = (host_time_ns - self._last_host_ns) * 1e-9
+        expected = self._last_number + round(elapsed_s * self.rate_hz)
+        if number >= expected - RESTART_TOLERANCE_S * self.rate_hz:
+            return number  # the same server clock went on
+        self._number_offset += expected - number
+        logger.warning("Captury: the server's clock restarted; frame numbers continue")
+        return expected
 
     def _on_compressed_pose(self, packed: CompressedPose, host_time_ns: int) -> None:
         actor = self.actor
@@ -395,9 +424,10 @@ class CapturySource(MocapSource):
                 6 * actor.num_joints,
             )
             return
-        number = self.frame_number(pose.timestamp_us)
+        number = self.frame_number(pose.timestamp_us, host_time_ns)
         if not self.health.observe_frame(number, host_time_ns):
             return
+        self._last_number, self._last_host_ns = number, host_time_ns
         frame = pose_to_frame(pose, actor.num_joints, number, host_time_ns)
         if self._queue.full():  # the consumer is too slow: keep the newest frames
             self._queue.get_nowait()

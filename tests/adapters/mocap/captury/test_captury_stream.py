@@ -186,11 +186,15 @@ def test_another_protocol_on_the_port_is_a_clear_error() -> None:
         run(main())
 
 
-def test_client_reconnects_when_capturylive_comes_back() -> None:
+@pytest.mark.parametrize("clock_restarts", [False, True])
+def test_client_reconnects_when_capturylive_comes_back(
+    clock_restarts: bool, caplog: pytest.LogCaptureFixture
+) -> None:
     skeleton, sent = walker()
 
     async def main() -> tuple[list, list, CapturySource]:
         first = CapturyEmulator(skeleton, iter(sent), port=0, rate_hz=100)
+        first.frame_index = 360_000  # CapturyLive had been up for an hour
         await first.start()
         port = first.address[1]
         streaming = asyncio.create_task(first.run())
@@ -201,7 +205,8 @@ def test_client_reconnects_when_capturylive_comes_back() -> None:
             await asyncio.sleep(0.3)  # the client now backs off and retries
             second = CapturyEmulator(skeleton, iter(sent), port=port, rate_hz=100)
             await second.start()
-            second.frame_index = before[-1].frame_number + 50  # time went on meanwhile
+            if not clock_restarts:  # the same CapturyLive: its time went on meanwhile
+                second.frame_index = before[-1].frame_number + 50
             streaming = asyncio.create_task(second.run())
             after = await take(source, 10)
             streaming.cancel()
@@ -210,8 +215,13 @@ def test_client_reconnects_when_capturylive_comes_back() -> None:
 
     before, after, source = run(main())
     assert source.reconnects == 1
-    assert after[0].frame_number > before[-1].frame_number
-    assert source.health.snapshot().dropped >= 49  # the outage shows as dropped frames
+    # frames still queued from the first session may come first, then one gap: the outage
+    steps = np.diff([before[-1].frame_number] + [f.frame_number for f in after])
+    assert sorted(steps)[:-1] == [1] * (len(steps) - 1)
+    assert steps.max() >= 30  # >= 0.3 s at 100 Hz, whether or not the server's clock restarted
+    health = source.health.snapshot()
+    assert health.dropped >= 29 and health.out_of_order == 0
+    assert ("clock restarted" in caplog.text) == clock_restarts
 
 
 def test_no_reconnect_ends_the_stream() -> None:
