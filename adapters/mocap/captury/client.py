@@ -6,6 +6,10 @@ Frame numbers: CapturyLive sends no frame counter, only a timestamp in microseco
 number is ``round(timestamp * rate)`` with the rate from ``capturyFramerate`` (asked for on
 connect) or the ``rate_hz`` option, so a gap in it is a dropped frame. Without either rate the
 poses are numbered in arrival order and drops cannot be seen (logged once).
+
+Latency: the client pings the server's clock each second (``capturyGetTime2``), keeps the
+offset of the quickest of the last round trips, and reports host receive time minus the pose's
+timestamp (CapturyLive stamps poses with their capture time) in ``health``.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ KEEP_ALIVE_S = 1.0  # RemoteCaptury's streamLoop sends its time packet once a se
 BACKOFF_FIRST_S = 0.25
 BACKOFF_MAX_S = 5.0
 FRAMERATE_WAIT_S = 1.0
+CLOCK_SAMPLES = 20  # time-sync round trips kept (RemoteCaptury keeps 50)
 RESTART_TOLERANCE_S = 0.5  # server time this far behind host time after a reconnect: restarted
 
 
@@ -110,6 +115,10 @@ class CapturySource(MocapSource):
         self._arrival_counter = 0
         self._last_number: int | None = None
         self._last_host_ns = 0
+        self._next_time_id = 1
+        self._pings: dict[int, int] = {}  # time id -> host µs when the request went out
+        self._clock_samples: list[tuple[int, float]] = []  # (round trip µs, offset µs)
+        self.clock_offset_us: float | None = None  # server time - host monotonic time
         self._number_offset = 0
         self._rebase_pending = False  # set on reconnect: the server's clock may have restarted
         self._warned: set[str] = set()
@@ -170,6 +179,7 @@ class CapturySource(MocapSource):
     async def _request_stream(self) -> None:
         what = StreamFlags.POSES | (StreamFlags.COMPRESSED if self.compressed else 0)
         if self.tcp_stream:
+            self._ping()
             self._write(StreamRequest(what | StreamFlags.TCP, -1, ("0.0.0.0", 0)))
             return
         if self._udp is None:
@@ -197,6 +207,29 @@ class CapturySource(MocapSource):
     def _keep_alive(self) -> None:
         if self._udp is not None:
             self._udp.sendto(codec.encode(Time(time.monotonic_ns() // 1000)))
+        self._ping()
+
+    def _ping(self) -> None:
+        """Ask for the server's time (capturyGetTime2), as RemoteCaptury's time sync does."""
+        time_id = self._next_time_id
+        self._next_time_id = (time_id + 1) & 0x7FFFFFFF
+        if len(self._pings) > 64:  # unanswered pings of a server that ignores them
+            self._pings.clear()
+        self._pings[time_id] = time.monotonic_ns() // 1000
+        self._write(Time(0, time_id, PacketType.GET_TIME2))
+
+    def _on_time(self, reply: Time, host_time_ns: int) -> None:
+        sent_us = self._pings.pop(reply.time_id, None) if reply.time_id is not None else None
+        if sent_us is None:
+            return
+        received_us = host_time_ns // 1000
+        # the server read its clock about half-way through the round trip
+        offset = reply.timestamp_us - (sent_us + received_us) / 2
+        self._clock_samples = [
+            *self._clock_samples[-(CLOCK_SAMPLES - 1) :],
+            (received_us - sent_us, offset),
+        ]
+        self.clock_offset_us = min(self._clock_samples)[1]  # the quickest round trip wins
 
     def _write(self, message: codec.Message) -> None:
         if self._writer is not None:
@@ -271,6 +304,7 @@ class CapturySource(MocapSource):
                 continue
             self.reconnects += 1
             self._rebase_pending = True
+            self._clock_samples.clear()  # the server (and its clock) may be another one now
             logger.info("Captury: reconnected to %s:%d", self.host, self.port)
             return reader
         return None
@@ -322,6 +356,8 @@ class CapturySource(MocapSource):
             self._on_actor(message)
         elif isinstance(message, ActorContinued):
             self._on_actor_continued(message)
+        elif isinstance(message, Time) and message.type == PacketType.TIME2:
+            self._on_time(message, host_time_ns)
         elif isinstance(message, Framerate) and message.denominator > 0:
             self.rate_hz = message.hz
             logger.info("Captury: frame rate %d/%d", message.numerator, message.denominator)
@@ -425,7 +461,10 @@ class CapturySource(MocapSource):
             )
             return
         number = self.frame_number(pose.timestamp_us, host_time_ns)
-        if not self.health.observe_frame(number, host_time_ns):
+        latency = None
+        if self.clock_offset_us is not None:
+            latency = (host_time_ns / 1000 + self.clock_offset_us - pose.timestamp_us) * 1e-6
+        if not self.health.observe_frame(number, host_time_ns, latency):
             return
         self._last_number, self._last_host_ns = number, host_time_ns
         frame = pose_to_frame(pose, actor.num_joints, number, host_time_ns)

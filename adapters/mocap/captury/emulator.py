@@ -256,6 +256,9 @@ class CapturyEmulator:
             await self.start()
         period_ns = round(1e9 / self.rate_hz)
         start = time.monotonic_ns()
+        # the server clock (time requests) counts from here too, so a pose's timestamp is the
+        # server time at which it is sent, as CapturyLive stamps poses with their capture time
+        self._started_ns = start - self.frame_index * period_ns
         produced = 0
         while max_frames is None or produced < max_frames:
             pose = self.next_pose()

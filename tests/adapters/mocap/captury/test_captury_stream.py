@@ -57,6 +57,8 @@ def test_client_receives_the_actor_and_every_pose_as_sent(tcp_stream: bool, layo
         assert frame.source_time == pytest.approx(frame.frame_number / 200, abs=1e-6)
     health = source.health.snapshot()
     assert (health.dropped, health.malformed, health.duplicates) == (0, 0, 0)
+    # from the clock sync: poses are stamped when sent, loopback delivers them at once
+    assert health.latency_s is not None and -0.005 < health.latency_s < 0.1
 
 
 def test_compressed_poses_arrive_within_the_packings_precision() -> None:
