@@ -10,6 +10,8 @@ import struct
 import numpy as np
 import pytest
 from captury_testing import take, walker
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from mocapbench.adapters.mocap.captury import CapturyEmulator, CapturySource, codec
@@ -267,3 +269,19 @@ def test_emulator_answers_time_requests() -> None:
     assert isinstance(time2, codec.Time) and time2.time_id == 31
     assert time2.type == codec.PacketType.TIME2
     assert isinstance(time1, codec.Time) and time1.type == codec.PacketType.TIME
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=120), max_size=8), st.integers(0, 60))
+def test_the_clients_packet_path_counts_garbage_and_never_raises(
+    garbage: list[bytes], cut: int
+) -> None:
+    skeleton, sent = walker()
+    source = CapturySource()
+    source._on_packet(codec.encode(actor_from_skeleton(skeleton, 1, "a")), 0)
+    source._on_packet(codec.encode(codec.Framerate(100, 1)), 0)
+    good = codec.encode(Pose(1, 10_000, pose_values(sent[1])))
+    for data in [*garbage, good[:cut], good]:
+        source._on_packet(data, 1)
+    health = source.health.snapshot()
+    assert health.frames == 1 and source._queue.qsize() == 1
