@@ -16,7 +16,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from mocapbench.motion import Frame, Skeleton
@@ -100,6 +100,7 @@ class ViconEmulator:
         subject_name: str = "Walker",
         first_frame_number: int = 1,
         latency_s: float = 0.0025,
+        on_frame_sent: Callable[[int, int], None] | None = None,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
@@ -111,6 +112,7 @@ class ViconEmulator:
         self.subject_id = 1
         self.first_frame_number = first_frame_number
         self.latency_s = latency_s
+        self.on_frame_sent = on_frame_sent  # (frame number, monotonic ns), e.g. for benchmarks
         info, topology = subject_objects(skeleton, self.subject_id, subject_name)
         self._static = {
             ObjectType.STREAM_INFO: encode_object(StreamInfo.for_rate(rate_hz)),
@@ -155,6 +157,10 @@ class ViconEmulator:
                 if frame is None:
                     break
                 await self._publish(self._frame_objects(frame))
+                if self.on_frame_sent is not None:
+                    self.on_frame_sent(
+                        self.first_frame_number + frame.frame_number, time.monotonic_ns()
+                    )
                 self.produced += 1
                 delay_ns = start + self.produced * period_ns - time.monotonic_ns()
                 await asyncio.sleep(max(delay_ns, 0) * 1e-9)
@@ -228,6 +234,8 @@ class ViconEmulator:
                     await self._handle(client, request)
         except (asyncio.IncompleteReadError, ConnectionError):
             pass
+        except asyncio.CancelledError:
+            pass  # the server is shutting down; this task is the top of its connection
         finally:
             self._clients.discard(client)
             writer.close()

@@ -10,8 +10,10 @@ SDK's convention); a real server's ids are used as they come.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from mocapbench.motion import Frame, Skeleton
@@ -37,8 +39,21 @@ class SubjectModel:
     skeleton: Skeleton
     segment_ids: tuple[int, ...]  # joint index -> segment id
 
-    def joint_index(self) -> dict[int, int]:
-        return {seg_id: j for j, seg_id in enumerate(self.segment_ids)}
+    @cached_property
+    def _sorted_ids(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.intp]]:
+        ids = np.asarray(self.segment_ids, dtype=np.int64)
+        order = np.argsort(ids)
+        return ids[order], order
+
+    def joint_rows(self, segment_ids: npt.NDArray[np.uint32]) -> npt.NDArray[np.intp]:
+        """The joint index of each of ``segment_ids``; -1 where the subject has no such id
+        (a sorted search: ids are arbitrary 32-bit numbers on a real server)."""
+        sorted_ids, order = self._sorted_ids
+        if not len(sorted_ids):
+            return np.full(len(segment_ids), -1, dtype=np.intp)
+        wanted = segment_ids.astype(np.int64)
+        at = np.minimum(np.searchsorted(sorted_ids, wanted), len(sorted_ids) - 1)
+        return np.where(sorted_ids[at] == wanted, order[at], -1)
 
 
 def subject_model(info: SubjectInfo, topology: SubjectTopology | None) -> SubjectModel:
@@ -108,8 +123,7 @@ def segments_to_frame(
     orientation = np.full((n, 4), np.nan)
     valid = np.zeros(n, dtype=bool)
     if segments is not None and len(segments.segment_ids):
-        index = model.joint_index()
-        rows = np.array([index.get(int(s), -1) for s in segments.segment_ids])
+        rows = model.joint_rows(segments.segment_ids)
         known = rows >= 0
         finite = np.all(np.isfinite(segments.translation), axis=1) & np.all(
             np.isfinite(segments.rotation.reshape(-1, 9)), axis=1
@@ -120,7 +134,8 @@ def segments_to_frame(
             position[rows] = segments.translation[use] / MM_PER_M
             # from_matrix orthonormalises; a degenerate matrix would raise, so check first
             mats = segments.rotation[use]
-            good = np.abs(np.linalg.det(mats) - 1.0) < 1e-3
+            with np.errstate(over="ignore", invalid="ignore"):  # garbage values: not valid
+                good = np.abs(np.linalg.det(mats) - 1.0) < 1e-3
             orientation[rows[good]] = Rotation.from_matrix(mats[good]).as_quat()
             position[rows[~good]] = np.nan
             valid[rows[good]] = True
