@@ -66,3 +66,52 @@ async def _serve(emulator: ViconEmulator) -> None:
         highlight=False,
     )
     await emulator.run()
+
+
+TRACKER_UDP_PORT = 51001
+
+
+@emulate_app.command("vicon-tracker")
+def emulate_vicon_tracker(
+    host: Annotated[
+        str, typer.Option(help="Receiver address (unicast, broadcast or multicast group).")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Receiver UDP port.")] = TRACKER_UDP_PORT,
+    rate: Annotated[float, typer.Option("--rate", help="Frames per second.", min=1.0)] = 100.0,
+    skeleton: Annotated[
+        str, typer.Option(help=f"Walker skeleton template ({', '.join(skeleton_names())}).")
+    ] = "vicon",
+    profile: Annotated[
+        str, typer.Option(help=f"Walker degradation profile ({', '.join(profile_names())}).")
+    ] = "ideal",
+    speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
+    seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    interface: Annotated[
+        str | None, typer.Option(help="Local address for multicast sending.")
+    ] = None,
+    count: Annotated[int | None, typer.Option(help="Stop after N frames.")] = None,
+) -> None:
+    """Emulated Vicon Tracker UDP object stream: one object per walker joint, named after
+    it, until Ctrl-C."""
+    from mocapbench.adapters.mocap.vicon import ViconTrackerEmulator
+    from mocapbench.motion.walker import skeleton_template, stream_frames  # (imports scipy)
+
+    frames = stream_frames(speed, skeleton=skeleton, rate_hz=rate, seed=seed, profile=profile)
+    emulator = ViconTrackerEmulator(
+        skeleton_template(skeleton),
+        frames,
+        target=(host, port),
+        rate_hz=rate,
+        interface=interface,
+    )
+    err_console.print(
+        f"Vicon Tracker UDP object stream to {host}:{port}, {rate:g} Hz; Ctrl-C to stop",
+        highlight=False,
+    )
+    try:
+        asyncio.run(emulator.run(count))
+    except KeyboardInterrupt:
+        pass
+    except OSError as exc:
+        raise MocapbenchError(f"cannot send to {host}:{port}: {exc}") from None
+    err_console.print(f"sent {emulator.sent_frames} frames")

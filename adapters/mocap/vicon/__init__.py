@@ -1,11 +1,25 @@
-"""Vicon DataStream (TCP 801): codec, client (the ``vicon`` source), emulated server."""
+"""Vicon: DataStream over TCP 801 (codec, client = the ``vicon`` source, emulated server) and
+Tracker's UDP object stream on port 51001 (codec, client = ``vicon-tracker``, emulator)."""
 
 from mocapbench.adapters.mocap.source import register_source
 
 from .client import ViconSource
 from .codec import ViconDecodeError, decode, encode
 from .emulator import ViconEmulator
+from .tracker import TrackerDecodeError
+from .tracker_client import ViconTrackerSource
+from .tracker_emulator import ViconTrackerEmulator
 
 register_source("vicon", ViconSource)
+register_source("vicon-tracker", ViconTrackerSource)
 
-__all__ = ["ViconDecodeError", "ViconEmulator", "ViconSource", "decode", "encode"]
+__all__ = [
+    "TrackerDecodeError",
+    "ViconDecodeError",
+    "ViconEmulator",
+    "ViconSource",
+    "ViconTrackerEmulator",
+    "ViconTrackerSource",
+    "decode",
+    "encode",
+]

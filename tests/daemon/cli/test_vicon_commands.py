@@ -79,3 +79,32 @@ def test_emulate_vicon_streams_the_walker_until_ctrl_c() -> None:
         _, stderr = server.communicate(timeout=20)
     assert server.returncode == 0, stderr
     assert "Vicon DataStream emulator on 127.0.0.1" in stderr and "stopped after" in stderr
+
+
+def test_emulate_vicon_tracker_sends_the_requested_frames() -> None:
+    from mocapbench.adapters.mocap.vicon import ViconTrackerSource
+
+    async def main() -> tuple[int, str]:
+        async with ViconTrackerSource("udp://127.0.0.1:0", skeleton="vicon") as source:
+            port = source.local_address[1]
+            args = ["--port", str(port), "--rate", "100", "--count", "30"]
+            process = await asyncio.create_subprocess_exec(
+                *CLI, "emulate", "vicon-tracker", *args, stderr=asyncio.subprocess.PIPE
+            )
+            got = 0
+
+            async def gather() -> None:
+                nonlocal got
+                async for frame in source.frames():
+                    got += 1
+                    assert frame.valid.all()
+                    if frame.frame_number == 29:
+                        return
+
+            await asyncio.wait_for(gather(), 30)
+            _, stderr = await process.communicate()
+            assert process.returncode == 0
+            return got, stderr.decode()
+
+    got, stderr = asyncio.run(main())
+    assert got == 30 and "sent 30 frames" in stderr
