@@ -33,7 +33,7 @@ def frame_objects(frame: Frame, skeleton: Skeleton) -> tuple[TrackerObject, ...]
     euler = Rotation.from_quat(np.asarray(frame.orientation)[rows]).as_euler(EULER_ORDER)
     position = np.asarray(frame.position)[rows] * 1000.0
     return tuple(
-        TrackerObject(skeleton.names[j], tuple(p.tolist()), tuple(e.tolist()))  # type: ignore[arg-type]
+        TrackerObject(skeleton.names[j], tuple(p.tolist()), tuple(e.tolist()))
         for j, p, e in zip(rows, position, euler, strict=True)
     )
 
