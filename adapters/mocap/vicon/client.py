@@ -26,6 +26,7 @@ from .codec import (
     FrameInfo,
     GlobalSegments,
     KeepAlive,
+    LabeledRecons,
     LatencyInfo,
     LocalSegments,
     ObjectEnums,
@@ -36,6 +37,7 @@ from .codec import (
     SubjectTopology,
     Timecode,
     UnknownObject,
+    UnlabeledRecons,
     ViconDecodeError,
     VObject,
     decode_body,
@@ -63,6 +65,7 @@ WANTED_TYPES = frozenset(
         ObjectType.CONTENTS,  # the SDK always asks for it
     }
 )
+MARKER_TYPES = frozenset({ObjectType.LABELED_RECONS, ObjectType.UNLABELED_RECONS})
 REQUIRED_TYPES = frozenset({ObjectType.SUBJECT_INFO, ObjectType.GLOBAL_SEGMENTS})
 
 
@@ -75,6 +78,8 @@ class FramePacket:
     local_segments: dict[int, LocalSegments]
     timecode: Timecode | None
     latency_s: float | None
+    labeled: LabeledRecons | None = None
+    unlabeled: UnlabeledRecons | None = None
 
 
 class ViconSource(MocapSource):
@@ -98,6 +103,7 @@ class ViconSource(MocapSource):
         reconnect: bool = True,
         max_backoff_s: float = 5.0,
         keepalive_s: float = 1.0,
+        markers: bool = False,
         queue_size: int = 4096,
     ) -> None:
         super().__init__()
@@ -113,6 +119,7 @@ class ViconSource(MocapSource):
         self.reconnect = reconnect
         self.max_backoff_s = max_backoff_s
         self.keepalive_s = keepalive_s
+        self.markers = markers  # also ask for labeled/unlabeled reconstructions
         self.server_types: frozenset[int] = frozenset()
         self.model: SubjectModel | None = None
         self.rate_hz: float | None = None
@@ -183,7 +190,8 @@ class ViconSource(MocapSource):
                 f"does not support, or segment data is switched off on the server"
             )
         self.server_types = offer.enums
-        wanted = ObjectEnums(frozenset(WANTED_TYPES & offer.enums) | {ObjectType.CONTENTS})
+        wanted_types = WANTED_TYPES | (MARKER_TYPES if self.markers else frozenset())
+        wanted = ObjectEnums(frozenset(wanted_types & offer.enums) | {ObjectType.CONTENTS})
         first_request = RequestFrame(streaming=self.mode == "server-push")
         self._send([wanted, first_request])
         logger.info("Vicon: connected to %s (%s)", where, self.mode)
@@ -336,6 +344,8 @@ class ViconSource(MocapSource):
         local_segments: dict[int, LocalSegments] = {}
         timecode: Timecode | None = None
         latency: float | None = None
+        labeled: LabeledRecons | None = None
+        unlabeled: UnlabeledRecons | None = None
         description_changed = False
         for obj in objects:
             if isinstance(obj, FrameInfo):
@@ -348,6 +358,10 @@ class ViconSource(MocapSource):
                 timecode = obj
             elif isinstance(obj, LatencyInfo):
                 latency = obj.total_s
+            elif isinstance(obj, LabeledRecons):
+                labeled = obj
+            elif isinstance(obj, UnlabeledRecons):
+                unlabeled = obj
             elif isinstance(obj, StreamInfo):
                 self.rate_hz = obj.rate_hz or None
             elif isinstance(obj, SubjectInfo):
@@ -367,7 +381,9 @@ class ViconSource(MocapSource):
             self._update_model()
         if frame_number is None:
             return None
-        packet = FramePacket(frame_number, global_segments, local_segments, timecode, latency)
+        packet = FramePacket(
+            frame_number, global_segments, local_segments, timecode, latency, labeled, unlabeled
+        )
         self.last_packet = packet
         return packet
 

@@ -39,7 +39,7 @@ from .codec import (
     pack_objects,
     packet_length,
 )
-from .frames import frame_to_segments, subject_objects
+from .frames import frame_to_labeled_markers, frame_to_segments, subject_objects
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +52,7 @@ DYNAMIC_TYPES = (
     ObjectType.FRAME_RATE_INFO,
     ObjectType.GLOBAL_SEGMENTS,
     ObjectType.LOCAL_SEGMENTS,
+    ObjectType.LABELED_RECONS,
 )
 SERVED_TYPES = frozenset((*STATIC_TYPES, *DYNAMIC_TYPES, ObjectType.CONTENTS))
 MAX_CLIENT_BUFFER = 8 * 1024 * 1024  # a push client this far behind loses frames, not the server
@@ -113,7 +114,7 @@ class ViconEmulator:
         self.first_frame_number = first_frame_number
         self.latency_s = latency_s
         self.on_frame_sent = on_frame_sent  # (frame number, monotonic ns), e.g. for benchmarks
-        info, topology = subject_objects(skeleton, self.subject_id, subject_name)
+        info, topology = subject_objects(skeleton, self.subject_id, subject_name, markers=True)
         self._static = {
             ObjectType.STREAM_INFO: encode_object(StreamInfo.for_rate(rate_hz)),
             ObjectType.SUBJECT_INFO: encode_object(info),
@@ -180,6 +181,9 @@ class ViconEmulator:
             ObjectType.FRAME_RATE_INFO: encode_object(FrameRateInfo((("Frame", self.rate_hz),))),
             ObjectType.GLOBAL_SEGMENTS: encode_object(glob),
             ObjectType.LOCAL_SEGMENTS: encode_object(local),
+            ObjectType.LABELED_RECONS: encode_object(
+                frame_to_labeled_markers(frame, self.subject_id)
+            ),
         }
 
     def _packet_for(self, client: _Client, objects: dict[int, bytes]) -> bytes:

@@ -19,9 +19,12 @@ from scipy.spatial.transform import Rotation
 from mocapbench.motion import Frame, Skeleton
 
 from .codec import (
+    LABELED_DTYPE,
     GlobalSegments,
+    LabeledRecons,
     LocalSegments,
     SubjectInfo,
+    SubjectMarker,
     SubjectSegment,
     SubjectTopology,
     ViconDecodeError,
@@ -70,9 +73,11 @@ def subject_model(info: SubjectInfo, topology: SubjectTopology | None) -> Subjec
         raise ViconDecodeError(
             f"subject {info.name!r}: expected one root segment, found {len(roots)}"
         )
+    if len(by_id) != len(info.segments):
+        raise ViconDecodeError(f"subject {info.name!r}: duplicate segment ids")
     order: list[SubjectSegment] = []
     stack = [roots[0]]
-    while stack:  # depth-first, children in the order the server listed them
+    while stack and len(order) <= len(info.segments):  # depth-first, in the server's order
         seg = stack.pop()
         order.append(seg)
         stack.extend(reversed(children.get(seg.segment_id, [])))
@@ -93,9 +98,10 @@ def subject_model(info: SubjectInfo, topology: SubjectTopology | None) -> Subjec
 
 
 def subject_objects(
-    skeleton: Skeleton, subject_id: int, name: str
+    skeleton: Skeleton, subject_id: int, name: str, *, markers: bool = False
 ) -> tuple[SubjectInfo, SubjectTopology]:
-    """The SubjectInfo and SubjectTopology a Vicon server would send for ``skeleton``."""
+    """The SubjectInfo and SubjectTopology a Vicon server would send for ``skeleton``; with
+    ``markers`` one marker per segment (``<segment>_M``, id = segment id) attached to it."""
     segments = tuple(
         SubjectSegment(parent + 1 if parent >= 0 else 0, j + 1, joint)
         for j, (joint, parent) in enumerate(zip(skeleton.names, skeleton.parents, strict=True))
@@ -107,7 +113,28 @@ def subject_objects(
         skeleton.offsets * MM_PER_M,
         np.broadcast_to(np.eye(3), (n, 3, 3)),
     )
-    return SubjectInfo(subject_id, name, segments), topology  # type: ignore[return-value]
+    marker_list: tuple[SubjectMarker, ...] = ()
+    attachments: tuple[tuple[int, int], ...] = ()
+    if markers:
+        marker_list = tuple(
+            SubjectMarker(j + 1, f"{joint}_M") for j, joint in enumerate(skeleton.names)
+        )
+        attachments = tuple((j + 1, j + 1) for j in range(n))
+    info = SubjectInfo(subject_id, name, segments, marker_list, attachments)
+    return info, topology  # type: ignore[return-value]
+
+
+def frame_to_labeled_markers(frame: Frame, subject_id: int) -> LabeledRecons:
+    """One labelled marker per valid joint, at the joint (mm), ids as in subject_objects."""
+    usable = np.asarray(frame.valid, dtype=bool) & np.all(np.isfinite(frame.position), axis=1)
+    rows = np.flatnonzero(usable)
+    records = np.zeros(len(rows), LABELED_DTYPE)
+    records["subject_id"] = subject_id
+    records["marker_id"] = rows + 1
+    records["radius"] = 7.0  # a 14 mm marker
+    records["position"] = np.asarray(frame.position)[rows] * MM_PER_M
+    records["trajectory_id"] = rows + 1
+    return LabeledRecons(records)
 
 
 def segments_to_frame(

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapbench.adapters.mocap.vicon import codec
+from mocapbench.adapters.mocap.vicon import ViconSource, codec
 from mocapbench.adapters.mocap.vicon.codec import (
     Contents,
     FrameInfo,
@@ -212,6 +212,7 @@ def test_mutated_frame_packets_raise_only_the_codec_error(data: st.DataObject) -
         pos = data.draw(st.integers(0, len(seed) - 1))
         seed[pos] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(seed)))
+    source = ViconSource()  # what decodes goes on through the client's packet path
     for wire in (bytes(seed), bytes(seed[:cut])):
         with contextlib.suppress(ViconDecodeError):
-            decode(wire)
+            source._handle_packet(decode(wire), 0)

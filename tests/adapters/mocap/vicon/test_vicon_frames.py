@@ -121,3 +121,18 @@ def test_a_degenerate_rotation_matrix_marks_the_segment_invalid(walker_frame) ->
     assert got.valid.sum() == skeleton.n_joints - 1
     expected = Rotation.from_quat(frame.orientation[3]).as_matrix()
     np.testing.assert_allclose(Rotation.from_quat(got.orientation[3]).as_matrix(), expected)
+
+
+@pytest.mark.parametrize(
+    ("segments", "cause"),
+    [
+        ((SubjectSegment(0, 1, "a"), SubjectSegment(1, 1, "b")), "duplicate segment ids"),
+        (
+            (SubjectSegment(0, 1, "a"), SubjectSegment(3, 2, "b"), SubjectSegment(2, 3, "c")),
+            "cycles",
+        ),
+    ],
+)
+def test_a_broken_segment_tree_is_refused_not_looped_over(segments, cause) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ViconDecodeError, match=cause):
+        subject_model(SubjectInfo(1, "x", segments), None)

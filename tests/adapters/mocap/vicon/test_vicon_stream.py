@@ -80,7 +80,7 @@ def test_client_receives_the_walker_with_its_skeleton(mode: str) -> None:
     async def main() -> tuple[ViconSource, list[Frame]]:
         async with (
             serving(200.0, subject_name="Walker") as emulator,
-            ViconSource(*emulator.address, mode=mode) as source,  # type: ignore[arg-type]
+            ViconSource(*emulator.address, mode=mode, markers=True) as source,  # type: ignore[arg-type]
         ):
             return source, await take(source, 100)
 
@@ -101,6 +101,10 @@ def test_client_receives_the_walker_with_its_skeleton(mode: str) -> None:
         assert numbers == list(range(numbers[0], numbers[0] + 100)) and health.dropped == 0
     assert source.last_packet is not None and source.last_packet.timecode is not None
     assert source.last_packet.timecode.subframes_per_frame == 8  # 200 Hz over 25 fps PAL
+    labeled = source.last_packet.labeled  # asked for with markers=True
+    assert labeled is not None and labeled.records["marker_id"].tolist() == list(range(1, 25))
+    segments = source.last_packet.global_segments[1]  # the markers sit on the joints
+    np.testing.assert_allclose(labeled.records["position"], segments.translation, atol=1e-9)
 
 
 def test_host_colon_port_and_registry_name_open_the_same_source() -> None:
