@@ -7,7 +7,8 @@
 * Fuzz: mutated frame and description packets; nothing but ViconDecodeError may escape the
   codec, and the client's packet path (merge, skeleton, Frame) stays up.
 * Stream: emulator in its own process -> ViconSource (server push) at 1 kHz: loss, and the
-  latency from the emulator's send to the consumer holding the Frame.
+  latency from the emulator's send to the consumer holding the Frame; the same for the
+  Tracker UDP object stream (loss only).
 
 Run: ``python -m benchmarks vicon [--quick]`` (``--quick``: 20k fuzz cases, 10 s of stream).
 """
@@ -239,6 +240,55 @@ def loopback(seconds: float, rate_hz: float = 1000.0) -> list[str]:
     ]
 
 
+def _send_tracker(port: int, count: int, rate_hz: float) -> None:
+    from mocapbench.adapters.mocap.vicon import ViconTrackerEmulator
+
+    skeleton, frames = walker_frames(400, rate_hz)
+    emulator = ViconTrackerEmulator(
+        skeleton, cycled(frames, count), target=("127.0.0.1", port), rate_hz=rate_hz
+    )
+    asyncio.run(emulator.run())
+
+
+def tracker_loopback(seconds: float, rate_hz: float = 1000.0) -> list[str]:
+    from mocapbench.adapters.mocap.vicon import ViconTrackerSource
+
+    count = int(seconds * rate_hz)
+
+    async def receive() -> tuple[list[int], ViconTrackerSource]:
+        numbers: list[int] = []
+        source = ViconTrackerSource("udp://127.0.0.1:0", skeleton="vicon", rate_hz=rate_hz)
+        async with source:
+            ctx = mp.get_context("spawn")
+            sender = ctx.Process(
+                target=_send_tracker, args=(source.local_address[1], count, rate_hz), daemon=True
+            )
+            sender.start()
+
+            async def consume() -> None:
+                async for frame in source.frames():
+                    numbers.append(frame.frame_number)
+                    if frame.frame_number == count - 1:
+                        return
+
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(consume(), seconds + 30)
+            sender.join(10)
+        return numbers, source
+
+    numbers, source = asyncio.run(receive())
+    health = source.health.snapshot()
+    return [
+        f"{rate_hz:g} Hz for {seconds:g} s (Tracker itself streams at most 100 Hz), 24 objects "
+        "per frame in 2 datagrams, emulator in its own process:",
+        "",
+        "| frames sent | received | lost | dropped (gaps) | malformed |",
+        "|---|---|---|---|---|",
+        f"| {count} | {len(numbers)} | {count - len(set(numbers))} | {health.dropped} "
+        f"| {health.malformed} |",
+    ]
+
+
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     quick = "--quick" in args
@@ -248,6 +298,8 @@ def main(argv: list[str] | None = None) -> None:
     print("\n".join(fuzz(20_000 if quick else 100_000)))
     print("\n### Emulator → client on loopback\n")
     print("\n".join(loopback(10.0 if quick else 60.0)))
+    print("\n### Tracker UDP object stream: emulator → client on loopback\n")
+    print("\n".join(tracker_loopback(10.0 if quick else 30.0)))
 
 
 if __name__ == "__main__":
