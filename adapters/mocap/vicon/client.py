@@ -107,9 +107,12 @@ class ViconSource(MocapSource):
         queue_size: int = 4096,
     ) -> None:
         super().__init__()
-        if ":" in host and host.count(":") == 1:
+        if host.count(":") == 1:  # "HOST:PORT", as the SDK's Connect takes it
             host, _, port_text = host.partition(":")
-            port = int(port_text)
+            try:
+                port = int(port_text)
+            except ValueError:
+                raise SourceError(f"{host}:{port_text}: the port must be a number") from None
         if mode not in ("server-push", "client-pull"):
             raise SourceError(f"unknown stream mode {mode!r}; use server-push or client-pull")
         self.host, self.port = host, port
@@ -144,7 +147,11 @@ class ViconSource(MocapSource):
     async def _connect(self) -> None:
         self._closing = False
         await self._open_and_handshake()
-        await self._await_description()
+        try:
+            await self._await_description()
+        except BaseException:
+            await self._drop_connection()  # __aexit__ does not run when __aenter__ fails
+            raise
         self._tasks = [asyncio.create_task(self._receive_loop())]
         if self.mode == "client-pull" and self.keepalive_s > 0:
             self._tasks.append(asyncio.create_task(self._keepalive_loop()))

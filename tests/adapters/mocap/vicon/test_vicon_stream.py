@@ -113,6 +113,11 @@ def test_host_colon_port_and_registry_name_open_the_same_source() -> None:
     assert (source.host, source.port, source.subject_name) == ("10.0.0.5", 802, "Bob")
 
 
+def test_a_port_that_is_not_a_number_is_a_source_error() -> None:
+    with pytest.raises(SourceError, match="port must be a number"):
+        ViconSource("vicon-pc:eight")
+
+
 def test_a_refused_connection_says_what_to_check() -> None:
     async def main() -> None:
         async with ViconSource("127.0.0.1", free_port()):
