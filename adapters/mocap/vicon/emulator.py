@@ -102,6 +102,7 @@ class ViconEmulator:
         first_frame_number: int = 1,
         latency_s: float = 0.0025,
         on_frame_sent: Callable[[int, int], None] | None = None,
+        max_client_buffer: int = MAX_CLIENT_BUFFER,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
@@ -113,6 +114,7 @@ class ViconEmulator:
         self.subject_id = 1
         self.first_frame_number = first_frame_number
         self.latency_s = latency_s
+        self.max_client_buffer = max_client_buffer
         self.on_frame_sent = on_frame_sent  # (frame number, monotonic ns), e.g. for benchmarks
         info, topology = subject_objects(skeleton, self.subject_id, subject_name, markers=True)
         self._static = {
@@ -125,6 +127,11 @@ class ViconEmulator:
         self._server: asyncio.Server | None = None
         self.produced = 0
         self.malformed_requests = 0
+
+    @property
+    def dropped_for_slow_clients(self) -> int:
+        """Frames not sent to connected push clients whose send buffer was full."""
+        return sum(client.dropped for client in self._clients)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -209,7 +216,7 @@ class ViconEmulator:
         transport = client.writer.transport
         if transport.is_closing():
             return
-        if transport.get_write_buffer_size() > MAX_CLIENT_BUFFER:
+        if transport.get_write_buffer_size() > self.max_client_buffer:
             client.dropped += 1
             return
         client.writer.write(self._packet_for(client, objects))

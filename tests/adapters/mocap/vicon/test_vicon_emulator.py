@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 from collections.abc import AsyncIterator
 
 from mocapbench.adapters.mocap.vicon import ViconEmulator
@@ -95,3 +96,34 @@ def test_client_pull_answers_each_request_and_prefetch_sends_n_frames() -> None:
     numbers = [p[1].frame_number for p in pulled]  # type: ignore[attr-defined]
     assert numbers[1:] == list(range(numbers[1], numbers[1] + 3)) and numbers[1] > numbers[0]
     assert all(types(p) == [Contents, FrameInfo, LocalSegments] for p in pulled)
+
+
+def test_a_client_that_stops_reading_loses_frames_and_does_not_stall_the_server() -> None:
+    from mocapbench.motion.walker import skeleton_template, stream_frames
+
+    async def main() -> tuple[int, int]:
+        frames = stream_frames(4.0, skeleton="vicon", rate_hz=500.0)
+        emulator = ViconEmulator(
+            skeleton_template("vicon"), frames, port=0, rate_hz=500.0, max_client_buffer=64_000
+        )
+        await emulator.start()
+        task = asyncio.create_task(emulator.run(max_frames=1000))
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # so the kernel buffers little
+        sock.setblocking(False)
+        await asyncio.get_running_loop().sock_connect(sock, emulator.address)
+        reader, writer = await asyncio.open_connection(sock=sock)
+        await read_packet(reader)
+        writer.write(encode([RequestFrame(True)]))  # then never read again
+        started = asyncio.get_running_loop().time()
+        while emulator.dropped_for_slow_clients == 0 and not task.done():
+            await asyncio.sleep(0.05)
+        dropped = emulator.dropped_for_slow_clients
+        produced = await task
+        elapsed = asyncio.get_running_loop().time() - started
+        writer.close()
+        assert elapsed < 4.0  # 1000 frames at 500 Hz: about 2 s, not held up by the client
+        return dropped, produced
+
+    dropped, produced = asyncio.run(main())
+    assert dropped > 0 and produced == 1000
