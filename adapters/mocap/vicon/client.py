@@ -23,6 +23,7 @@ from mocapbench.motion import Frame
 
 from .codec import (
     HEADER,
+    Contents,
     FrameInfo,
     GlobalSegments,
     KeepAlive,
@@ -198,7 +199,8 @@ class ViconSource(MocapSource):
             )
         self.server_types = offer.enums
         wanted_types = WANTED_TYPES | (MARKER_TYPES if self.markers else frozenset())
-        wanted = ObjectEnums(frozenset(wanted_types & offer.enums) | {ObjectType.CONTENTS})
+        # as the SDK: what we need, plus Contents, that the server offers
+        wanted = ObjectEnums(frozenset((wanted_types | {ObjectType.CONTENTS}) & offer.enums))
         first_request = RequestFrame(streaming=self.mode == "server-push")
         self._send([wanted, first_request])
         logger.info("Vicon: connected to %s (%s)", where, self.mode)
@@ -354,8 +356,11 @@ class ViconSource(MocapSource):
         labeled: LabeledRecons | None = None
         unlabeled: UnlabeledRecons | None = None
         description_changed = False
+        contents: Contents | None = None
         for obj in objects:
-            if isinstance(obj, FrameInfo):
+            if isinstance(obj, Contents):
+                contents = obj
+            elif isinstance(obj, FrameInfo):
                 frame_number = obj.frame_number
             elif isinstance(obj, GlobalSegments):
                 global_segments[obj.subject_id] = obj
@@ -384,6 +389,8 @@ class ViconSource(MocapSource):
                 logger.info(
                     "Vicon: skipping object type %d (not read by this client)", obj.object_type
                 )
+        if contents is not None:
+            self._forget_dropped_statics(contents, objects)
         if description_changed:
             self._update_model()
         if frame_number is None:
@@ -393,6 +400,16 @@ class ViconSource(MocapSource):
         )
         self.last_packet = packet
         return packet
+
+    def _forget_dropped_statics(self, contents: Contents, objects: list[VObject]) -> None:
+        """A static type neither resent nor listed as unchanged is gone (the SDK's reading):
+        the server no longer streams those subjects. The followed skeleton is kept, so a
+        subject that comes back continues the same stream."""
+        sent = {type(o) for o in objects}
+        if ObjectType.SUBJECT_INFO not in contents.unchanged and SubjectInfo not in sent:
+            self._subjects.clear()
+        if ObjectType.SUBJECT_TOPOLOGY not in contents.unchanged and SubjectTopology not in sent:
+            self._topologies.clear()
 
     def _update_model(self) -> None:
         chosen = next(

@@ -241,3 +241,15 @@ def test_without_reconnect_the_stream_ends_when_the_server_goes() -> None:
 
     rest = asyncio.run(main())
     assert len(rest) < 400  # ended instead of waiting for ever
+
+
+def test_a_subject_neither_resent_nor_unchanged_is_gone_as_the_sdk_reads_contents() -> None:
+    from mocapbench.adapters.mocap.vicon.codec import Contents, SubjectInfo, SubjectSegment
+
+    source = ViconSource()
+    info = SubjectInfo(3, "Ann", (SubjectSegment(0, 1, "Hips"),))
+    source.merge_packet([Contents(), info, FrameInfo(1)])
+    source.merge_packet([Contents(unchanged=frozenset({2})), FrameInfo(2)])
+    assert source.subjects == ["Ann"]
+    source.merge_packet([Contents(), FrameInfo(3)])
+    assert source.subjects == [] and source.skeleton is not None  # the followed skeleton stays
