@@ -33,6 +33,7 @@ from .codec import (
     ObjectEnums,
     ObjectType,
     RequestFrame,
+    RequestNextFrame,
     StreamInfo,
     SubjectInfo,
     SubjectTopology,
@@ -51,7 +52,8 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_PORT = 801
 TRACKER_UDP_PORT = 51001
-StreamMode = Literal["server-push", "client-pull"]
+StreamMode = Literal["server-push", "client-pull", "client-pull-prefetch"]
+STREAM_MODES = ("server-push", "client-pull", "client-pull-prefetch")
 WANTED_TYPES = frozenset(
     {
         ObjectType.STREAM_INFO,
@@ -114,8 +116,8 @@ class ViconSource(MocapSource):
                 port = int(port_text)
             except ValueError:
                 raise SourceError(f"{host}:{port_text}: the port must be a number") from None
-        if mode not in ("server-push", "client-pull"):
-            raise SourceError(f"unknown stream mode {mode!r}; use server-push or client-pull")
+        if mode not in STREAM_MODES:
+            raise SourceError(f"unknown stream mode {mode!r}; use one of {', '.join(STREAM_MODES)}")
         self.host, self.port = host, port
         self.subject_name = subject
         self.mode: StreamMode = mode
@@ -130,6 +132,7 @@ class ViconSource(MocapSource):
         self.last_packet: FramePacket | None = None
         self.reconnects = 0
         self.repeated_pulls = 0
+        self._outstanding = 0  # RequestNextFrame sent and not yet answered (pre-fetch mode)
         self._last_pulled: int | None = None
         self.queue_overflows = 0
         self.unknown_object_types: set[int] = set()
@@ -154,7 +157,7 @@ class ViconSource(MocapSource):
             await self._drop_connection()  # __aexit__ does not run when __aenter__ fails
             raise
         self._tasks = [asyncio.create_task(self._receive_loop())]
-        if self.mode == "client-pull" and self.keepalive_s > 0:
+        if self.mode != "server-push" and self.keepalive_s > 0:
             self._tasks.append(asyncio.create_task(self._keepalive_loop()))
 
     async def _open_and_handshake(self) -> None:
@@ -305,6 +308,7 @@ class ViconSource(MocapSource):
                 logger.info("Vicon: reconnect failed (%s); next try in %.1f s", exc, backoff)
                 continue
             self.reconnects += 1
+            self._outstanding = 0  # an order placed on the old connection is lost
             logger.info("Vicon: reconnected to %s:%d", self.host, self.port)
             self._pull_answered.set()  # a pull lost with the old connection: ask again
             return 0.1
@@ -335,7 +339,8 @@ class ViconSource(MocapSource):
             packet.frame_number / self.rate_hz if self.rate_hz else 0.0,
             host_time_ns,
         )
-        if self.mode == "client-pull" and packet.frame_number == self._last_pulled:
+        self._outstanding = max(self._outstanding - 1, 0)
+        if self.mode != "server-push" and packet.frame_number == self._last_pulled:
             self.repeated_pulls += 1  # asked before the server had a newer frame: not a fault
             return
         self._last_pulled = packet.frame_number
@@ -437,6 +442,8 @@ class ViconSource(MocapSource):
     async def _next_frame(self) -> Frame | None:
         if self.mode == "server-push":
             return await self._queue.get()
+        if self.mode == "client-pull-prefetch":
+            return await self._next_prefetched()
         while self._queue.empty() and not self._closing:
             self._pull_answered.clear()
             self._send([RequestFrame(streaming=False)])
@@ -445,6 +452,21 @@ class ViconSource(MocapSource):
                 # the server had nothing newer: ask again a quarter frame later
                 await asyncio.sleep(0.25 / self.rate_hz)
         return await self._queue.get()
+
+    async def _next_prefetched(self) -> Frame | None:
+        """ClientPullPreFetch: one frame is always on order (RequestNextFrame), so the server
+        sends it as soon as it is captured, and the next is ordered when one is handed out."""
+        while self._queue.empty() and not self._closing:
+            self._pull_answered.clear()
+            if self._outstanding == 0:
+                self._outstanding = 1
+                self._send([RequestNextFrame(1)])
+            await self._pull_answered.wait()
+        frame = await self._queue.get()
+        if frame is not None and self._outstanding == 0:
+            self._outstanding = 1
+            self._send([RequestNextFrame(1)])
+        return frame
 
     @property
     def subjects(self) -> list[str]:

@@ -75,7 +75,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.mark.parametrize("mode", ["server-push", "client-pull"])
+@pytest.mark.parametrize("mode", ["server-push", "client-pull", "client-pull-prefetch"])
 def test_client_receives_the_walker_with_its_skeleton(mode: str) -> None:
     async def main() -> tuple[ViconSource, list[Frame]]:
         async with (
