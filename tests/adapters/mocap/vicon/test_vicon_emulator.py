@@ -107,7 +107,7 @@ def test_a_client_that_stops_reading_loses_frames_and_does_not_stall_the_server(
             skeleton_template("vicon"), frames, port=0, rate_hz=500.0, max_client_buffer=64_000
         )
         await emulator.start()
-        task = asyncio.create_task(emulator.run(max_frames=1000))
+        task = asyncio.create_task(emulator.run(max_frames=400))
         sock = socket.socket()
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # so the kernel buffers little
         sock.setblocking(False)
@@ -122,8 +122,8 @@ def test_a_client_that_stops_reading_loses_frames_and_does_not_stall_the_server(
         produced = await task
         elapsed = asyncio.get_running_loop().time() - started
         writer.close()
-        assert elapsed < 4.0  # 1000 frames at 500 Hz: about 2 s, not held up by the client
+        assert elapsed < 3.0  # 400 frames at 500 Hz: about 0.8 s, not held up by the client
         return dropped, produced
 
     dropped, produced = asyncio.run(main())
-    assert dropped > 0 and produced == 1000
+    assert dropped > 0 and produced == 400

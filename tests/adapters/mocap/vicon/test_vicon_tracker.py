@@ -4,6 +4,7 @@ emulator -> client on loopback UDP with frames split over datagrams."""
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
 import socket
 import struct
@@ -165,3 +166,25 @@ def test_client_counts_bad_datagrams_and_unknown_objects_and_marks_zeros_occlude
 def test_registry_name_opens_the_tracker_source() -> None:
     source = open_source("vicon-tracker", listen="udp://127.0.0.1:0", skeleton="vicon")
     assert isinstance(source, ViconTrackerSource) and source.skeleton is not None
+
+
+@functools.cache
+def first_walker_datagram():  # type: ignore[no-untyped-def]
+    skeleton, frames = walker()
+    return skeleton, ViconTrackerEmulator(skeleton, frames).datagrams(next(frames))[0]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_mutated_datagrams_are_counted_or_used_by_the_client_never_raised(
+    data: st.DataObject,
+) -> None:
+    skeleton, datagram = first_walker_datagram()
+    source = ViconTrackerSource("udp://127.0.0.1:0", skeleton=skeleton)
+    seed = bytearray(datagram)
+    for _ in range(data.draw(st.integers(1, 6))):
+        seed[data.draw(st.integers(0, len(seed) - 1))] = data.draw(st.integers(0, 255))
+    source.on_datagram(bytes(seed[: data.draw(st.integers(0, len(seed)))]), 0)
+    source.on_datagram(bytes(seed), 0)
+    snapshot = source.health.snapshot()
+    assert snapshot.malformed + source._queue.qsize() + (source._pending is not None) >= 1
