@@ -82,7 +82,7 @@ def fuzz(cases: int) -> None:
             decoded += 1
         except DTrackDecodeError:
             rejected += 1
-        source._on_datagram(datagram, time.monotonic_ns())  # the client's receive path
+        source.on_datagram(datagram, time.monotonic_ns())  # the client's receive path
     elapsed = time.perf_counter() - started
     health = source.health.snapshot()
     print(

@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from pathlib import Path
-from typing import Any
 
-from mocapbench.adapters.mocap.source import MocapSource, SourceError
-from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
+from mocapbench.adapters.mocap.source import SourceError
+from mocapbench.adapters.mocap.udp_source import UdpMocapSource
 from mocapbench.motion import Frame
 
 from .body import DEFAULT_BODY, BodyDescription, load_body
@@ -42,18 +40,7 @@ def _controller_address(text: str) -> tuple[str, int]:
         raise SourceError(f"controller {text!r}: expected HOST or HOST:PORT") from None
 
 
-class _Receiver(asyncio.DatagramProtocol):
-    def __init__(self, source: DTrackSource) -> None:
-        self._source = source
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._source._on_datagram(data, time.monotonic_ns())
-
-    def error_received(self, exc: Exception) -> None:
-        logger.warning("DTrack socket error: %s", exc)
-
-
-class DTrackSource(MocapSource):
+class DTrackSource(UdpMocapSource):
     """``async with DTrackSource("udp://0.0.0.0:5000") as src: async for f in src.frames()``.
 
     ``listen`` is the local address (a 224/4 group joins it on ``interface``); ``body`` a body
@@ -65,6 +52,7 @@ class DTrackSource(MocapSource):
     """
 
     name = "dtrack"
+    label = "DTrack"
 
     def __init__(
         self,
@@ -76,35 +64,17 @@ class DTrackSource(MocapSource):
         queue_size: int = 4096,
         controller: str | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(listen, interface=interface, queue_size=queue_size)
         self.controller = None if controller is None else _controller_address(controller)
         self._firewall_task: asyncio.Task[None] | None = None
-        self.host, self.port = parse_udp_url(listen)
-        self.interface = interface
         self.body = body if isinstance(body, BodyDescription) else load_body(body)
         self.skeleton = self.body.skeleton
         self.human_id = human_id
         self.without_human = 0
-        self.queue_overflows = 0
         self.ignored_line_kinds: set[str] = set()
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
-        self._transport: asyncio.DatagramTransport | None = None
-        self._warned_malformed = False
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        """The bound address (useful with port 0)."""
-        if self._transport is None:
-            raise RuntimeError("not connected")
-        host, port = self._transport.get_extra_info("sockname")[:2]
-        return host, port
 
     async def _connect(self) -> None:
-        sock = open_udp_receiver(self.host, self.port, self.interface)
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=sock)
-        self._transport = transport
-        logger.info("DTrack: listening on udp://%s:%d", *self.local_address)
+        await super()._connect()
         if self.controller is not None:
             self._firewall_task = asyncio.create_task(self._keep_firewall_open(self.controller))
 
@@ -117,24 +87,13 @@ class DTrackSource(MocapSource):
         if self._firewall_task is not None:
             self._firewall_task.cancel()
             self._firewall_task = None
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(None)
+        await super()._close()
 
-    async def _next_frame(self) -> Frame | None:
-        return await self._queue.get()
-
-    def _on_datagram(self, data: bytes, host_time_ns: int) -> None:
+    def on_datagram(self, data: bytes, host_time_ns: int) -> None:
         try:
             message = decode(data)
         except DTrackDecodeError as exc:
-            self.health.observe_malformed()
-            if not self._warned_malformed:  # once: a bad sender would flood the log
-                logger.warning("DTrack: malformed datagram skipped (%s); counting the rest", exc)
-                self._warned_malformed = True
+            self.count_malformed(exc)
             return
         self._note_ignored_lines(message)
         frame = self.frame_from_message(message, host_time_ns)
@@ -143,12 +102,7 @@ class DTrackSource(MocapSource):
         latency = None
         if message.timestamp2 is not None:
             latency = message.timestamp2.latency_us * 1e-6
-        if not self.health.observe_frame(frame.frame_number, host_time_ns, latency):
-            return
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            self.queue_overflows += 1
-        self._queue.put_nowait(frame)
+        self.deliver(frame, latency)
 
     def frame_from_message(self, message: DTrackFrame, host_time_ns: int) -> Frame | None:
         """The Frame of our human in ``message``, or None when it does not carry it."""

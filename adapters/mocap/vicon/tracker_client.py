@@ -15,16 +15,12 @@ scalar-last quaternion. Tracker's world is Z up, like ours.
 
 from __future__ import annotations
 
-import asyncio
 import logging
-import time
-from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mocapbench.adapters.mocap.source import MocapSource
-from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
+from mocapbench.adapters.mocap.udp_source import UdpMocapSource
 from mocapbench.motion import Frame, Skeleton
 
 from .tracker import DEFAULT_PORT, TrackerDecodeError, TrackerPacket, decode
@@ -34,21 +30,11 @@ logger = logging.getLogger(__name__)
 EULER_ORDER = "XYZ"  # intrinsic, R = Rx·Ry·Rz (the DataStream SDK's EulerXYZ)
 
 
-class _Receiver(asyncio.DatagramProtocol):
-    def __init__(self, source: ViconTrackerSource) -> None:
-        self._source = source
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._source.on_datagram(data, time.monotonic_ns())
-
-    def error_received(self, exc: Exception) -> None:
-        logger.warning("Vicon Tracker socket error: %s", exc)
-
-
-class ViconTrackerSource(MocapSource):
+class ViconTrackerSource(UdpMocapSource):
     """``async with ViconTrackerSource("udp://0.0.0.0:51001", skeleton="vicon") as src: ...``"""
 
     name = "vicon-tracker"
+    label = "Vicon Tracker"
 
     def __init__(
         self,
@@ -59,16 +45,13 @@ class ViconTrackerSource(MocapSource):
         interface: str | None = None,
         queue_size: int = 4096,
     ) -> None:
-        super().__init__()
+        super().__init__(listen, interface=interface, queue_size=queue_size)
         if isinstance(skeleton, str):
             from mocapbench.motion.skeletons import skeleton_template
 
             skeleton = skeleton_template(skeleton)
         self.skeleton = skeleton
-        self.host, self.port = parse_udp_url(listen)
-        self.interface = interface
         self.rate_hz = rate_hz
-        self.queue_overflows = 0
         self.skipped_items = 0
         self.unmatched_objects: set[str] = set()
         self._index = {name: j for j, name in enumerate(skeleton.names)}
@@ -76,44 +59,17 @@ class ViconTrackerSource(MocapSource):
         self._objects_known = False
         # frame number, positions, Euler angles, valid, arrived (object present), host time
         self._pending: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None = None
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
-        self._transport: asyncio.DatagramTransport | None = None
-        self._warned_malformed = False
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        if self._transport is None:
-            raise RuntimeError("not connected")
-        host, port = self._transport.get_extra_info("sockname")[:2]
-        return host, port
-
-    async def _connect(self) -> None:
-        sock = open_udp_receiver(self.host, self.port, self.interface)
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=sock)
-        self._transport = transport
-        logger.info("Vicon Tracker: listening on udp://%s:%d", *self.local_address)
 
     async def _close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
-        self._flush()
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(None)
-
-    async def _next_frame(self) -> Frame | None:
-        return await self._queue.get()
+        self._close_transport()
+        self._flush()  # a frame still waiting for its last datagram
+        self._end_stream()
 
     def on_datagram(self, data: bytes, host_time_ns: int) -> None:
         try:
             packet = decode(data)
         except TrackerDecodeError as exc:
-            self.health.observe_malformed()
-            if not self._warned_malformed:
-                logger.warning("Vicon Tracker: malformed datagram (%s); counting the rest", exc)
-                self._warned_malformed = True
+            self.count_malformed(exc)
             return
         self.skipped_items += packet.skipped_items
         self._merge(packet, host_time_ns)
@@ -163,9 +119,4 @@ class ViconTrackerSource(MocapSource):
         frame = Frame(
             frame_number, frame_number / self.rate_hz, host_time_ns, position, orientation, usable
         )
-        if not self.health.observe_frame(frame_number, host_time_ns):
-            return
-        if self._queue.full():
-            self._queue.get_nowait()
-            self.queue_overflows += 1
-        self._queue.put_nowait(frame)
+        self.deliver(frame)

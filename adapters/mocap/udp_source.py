@@ -1,0 +1,107 @@
+"""A MocapSource fed by UDP datagrams: what every UDP vendor client needs apart from its codec.
+
+The socket (unicast, or a multicast group joined on ``interface``), the hand-off to the
+consumer through a bounded queue that keeps the newest frames when the consumer is slow, the
+end-of-stream marker, and the warn-once counting of malformed datagrams. A vendor client
+subclasses it and implements :meth:`on_datagram`, calling :meth:`deliver` with each Frame.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
+from mocapbench.motion import Frame
+
+from .source import MocapSource
+
+logger = logging.getLogger(__name__)
+
+
+class _Receiver(asyncio.DatagramProtocol):
+    def __init__(self, on_datagram: Callable[[bytes, int], None], label: str) -> None:
+        self._on_datagram = on_datagram
+        self._label = label
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self._on_datagram(data, time.monotonic_ns())
+
+    def error_received(self, exc: Exception) -> None:
+        logger.warning("%s socket error: %s", self._label, exc)
+
+
+class UdpMocapSource(MocapSource):
+    """Listens on ``listen`` (``udp://HOST:PORT``); subclasses decode in :meth:`on_datagram`."""
+
+    label: ClassVar[str] = "UDP source"  # how log lines name the vendor
+
+    def __init__(
+        self, listen: str, *, interface: str | None = None, queue_size: int = 4096
+    ) -> None:
+        super().__init__()
+        self.host, self.port = parse_udp_url(listen)
+        self.interface = interface
+        self.queue_overflows = 0
+        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._warned_malformed = False
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The bound address (useful with port 0)."""
+        if self._transport is None:
+            raise RuntimeError("not connected")
+        host, port = self._transport.get_extra_info("sockname")[:2]
+        return host, port
+
+    @abc.abstractmethod
+    def on_datagram(self, data: bytes, host_time_ns: int) -> None:
+        """Decode one datagram (received at ``host_time_ns``) and :meth:`deliver` its Frames."""
+
+    async def _connect(self) -> None:
+        sock = open_udp_receiver(self.host, self.port, self.interface)
+        loop = asyncio.get_running_loop()
+        receiver = _Receiver(self.on_datagram, self.label)
+        self._transport, _ = await loop.create_datagram_endpoint(lambda: receiver, sock=sock)
+        logger.info("%s: listening on udp://%s:%d", self.label, *self.local_address)
+
+    async def _close(self) -> None:
+        self._close_transport()
+        self._end_stream()
+
+    async def _next_frame(self) -> Frame | None:
+        return await self._queue.get()
+
+    def _close_transport(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    def _end_stream(self) -> None:
+        self._put(None)
+
+    def deliver(self, frame: Frame, latency_s: float | None = None) -> None:
+        """Hand ``frame`` to the consumer unless stream health drops it (duplicate, late)."""
+        if self.health.observe_frame(frame.frame_number, frame.host_time_ns, latency_s):
+            self._put(frame)
+
+    def _put(self, item: Frame | None) -> None:
+        if self._queue.full():  # the consumer is too slow: keep the newest frames
+            self._queue.get_nowait()
+            if item is not None:
+                self.queue_overflows += 1
+        self._queue.put_nowait(item)
+
+    def count_malformed(self, exc: Exception) -> None:
+        """A datagram the codec refused: counted, and logged once (a bad sender would flood)."""
+        self.health.observe_malformed()
+        if not self._warned_malformed:
+            logger.warning(
+                "%s: malformed datagram skipped (%s); counting the rest", self.label, exc
+            )
+            self._warned_malformed = True
