@@ -85,11 +85,6 @@ def linear_indices(n_from: int, n_to: int) -> FloatArray:
 # -- DTW ----------------------------------------------------------------------------------------
 
 
-def frame_features(step: StepData) -> FloatArray:
-    """Per-frame DTW features: the point cloud of joint positions, flattened (n, J'*3)."""
-    return np.ascontiguousarray(step.positions.reshape(step.n_frames, -1), dtype=np.float64)
-
-
 def dtw_path(
     step: FloatArray, reference: FloatArray, band: float, penalty: float
 ) -> NDArray[np.int64]:
