@@ -6,7 +6,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -29,6 +29,59 @@ class BVHSettings(BaseModel):
     up: Literal["auto", "y", "z"] = "auto"
 
 
+class StationSettings(BaseModel):
+    """This treadmill station (one row per station in a multi-station database)."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "station-1"
+
+
+class SystemSettings(BaseModel):
+    """The mocap system under test: the paper's Table 2 fields."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "unnamed system"
+    vendor: str = ""
+    model: str = ""
+    cameras: int | None = None
+    frame_rate_hz: float | None = None
+    post_processing: str = ""
+
+
+class SourceSettings(BaseModel):
+    """Which MocapSource to open (registry name or zmq:// URL) and its options."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "natnet"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class TreadmillSettings(BaseModel):
+    """Which treadmill driver and profile, how to reach it, and the safety limits."""
+
+    model_config = ConfigDict(extra="forbid")
+    driver: str = "sim"
+    profile: str | None = None
+    connection: dict[str, Any] = Field(default_factory=dict)
+    max_kmh: float | None = Field(default=None, gt=0)
+    accel_mps2: float | None = Field(default=None, gt=0)
+
+
+class SessionSettings(BaseModel):
+    """How a measuring session runs (see protocol/ and README "Running a session")."""
+
+    model_config = ConfigDict(extra="forbid")
+    protocol: str = "paper"
+    check_duration_s: float = Field(default=2.0, gt=0)
+    stream_lost_s: float = Field(default=1.0, gt=0)
+    max_step_gap_s: float = Field(default=3.0, gt=0)
+    rate_tolerance: float = Field(default=0.05, gt=0)
+    max_drop_fraction: float = Field(default=0.01, ge=0)
+    quality_every_steps: int = Field(default=20, ge=1)
+    #: > 1 only with emulated hardware (demo, tests): everything runs that much faster
+    time_scale: float = Field(default=1.0, gt=0)
+
+
 class Settings(BaseSettings):
     """Every setting of a station; see config/default.toml for the documented defaults."""
 
@@ -40,6 +93,11 @@ class Settings(BaseSettings):
     data_dir: Path = Path("mocapbench-data")
     storage: StorageSettings = Field(default_factory=StorageSettings)
     bvh: BVHSettings = Field(default_factory=BVHSettings)
+    station: StationSettings = Field(default_factory=StationSettings)
+    system: SystemSettings = Field(default_factory=SystemSettings)
+    source: SourceSettings = Field(default_factory=SourceSettings)
+    treadmill: TreadmillSettings = Field(default_factory=TreadmillSettings)
+    session: SessionSettings = Field(default_factory=SessionSettings)
 
     @classmethod
     def settings_customise_sources(
@@ -62,13 +120,31 @@ class SettingsError(MocapbenchError):
     """A lab profile or an override that cannot be used."""
 
 
-def load_settings(profile: Path | None = None, **overrides: Any) -> Settings:
+def shipped_lab_names() -> list[str]:
+    """Lab profiles shipped in config/labs/ (usable by name: ``--config optitrack-modbus``)."""
+    return sorted(p.stem for p in config_path("labs").glob("*.toml"))
+
+
+def resolve_profile(profile: Path | str) -> Path:
+    """A lab profile path: an existing file, else a shipped lab profile of that name."""
+    path = Path(profile)
+    if path.is_file():
+        return path
+    shipped = config_path("labs") / f"{profile}.toml"
+    if path.suffix == "" and shipped.is_file():
+        return shipped
+    known = ", ".join(shipped_lab_names()) or "none"
+    raise SettingsError(f"lab profile {profile} does not exist (shipped lab profiles: {known})")
+
+
+def load_settings(profile: Path | str | None = None, **overrides: Any) -> Settings:
     """Settings from the defaults, an optional lab profile, the environment and ``overrides``.
 
-    ``overrides`` are the CLI flags; ``None`` values mean "not given" and are dropped.
+    ``profile`` is a TOML path or the name of a shipped lab profile. ``overrides`` are the CLI
+    flags; ``None`` values mean "not given" and are dropped.
     """
-    if profile is not None and not profile.is_file():
-        raise SettingsError(f"lab profile {profile} does not exist")
+    if profile is not None:
+        profile = resolve_profile(profile)
     with_profile = type("LabSettings", (Settings,), {"_profiles": (profile,) if profile else ()})
     try:
         return with_profile(**{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,273 @@
+"""``mocapbench session run`` (the terminal-guided session), ``rescore``, ``salvage``, ``report``.
+
+``session run`` is for a lab without the web page: it checks the stream and the belt, asks the
+operator to confirm that the subject is on the belt and secured, shows live progress per stage
+and, on Ctrl-C, aborts with a safe stop of the belt.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import getpass
+import signal
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from mocapbench.daemon.cli import app, current_settings, err_console
+from mocapbench.daemon.settings import Settings, load_settings
+from mocapbench.motion import MocapbenchError
+
+if TYPE_CHECKING:
+    from mocapbench.daemon.runner import SessionReport
+    from mocapbench.daemon.storage import Database
+    from mocapbench.protocol.engine import SessionEngine
+
+session_app = typer.Typer(help="Run a measuring session on this station.")
+app.add_typer(session_app, name="session")
+console = Console()
+
+ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", help="Lab profile (TOML); overrides the global one.")
+]
+UrlOpt = Annotated[
+    str | None, typer.Option("--url", help="Database URL (default: storage.url of the settings).")
+]
+
+
+def _settings(config: Path | None) -> Settings:
+    return load_settings(config) if config is not None else current_settings()
+
+
+def open_database(settings: Settings, url: str | None = None) -> Database:
+    from mocapbench.daemon.storage import Database
+
+    db = Database.from_url(url or settings.storage.url)
+    db.upgrade()
+    return db
+
+
+@session_app.command("run")
+def session_run(
+    config: ConfigOpt = None,
+    system: Annotated[
+        str | None, typer.Option("--system", help="Name of the mocap system (default: profile).")
+    ] = None,
+    subject: Annotated[
+        str | None, typer.Option("--subject", help="Pseudonymous subject code.")
+    ] = None,
+    operator: Annotated[
+        str | None, typer.Option("--operator", help="Operator name (default: login name).")
+    ] = None,
+    protocol: Annotated[
+        str | None, typer.Option("--protocol", help="Protocol name or TOML (default: profile).")
+    ] = None,
+    yes: Annotated[
+        bool,
+        typer.Option(
+            "--yes", help="Confirm 'subject on the belt and secured' without asking (scripts)."
+        ),
+    ] = False,
+) -> None:
+    """Run the measuring protocol: checks, confirmation, stages, scores; Ctrl-C aborts safely."""
+    from mocapbench.daemon.runner import SessionRequest, SessionRunner
+
+    settings = _settings(config)
+    if subject is None:
+        if not sys.stdin.isatty():
+            raise MocapbenchError("give --subject (a pseudonymous code such as S01)")
+        subject = typer.prompt("Subject code (pseudonymous)")
+    request = SessionRequest(
+        subject=subject,
+        operator=operator or getpass.getuser(),
+        system=settings.system.model_copy(update={"name": system} if system else {}),
+        protocol=protocol or settings.session.protocol,
+    )
+    db = open_database(settings)
+    runner = SessionRunner(settings, request, db)
+    ui = TerminalSession(auto_confirm=yes)
+    report = asyncio.run(ui.run(runner))
+    _print_report(report)
+    if report.state != "done":
+        raise typer.Exit(1)
+
+
+class TerminalSession:
+    """Live progress on the terminal, the operator's confirmation, Ctrl-C as abort."""
+
+    def __init__(self, *, auto_confirm: bool = False) -> None:
+        self.auto_confirm = auto_confirm
+        self.engine: SessionEngine | None = None
+        self._asked = False
+
+    def attach(self, engine: SessionEngine) -> None:
+        self.engine = engine
+
+    async def run(self, runner: Any) -> SessionReport:
+        loop = asyncio.get_running_loop()
+        task = asyncio.ensure_future(runner.run(on_engine=self.attach))
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self._abort, "operator: Ctrl-C")
+        try:
+            with Live(self._table(), console=err_console, refresh_per_second=4) as live:
+                while not task.done():
+                    await asyncio.wait({task}, timeout=0.25)
+                    live.update(self._table())
+                    if self._ready() and not self._asked:
+                        self._asked = True
+                        live.stop()
+                        await self._confirm()
+                        live.start()
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+        report: SessionReport = task.result()
+        return report
+
+    def _abort(self, reason: str) -> None:
+        if self.engine is not None:
+            self.engine.abort(reason)
+
+    def _ready(self) -> bool:
+        return self.engine is not None and self.engine.machine.state.value == "ready"
+
+    async def _confirm(self) -> None:
+        assert self.engine is not None
+        if self.auto_confirm:
+            err_console.print("subject on the belt and secured: confirmed by --yes")
+            self.engine.confirm()
+            return
+        loop = asyncio.get_running_loop()
+        answer = await loop.run_in_executor(
+            None,
+            lambda: typer.confirm(
+                "Checks passed. Is the subject on the belt and secured (harness, e-stop in "
+                "reach)? The belt will start", default=False,
+            ),
+        )  # fmt: skip
+        if answer:
+            self.engine.confirm()
+        else:
+            self.engine.abort("operator: subject not confirmed")
+
+    def _table(self) -> Table:
+        table = Table(title="mocapbench session", show_header=False, expand=False)
+        table.add_column("what", style="bold")
+        table.add_column("value")
+        if self.engine is None:
+            table.add_row("state", "opening the hardware")
+            return table
+        for key, value in progress_rows(self.engine.progress()):
+            table.add_row(key, value)
+        return table
+
+
+def _quality_text(quality: dict[str, Any] | None) -> str:
+    if not quality:
+        return "after the first steps of a stage"
+    pca = quality.get("pca_efficiency", {})
+    entropy = quality.get("entropy_bits", {})
+    return ", ".join(
+        f"{side} PCA {100 * pca[side]:.1f} % / H {entropy.get(side, float('nan')):.2f} bits"
+        for side in ("left", "right")
+        if side in pca
+    )
+
+
+def progress_summary(progress: dict[str, Any]) -> tuple[str, str, str, str, str]:
+    """(state, stage, steps, belt, stream) of the engine's live view, as short texts."""
+    stage = progress.get("stage")
+    stage_text = (
+        f"{stage + 1}/{progress.get('stages')} {progress.get('stage_name')}"
+        + (f" (attempt {progress['attempt']})" if (progress.get("attempt") or 1) > 1 else "")
+        if stage is not None
+        else "-"
+    )
+    steps = progress.get("steps") or {}
+    target = progress.get("steps_target")
+    steps_text = (
+        f"{steps.get('left', 0)}/{steps.get('right', 0)}  "
+        f"{progress.get('steps_counted', 0)} of {target if target is not None else '-'}"
+    )
+    belt = progress.get("belt") or {}
+    actual, wanted = belt.get("actual_kmh"), belt.get("target_kmh")
+    belt_text = (
+        f"{actual if actual is not None else float('nan'):.2f} "
+        f"(target {wanted if wanted is not None else 0.0:.2f}) {belt.get('state') or ''}"
+    )
+    health = progress.get("health") or {}
+    stream_text = (
+        f"{health.get('rate_hz', 0.0):.1f} Hz, {health.get('dropped', 0)} dropped "
+        f"({100 * health.get('drop_fraction', 0.0):.2f} %)"
+    )
+    return str(progress.get("state")), stage_text, steps_text, belt_text, stream_text
+
+
+def progress_rows(progress: dict[str, Any]) -> list[tuple[str, str]]:
+    """The engine's live view as label/value lines for the terminal."""
+    state, stage, steps, belt, stream = progress_summary(progress)
+    return [
+        ("state", state),
+        ("stage", stage),
+        ("steps left/right, counted", steps),
+        ("belt km/h", belt),
+        ("stream", stream),
+        ("running quality", _quality_text(progress.get("quality"))),
+    ]
+
+
+def _print_report(report: SessionReport) -> None:
+    console.print(
+        f"session {report.session_id}: [bold]{report.state}[/] ({report.reason}); "
+        f"recordings in {report.folder}"
+    )
+    if report.score is not None:
+        from mocapbench.daemon.cli.score_commands import print_table
+
+        print_table({report.score.system: report.score}, None)
+    if report.score_error:
+        err_console.print(f"not scored: {report.score_error}")
+
+
+@app.command()
+def rescore(
+    session: Annotated[int, typer.Argument(help="Session id.")],
+    param: Annotated[
+        list[str] | None,
+        typer.Option("--param", help="Scoring parameter override, key=value (repeatable)."),
+    ] = None,
+    url: UrlOpt = None,
+) -> None:
+    """Score a session again from its raw recording; adds a score set (never overwrites)."""
+    from mocapbench.daemon.salvage import rescore_session
+    from mocapbench.daemon.score_overrides import parse_overrides
+
+    db = open_database(current_settings(), url)
+    params = parse_overrides(param or [])
+    set_id, score = rescore_session(db, session, params)
+    console.print(f"session {session}: score set {set_id} added (origin rescore)")
+    from mocapbench.daemon.cli.score_commands import print_table
+
+    print_table({score.system: score}, None)
+
+
+@app.command()
+def salvage(
+    path: Annotated[Path, typer.Argument(help="A session folder or its frames.mcf.")],
+    url: UrlOpt = None,
+) -> None:
+    """Rebuild and score a session from the raw files a crash left behind."""
+    from mocapbench.daemon.salvage import salvage_recording
+
+    db = open_database(current_settings(), url)
+    result = salvage_recording(db, path)
+    console.print(
+        f"session {result.session_id}: salvaged {result.stages} stage(s), {result.frames} frames"
+        + (" (torn tail ignored)" if result.truncated else "")
+        + f"; score set {result.score_set}"
+    )

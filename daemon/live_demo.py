@@ -1,0 +1,117 @@
+"""The live demo: the whole measuring protocol, for each of the paper's four systems in turn,
+through the real code path — an emulated vendor server and an emulated Modbus belt drive on
+loopback, the vendor client, SafeTreadmill, the session engine, the recorder and SQLite.
+
+Only two things are simulated: the subject (the synthetic walker, following the belt) and the
+hardware behind the wire protocols. Everything runs ``time_scale`` times faster than real time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from mocapbench.protocol.engine import SessionEngine
+from mocapbench.protocol.states import SessionState, Transition
+
+from .emulated import (
+    PAPER_SYSTEMS,
+    EmulatedBelt,
+    EmulatedMocap,
+    emulated_belt,
+    emulated_mocap,
+    walker_frames,
+)
+from .runner import SessionReport, SessionRequest, SessionRunner
+from .settings import Settings, StorageSettings
+from .storage import Database
+
+logger = logging.getLogger(__name__)
+
+DEMO_SYSTEMS = ("art", "vicon", "optitrack", "captury")
+
+
+def demo_settings(base: Settings, out: Path, time_scale: float, protocol: str) -> Settings:
+    return base.model_copy(
+        update={
+            "data_dir": out / "data",
+            "storage": StorageSettings(url=f"sqlite:///{out / 'mocapbench.db'}"),
+            "session": base.session.model_copy(
+                update={"time_scale": time_scale, "protocol": protocol}
+            ),
+        }
+    )
+
+
+def confirm_when_ready(engine: SessionEngine) -> None:
+    """The demo's operator: confirms "subject on the belt and secured" as soon as asked."""
+    loop = asyncio.get_running_loop()
+
+    def on_transition(transition: Transition) -> None:
+        if transition.target is SessionState.READY:
+            loop.call_soon(engine.confirm)
+
+    engine.machine.add_listener(on_transition)
+
+
+async def run_system(
+    key: str,
+    settings: Settings,
+    db: Database,
+    *,
+    seed: int = 1,
+    belt_kind: str = "modbus-tcp",
+    on_engine: Callable[[SessionEngine], None] | None = None,
+    on_station: Callable[[EmulatedBelt, EmulatedMocap], None] | None = None,
+) -> SessionReport:
+    """One whole session of system ``key`` on an emulated station (``on_station`` sees the
+    emulated hardware, for tests that make it misbehave)."""
+    paper = PAPER_SYSTEMS[key]
+    time_scale = settings.session.time_scale
+    rate = float(paper.system.frame_rate_hz or 120.0)
+    async with emulated_belt(belt_kind, time_scale=time_scale) as belt:
+        skeleton, frames = walker_frames(key, belt.actual_kmh, rate, seed)
+        async with emulated_mocap(
+            paper.source, skeleton, frames, rate_hz=rate, time_scale=time_scale, skeleton_key=key
+        ) as mocap:
+            if on_station is not None:
+                on_station(belt, mocap)
+            station = settings.model_copy(
+                update={"source": mocap.settings, "treadmill": belt.settings, "system": paper.system}
+            )
+            request = SessionRequest(
+                subject=f"demo-S{seed:02d}",
+                operator="mocapbench demo",
+                system=paper.system,
+                protocol=settings.session.protocol,
+            )
+            runner = SessionRunner(station, request, db)
+
+            def attach(engine: SessionEngine) -> None:
+                confirm_when_ready(engine)
+                if on_engine is not None:
+                    on_engine(engine)
+
+            return await runner.run(on_engine=attach)
+
+
+async def run_demo(
+    settings: Settings,
+    systems: Sequence[str] = DEMO_SYSTEMS,
+    *,
+    seed: int = 1,
+    on_engine: Callable[[str, SessionEngine], None] | None = None,
+) -> dict[str, SessionReport]:
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+    reports: dict[str, SessionReport] = {}
+    for key in systems:
+
+        def attach(engine: SessionEngine, key: str = key) -> None:
+            if on_engine is not None:
+                on_engine(key, engine)
+
+        reports[key] = await run_system(key, settings, db, seed=seed, on_engine=attach)
+    return reports

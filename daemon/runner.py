@@ -1,0 +1,319 @@
+"""One measuring session on a station: hardware, engine, recording and database wired together.
+
+The runner writes the session row before anything is acquired, journals every transition as it
+happens, keeps the stage rows current, records the raw streams (daemon/recording.py) and, when
+the session is done, stores its steps and scores. The terminal command, the HTTP API and the
+demo all run sessions through it; what they add is only how the operator is asked and shown.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from mocapbench.adapters.capture.framefile import read_frame_file
+from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.treadmill.safety import SafeTreadmill
+from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
+from mocapbench.protocol.definition import MeasuringProtocol, load_protocol
+from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionOutcome
+from mocapbench.protocol.states import SessionState, Transition
+from mocapbench.scoring.params import ScoringParameters
+from mocapbench.scoring.pipeline import SystemScore
+
+from .hardware import open_mocap_source, open_safe_treadmill
+from .recording import RecordingSummary, SessionRecorder
+from .session_scores import (
+    STAGE_END,
+    STAGE_START,
+    recorded_stages,
+    score_recorded,
+    score_rows,
+    usable_stages,
+)
+from .settings import Settings, SystemSettings
+from .storage import Database, MocapSystemInfo, StepRow
+
+logger = logging.getLogger(__name__)
+
+ENDED = (SessionState.DONE, SessionState.ABORTED)
+#: leaving RECORDING for one of these means the stage's recording is complete
+STAGE_COMPLETED_BY = (SessionState.RAMPING, SessionState.RAMP_DOWN)
+
+
+@dataclass(frozen=True)
+class SessionRequest:
+    """Who and what a session measures (the CLI flags or the API body)."""
+
+    subject: str
+    operator: str
+    system: SystemSettings
+    protocol: str | Path = "paper"
+
+
+@dataclass
+class SessionReport:
+    session_id: int
+    state: str
+    reason: str
+    folder: Path
+    score: SystemScore | None = None
+    score_error: str | None = None
+    recordings: list[RecordingSummary] = field(default_factory=list)
+
+
+def system_info(system: SystemSettings) -> MocapSystemInfo:
+    return MocapSystemInfo(
+        name=system.name,
+        vendor=system.vendor,
+        model=system.model,
+        cameras=system.cameras,
+        frame_rate_hz=system.frame_rate_hz,
+        post_processing=system.post_processing,
+    )
+
+
+def engine_settings(settings: Settings, nominal_rate_hz: float | None) -> EngineSettings:
+    s = settings.session
+    return EngineSettings(
+        nominal_rate_hz=nominal_rate_hz,
+        rate_tolerance=s.rate_tolerance,
+        max_drop_fraction=s.max_drop_fraction,
+        check_duration_s=s.check_duration_s,
+        stream_lost_s=s.stream_lost_s,
+        max_step_gap_s=s.max_step_gap_s,
+        quality_every_steps=s.quality_every_steps,
+        time_scale=s.time_scale,
+    )
+
+
+class SessionRunner:
+    """``report = await SessionRunner(settings, request, database).run(on_engine=ui.attach)``.
+
+    ``on_engine`` is called with the engine before it runs, so a user interface can listen to
+    it and call ``confirm``/``pause``/``abort``. ``source`` and ``treadmill`` default to the
+    ones the settings name; tests and the demo pass their own (still real) ones.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        request: SessionRequest,
+        database: Database,
+        *,
+        source: MocapSource | None = None,
+        treadmill: SafeTreadmill | None = None,
+        params: ScoringParameters | None = None,
+    ) -> None:
+        self.settings = settings
+        self.request = request
+        self.db = database
+        self.params = params or ScoringParameters()
+        self.protocol: MeasuringProtocol = load_protocol(request.protocol)
+        self._source = source
+        self._treadmill = treadmill
+        self.session_id: int | None = None
+        self.engine: SessionEngine | None = None
+        self._stage_ids: dict[tuple[int, int], int] = {}
+        self._attempts: dict[int, int] = {}
+        self._recorder: SessionRecorder | None = None
+
+    # -- set-up ----------------------------------------------------------------------------
+
+    def _create_session(self) -> int:
+        db = self.db
+        station = db.ensure_station(self.settings.station.name, platform.node())
+        system = db.ensure_mocap_system(system_info(self.request.system))
+        subject = db.ensure_subject(self.request.subject)
+        return db.create_session(
+            station_id=station,
+            system_id=system,
+            subject_id=subject,
+            operator=self.request.operator,
+            protocol=self.protocol.as_dict(),
+            config=self.settings.model_dump(mode="json"),
+            software_version=SOFTWARE_VERSION,
+        )
+
+    def session_folder(self, session_id: int) -> Path:
+        return Path(self.settings.data_dir) / "sessions" / f"{session_id:06d}"
+
+    def _file_meta(self, session_id: int) -> dict[str, Any]:
+        """What the frames file carries so that ``salvage`` can rebuild the session from it."""
+        return {
+            "session_id": session_id,
+            "system": self.request.system.name,
+            "system_info": self.request.system.model_dump(mode="json"),
+            "subject": self.request.subject,
+            "operator": self.request.operator,
+            "station": self.settings.station.name,
+            "protocol": self.protocol.as_dict(),
+            "source": self.settings.source.name,
+            "software_version": SOFTWARE_VERSION,
+            "created": datetime.now(UTC).isoformat(),
+        }
+
+    # -- the run ---------------------------------------------------------------------------
+
+    async def run(self, *, on_engine: Callable[[SessionEngine], None] | None = None) -> SessionReport:
+        time_scale = self.settings.session.time_scale
+        source = self._source or open_mocap_source(self.settings.source)
+        treadmill = self._treadmill or open_safe_treadmill(self.settings.treadmill, time_scale)
+        self.protocol.validate_for(treadmill.limits.max_kmh, treadmill.limits.accel_mps2 / time_scale)
+        session_id = self.session_id = self._create_session()
+        folder = self.session_folder(session_id)
+        recorder = self._recorder = SessionRecorder(folder, source, self._file_meta(session_id))
+        frames_row = self.db.add_recording(session_id, path=str(recorder.frames_path), format="mcf")
+        logger.info("session %d: recording to %s", session_id, folder)
+        outcome: SessionOutcome | None = None
+        failure: str | None = None
+        try:
+            async with treadmill, source:
+                nominal = getattr(source, "rate_hz", None) or self.request.system.frame_rate_hz
+                engine = self.engine = SessionEngine(
+                    self.protocol,
+                    source,
+                    treadmill,
+                    settings=engine_settings(self.settings, nominal),
+                    system=self.request.system.name,
+                    params=self.params,
+                )
+                engine.machine.add_listener(self._on_transition)
+                engine.add_frame_listener(recorder.on_frame)
+                if on_engine is not None:
+                    on_engine(engine)
+                outcome = await engine.run()
+        except MocapbenchError as exc:  # the hardware could not be opened or closed cleanly
+            failure = str(exc)
+            logger.error("session %d: %s", session_id, exc)
+        finally:
+            summaries = recorder.close()
+            self._store_recordings(session_id, frames_row, summaries, source)
+        if outcome is None:
+            self.db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
+            self.db.add_journal(
+                session_id, at=datetime.now(UTC), source="idle", target="aborted",
+                reason=failure or "hardware failure", stage=None,
+            )  # fmt: skip
+            return SessionReport(session_id, "aborted", failure or "", folder, recordings=summaries)
+        self._store_steps(session_id, outcome)
+        report = SessionReport(
+            session_id, outcome.state.value, outcome.reason, folder, recordings=summaries
+        )
+        if outcome.state is SessionState.DONE:
+            await self._store_scores(session_id, recorder, outcome, report)
+        return report
+
+    # -- database bookkeeping --------------------------------------------------------------
+
+    def _on_transition(self, transition: Transition) -> None:
+        assert self.session_id is not None
+        session_id = self.session_id
+        self.db.set_session_state(session_id, transition.target.value, ended=transition.target in ENDED)
+        self.db.add_journal(
+            session_id,
+            at=transition.at,
+            source=transition.source.value,
+            target=transition.target.value,
+            reason=transition.reason,
+            stage=transition.stage,
+        )
+        self._track_stage(transition)
+
+    def _track_stage(self, transition: Transition) -> None:
+        index = transition.stage
+        if index is None or not 0 <= index < len(self.protocol.stages):
+            return
+        spec = self.protocol.stages[index]
+        recorder = self._recorder
+        assert recorder is not None and self.session_id is not None
+        if transition.target is SessionState.RAMPING:
+            attempt = self._attempts[index] = self._attempts.get(index, 0) + 1
+            self._stage_ids[(index, attempt)] = self.db.add_stage(
+                self.session_id, index, spec.name, spec.speed_kmh, spec.steps, attempt
+            )
+        attempt = self._attempts.get(index, 1)
+        stage_id = self._stage_ids.get((index, attempt))
+        if transition.target is SessionState.RECORDING:
+            recorder.mark(
+                STAGE_START, index=index, name=spec.name, speed_kmh=spec.speed_kmh, attempt=attempt
+            )
+            if stage_id is not None:
+                self.db.update_stage(stage_id, started_at=transition.at, state="recording")
+        elif transition.source is SessionState.RECORDING:
+            completed = transition.target in STAGE_COMPLETED_BY
+            recorder.mark(STAGE_END, index=index, completed=completed)
+            if stage_id is not None:
+                state = "completed" if completed else "interrupted"
+                self.db.update_stage(stage_id, ended_at=transition.at, state=state)
+
+    def _store_recordings(
+        self,
+        session_id: int,
+        frames_row: int,
+        summaries: list[RecordingSummary],
+        source: MocapSource,
+    ) -> None:
+        health = source.health.snapshot().__dict__
+        for summary in summaries:
+            row = frames_row
+            if summary.format != "mcf":
+                row = self.db.add_recording(
+                    session_id, path=str(summary.path), format=summary.format
+                )
+            self.db.finish_recording(
+                row, sha256=summary.sha256, bytes=summary.bytes, frames=summary.frames,
+                health=health,
+            )  # fmt: skip
+
+    def _store_steps(self, session_id: int, outcome: SessionOutcome) -> None:
+        for stage in outcome.stages:
+            stage_id = self._stage_ids.get((stage.index, stage.attempt))
+            rows = [
+                StepRow(s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, stage.spec.speed_kmh)
+                for s in stage.steps
+            ]
+            self.db.add_steps(session_id, stage_id, rows)
+            if stage_id is not None:
+                self.db.update_stage(
+                    stage_id,
+                    steps_recorded=len(stage.steps),
+                    belt_kmh_mean=stage.belt_kmh_mean,
+                    first_frame=stage.first_frame,
+                    last_frame=stage.last_frame,
+                )
+
+    async def _store_scores(
+        self,
+        session_id: int,
+        recorder: SessionRecorder,
+        outcome: SessionOutcome,
+        report: SessionReport,
+    ) -> None:
+        """Scores from the recording on disk (the path rescore takes), pooled and per stage."""
+        loop = asyncio.get_running_loop()
+        try:
+            content = await loop.run_in_executor(None, read_frame_file, recorder.frames_path)
+            stages = usable_stages(recorded_stages(content), include_cut=False)
+            pooled, per_stage = await loop.run_in_executor(
+                None, score_recorded, self.request.system.name, stages, self.params
+            )
+        except MocapbenchError as exc:
+            report.score_error = str(exc)
+            logger.warning("session %d: not scored: %s", session_id, exc)
+            return
+        rows = score_rows(pooled, None)
+        for stage in stages:
+            result = per_stage[stage.index]
+            if isinstance(result, SystemScore):
+                rows += score_rows(result, self._stage_ids.get((stage.index, stage.attempt)))
+        self.db.add_scores(session_id, rows, origin="live")
+        report.score = pooled
+        if outcome.score_error:
+            report.score_error = outcome.score_error

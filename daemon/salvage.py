@@ -1,0 +1,194 @@
+"""Scoring a session again from its recording (``rescore``), and rebuilding one after a crash
+(``salvage``). Both read the frames file only; both add rows and never overwrite any."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from mocapbench.adapters.capture.framefile import FrameFileContent, read_frame_file
+from mocapbench.motion import MocapbenchError
+from mocapbench.scoring.gait import cut_steps
+from mocapbench.scoring.params import ScoringParameters
+from mocapbench.scoring.pipeline import SystemScore
+
+from .recording import FRAMES_FILE, file_sha256
+from .runner import system_info
+from .session_scores import (
+    RecordedStage,
+    recorded_stages,
+    score_recorded,
+    score_rows,
+    usable_stages,
+)
+from .settings import SystemSettings
+from .storage import Database, StepRow
+
+logger = logging.getLogger(__name__)
+
+SALVAGED = "salvaged"
+
+
+def _frames_recording(detail: dict[str, Any]) -> dict[str, Any]:
+    for recording in detail.get("recordings", []):
+        if recording.get("format") == "mcf":
+            return dict(recording)
+    raise MocapbenchError(f"session {detail.get('id')}: no frames recording in the database")
+
+
+def _stage_ids(detail: dict[str, Any]) -> dict[tuple[int, int], int]:
+    return {
+        (int(s["index"]), int(s.get("attempt", 1))): int(s["id"]) for s in detail.get("stages", [])
+    }
+
+
+def _rows(
+    pooled: SystemScore,
+    per_stage: dict[int, SystemScore | str],
+    stages: list[RecordedStage],
+    ids: dict[tuple[int, int], int],
+) -> list[Any]:
+    rows = score_rows(pooled, None)
+    for stage in stages:
+        result = per_stage[stage.index]
+        if isinstance(result, SystemScore):
+            rows += score_rows(result, ids.get((stage.index, stage.attempt)))
+    return rows
+
+
+def rescore_session(
+    db: Database, session_id: int, params: ScoringParameters
+) -> tuple[int, SystemScore]:
+    """Scores from the session's frames file with ``params``; a new score set (origin rescore)."""
+    detail = db.session_detail(session_id)
+    path = Path(_frames_recording(detail)["path"])
+    content = read_frame_file(path)
+    stages = usable_stages(recorded_stages(content), include_cut=detail.get("state") != "done")
+    system = str(content.meta.get("system") or detail.get("system") or "system")
+    pooled, per_stage = score_recorded(system, stages, params)
+    set_id = db.add_scores(session_id, _rows(pooled, per_stage, stages, _stage_ids(detail)),
+                           origin="rescore")  # fmt: skip
+    return set_id, pooled
+
+
+@dataclass(frozen=True)
+class SalvageResult:
+    session_id: int
+    stages: int
+    frames: int
+    truncated: bool
+    score_set: int
+    score: SystemScore
+
+
+def _frames_file(path: Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        path = path / FRAMES_FILE
+    if not path.is_file():
+        raise MocapbenchError(f"{path}: no frames file to salvage")
+    return path
+
+
+def _session_for(db: Database, content: FrameFileContent, path: Path) -> tuple[int, dict[str, Any]]:
+    """The session the file belongs to; re-created from the file's header when the database
+    does not know it (e.g. the crash happened on another station's database)."""
+    meta = content.meta
+    session_id = meta.get("session_id")
+    if session_id is not None:
+        try:
+            return int(session_id), db.session_detail(int(session_id))
+        except MocapbenchError:
+            logger.info("session %s is not in this database: re-creating it", session_id)
+    system = SystemSettings(**meta.get("system_info", {"name": meta.get("system", "system")}))
+    new_id = db.create_session(
+        station_id=db.ensure_station(str(meta.get("station", "unknown station"))),
+        system_id=db.ensure_mocap_system(system_info(system)),
+        subject_id=db.ensure_subject(str(meta.get("subject", "unknown"))),
+        operator=str(meta.get("operator", "")),
+        protocol=dict(meta.get("protocol", {})),
+        config={"salvaged_from": str(path)},
+        software_version=str(meta.get("software_version", "")),
+    )
+    db.add_recording(new_id, path=str(path), format="mcf")
+    return new_id, db.session_detail(new_id)
+
+
+def _add_missing_stages(
+    db: Database, session_id: int, stages: list[RecordedStage], ids: dict[tuple[int, int], int]
+) -> None:
+    for stage in stages:
+        if (stage.index, stage.attempt) not in ids:
+            ids[(stage.index, stage.attempt)] = db.add_stage(
+                session_id, stage.index, stage.name, stage.speed_kmh, 0, stage.attempt
+            )
+
+
+def _store_offline_steps(
+    db: Database,
+    session_id: int,
+    stages: list[RecordedStage],
+    ids: dict[tuple[int, int], int],
+    params: ScoringParameters,
+) -> None:
+    """The steps the offline detector finds: the live ones died with the process."""
+    for stage in stages:
+        take = stage.take
+        cut = cut_steps(take, params)
+        frames = take.frame
+        rows = [
+            StepRow(s.side, int(frames[s.start]), int(frames[s.stop]), s.start_time, s.stop_time,
+                    stage.speed_kmh)
+            for s in cut.steps
+        ] + [
+            StepRow(r.side, int(frames[r.start]), int(frames[r.stop]),
+                    float(take.time[r.start]), float(take.time[r.stop]), stage.speed_kmh,
+                    rejected=r.reason)
+            for r in cut.rejected
+        ]  # fmt: skip
+        stage_id = ids[(stage.index, stage.attempt)]
+        db.add_steps(session_id, stage_id, rows)
+        db.update_stage(
+            stage_id,
+            steps_recorded=len(cut.steps),
+            state="completed" if stage.completed else "cut",
+            first_frame=int(frames[0]),
+            last_frame=int(frames[-1]),
+        )
+
+
+def salvage_recording(
+    db: Database, path: Path, params: ScoringParameters | None = None
+) -> SalvageResult:
+    """A crashed session's frames file -> stages, steps, scores (origin salvage), journal."""
+    params = params or ScoringParameters()
+    file = _frames_file(path)
+    content = read_frame_file(file)
+    session_id, detail = _session_for(db, content, file)
+    stages = usable_stages(recorded_stages(content), include_cut=True)
+    if not stages:
+        raise MocapbenchError(f"{file}: no recorded stage in it (the crash came before recording)")
+    ids = _stage_ids(detail)
+    _add_missing_stages(db, session_id, stages, ids)
+    _store_offline_steps(db, session_id, stages, ids, params)
+    system = str(content.meta.get("system") or detail.get("system") or "system")
+    pooled, per_stage = score_recorded(system, stages, params)
+    set_id = db.add_scores(session_id, _rows(pooled, per_stage, stages, ids), origin="salvage")
+    recording = _frames_recording(db.session_detail(session_id))
+    db.finish_recording(
+        int(recording["id"]), sha256=file_sha256(file), bytes=file.stat().st_size,
+        frames=len(content.frames), health={"salvaged": True, "truncated": content.truncated},
+    )  # fmt: skip
+    previous = str(detail.get("state", "unknown"))
+    db.add_journal(
+        session_id, at=datetime.now(UTC), source=previous, target=SALVAGED,
+        reason=f"rebuilt from {file.name} after a crash"
+        + (" (torn last record ignored)" if content.truncated else ""),
+        stage=None,
+    )  # fmt: skip
+    db.set_session_state(session_id, SALVAGED, ended=True)
+    return SalvageResult(session_id, len(stages), len(content.frames), content.truncated, set_id,
+                         pooled)  # fmt: skip

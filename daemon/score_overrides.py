@@ -1,0 +1,70 @@
+"""``--param key=value`` overrides of the scoring parameters, typed by the dataclass fields."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+from mocapbench.motion import MocapbenchError
+from mocapbench.scoring.params import JointNames, ScoringParameters
+
+_DEFAULTS = ScoringParameters()
+_CHOICES = {
+    "event_method": ("zeni", "oconnor"),
+    "entropy_reading": ("pooled-joint-mm", "per-dimension", "fixed-width-mm"),
+    "features": ("rotations", "positions"),
+}
+
+
+def _convert(key: str, text: str, default: Any) -> Any:
+    if text.lower() in ("none", "null") and key in ("canonical_frames",):
+        return None
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise MocapbenchError(f"--param {key}: expected true or false, not {text!r}")
+        return text.lower() in ("true", "1", "yes")
+    if isinstance(default, tuple):
+        return tuple(float(v) for v in text.split(","))
+    if isinstance(default, int) or default is None:
+        return int(text)
+    if isinstance(default, float):
+        return float(text)
+    return text
+
+
+def parse_overrides(items: Sequence[str]) -> ScoringParameters:
+    """``["lowpass_hz=8", "joints.left_foot=LAnkle"]`` -> parameters (defaults elsewhere)."""
+    changes: dict[str, Any] = {}
+    joints: dict[str, str] = {}
+    fields = {f.name for f in dataclasses.fields(ScoringParameters)}
+    joint_fields = {f.name for f in dataclasses.fields(JointNames)}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise MocapbenchError(f"--param {item!r}: expected KEY=VALUE")
+        if key.startswith("joints."):
+            name = key.removeprefix("joints.")
+            if name not in joint_fields:
+                raise MocapbenchError(
+                    f"--param {key}: gait joints are {', '.join(sorted(joint_fields))}"
+                )
+            joints[name] = text
+            continue
+        if key not in fields or key == "joints":
+            raise MocapbenchError(
+                f"--param {key}: unknown scoring parameter; known: {', '.join(sorted(fields))}"
+            )
+        if key in _CHOICES and text not in _CHOICES[key]:
+            raise MocapbenchError(f"--param {key}: choose one of {', '.join(_CHOICES[key])}")
+        try:
+            changes[key] = _convert(key, text, getattr(_DEFAULTS, key))
+        except ValueError:
+            raise MocapbenchError(f"--param {key}: {text!r} is not a valid value") from None
+    if joints:
+        changes["joints"] = JointNames(**joints)
+    try:
+        return dataclasses.replace(_DEFAULTS, **changes)
+    except (TypeError, ValueError) as exc:
+        raise MocapbenchError(f"--param: {exc}") from None

@@ -1,0 +1,120 @@
+"""From a session's frames file to scores: the recorded stages as Takes, and score rows.
+
+The live session, ``rescore`` and ``salvage`` all go through here, so a score in the database
+always comes from the recording on disk by one code path.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from mocapbench.adapters.capture.framefile import FrameFileContent
+from mocapbench.motion import MocapbenchError, Take
+from mocapbench.scoring.params import ScoringParameters
+from mocapbench.scoring.pipeline import SystemScore, score_system
+
+from .storage import ScoreRow
+
+logger = logging.getLogger(__name__)
+
+STAGE_START = "stage_start"
+STAGE_END = "stage_end"
+#: per side, the numbers stored as score rows
+SCORED_MEASURES = ("pca_efficiency", "entropy_bits", "entropy_log2_n", "sparc", "ldlj")
+
+
+@dataclass(frozen=True)
+class RecordedStage:
+    """One recorded attempt of one stage, as found between its marks in the frames file."""
+
+    index: int
+    name: str
+    speed_kmh: float
+    attempt: int
+    completed: bool  # False: interrupted (pause, abort) or cut by a crash
+    take: Take
+
+
+def recorded_stages(content: FrameFileContent) -> list[RecordedStage]:
+    """Every stage attempt in the file, in order (an unclosed last one counts as cut)."""
+    found: list[RecordedStage] = []
+    open_mark: Any = None
+    for mark in content.marks:
+        if mark.label == STAGE_START:
+            open_mark = mark
+        elif mark.label == STAGE_END and open_mark is not None:
+            found += _stage(content, open_mark, mark.frame_index, bool(mark.info.get("completed")))
+            open_mark = None
+    if open_mark is not None:
+        found += _stage(content, open_mark, len(content.frames), False)
+    return found
+
+
+def _stage(content: FrameFileContent, start: Any, stop: int, completed: bool) -> list[RecordedStage]:
+    if stop - start.frame_index < 2:
+        return []
+    info = start.info
+    take = content.to_take(start=start.frame_index, stop=stop)
+    speed = float(info.get("speed_kmh", 0.0))
+    extra = {**take.meta.extra, "belt_speed_kmh": np.full(take.n_frames, speed)}
+    take = replace(take, meta=replace(take.meta, extra=extra))
+    return [
+        RecordedStage(
+            index=int(info.get("index", 0)),
+            name=str(info.get("name", f"stage {info.get('index', 0)}")),
+            speed_kmh=speed,
+            attempt=int(info.get("attempt", 1)),
+            completed=completed,
+            take=take,
+        )
+    ]
+
+
+def usable_stages(stages: Sequence[RecordedStage], *, include_cut: bool) -> list[RecordedStage]:
+    """The completed attempt of each stage; with ``include_cut`` also a last cut attempt of a
+    stage that never completed (what a crash leaves)."""
+    chosen: dict[int, RecordedStage] = {}
+    for stage in stages:
+        if stage.completed or (include_cut and stage.index not in chosen):
+            chosen[stage.index] = stage
+    return [chosen[i] for i in sorted(chosen)]
+
+
+def score_recorded(
+    system: str, stages: Sequence[RecordedStage], params: ScoringParameters
+) -> tuple[SystemScore, dict[int, SystemScore | str]]:
+    """The pooled score of all stages, and per stage a score or why it could not be scored."""
+    if not stages:
+        raise MocapbenchError("the recording holds no recorded stage to score")
+    pooled = score_system(system, [(s.name, s.take) for s in stages], params)
+    per_stage: dict[int, SystemScore | str] = {}
+    for stage in stages:
+        try:
+            per_stage[stage.index] = score_system(system, [(stage.name, stage.take)], params)
+        except MocapbenchError as exc:
+            per_stage[stage.index] = str(exc)
+    return pooled, per_stage
+
+
+def score_rows(score: SystemScore, stage_id: int | None) -> list[ScoreRow]:
+    """One row per side (left, right, mean) and measure, plus the step counts per side."""
+    params = score.parameters.as_dict()
+    rows = []
+    measures = score.side_measures()
+    for side, values in measures.items():
+        for measure in SCORED_MEASURES:
+            rows.append(
+                ScoreRow(measure, side, float(values[measure]), stage_id, params,
+                         score.software_version)
+            )  # fmt: skip
+    for side, side_score in score.sides.items():
+        rows.append(
+            ScoreRow("steps", side, float(side_score.n_steps), stage_id, params,
+                     score.software_version)
+        )  # fmt: skip
+    return rows

@@ -1,0 +1,117 @@
+"""Whole measuring sessions over real sockets: each vendor's emulated server, an emulated belt
+drive on its real protocol (Modbus TCP, Trackmaster serial on a pty pair, CiA 402 on the
+virtual CAN bus), the real clients, SafeTreadmill, the engine, the recorder and a real database
+(SQLite and PostgreSQL). The short protocol (20 + 20 steps) at 8x real time keeps each one
+within seconds."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+from storage_testing import database_url
+
+from mocapbench.adapters.capture.framefile import read_frame_file
+from mocapbench.adapters.capture.pcap import read_udp
+from mocapbench.daemon.live_demo import demo_settings, run_system
+from mocapbench.daemon.recording import file_sha256
+from mocapbench.daemon.settings import Settings, StorageSettings
+from mocapbench.daemon.storage import Database
+
+TIME_SCALE = 8.0
+
+# (paper system, belt drive, database): every vendor, every belt protocol, both databases
+STATIONS = [
+    ("optitrack", "modbus-tcp", "sqlite"),
+    ("art", "canopen", "sqlite"),
+    ("vicon", "trackmaster", "postgresql"),
+    ("captury", "modbus-tcp", "postgresql"),
+]
+
+
+def _settings(tmp_path: Path, url: str) -> Settings:
+    base = demo_settings(Settings(), tmp_path, TIME_SCALE, "short")
+    return base.model_copy(update={"storage": StorageSettings(url=url)})
+
+
+@pytest.mark.parametrize(("system", "belt", "backend"), STATIONS)
+def test_a_whole_session_reaches_done_with_scores(
+    system: str, belt: str, backend: str, tmp_path: Path
+) -> None:
+    with database_url(backend, tmp_path) as url:
+        settings = _settings(tmp_path, url)
+        db = Database.from_url(url)
+        db.upgrade()
+        report = asyncio.run(run_system(system, settings, db, belt_kind=belt))
+        assert report.state == "done", report.reason
+        assert report.score is not None
+        detail = db.session_detail(report.session_id)
+        db.close()
+    assert detail["state"] == "done"
+    journal = [(j["source"], j["target"]) for j in detail["journal"]]
+    assert journal[0] == ("idle", "checking")
+    assert journal[-1] == ("scoring", "done")
+    assert ("recording", "ramping") in journal  # stage 1 -> stage 2
+    # both stages recorded their steps (warm-up discarded), left and right alternating
+    stages = {s["index"]: s for s in detail["stages"] if s["state"] == "completed"}
+    assert sorted(stages) == [0, 1]
+    for stage in stages.values():
+        assert stage["steps_recorded"] >= 20
+    sides = [s["side"] for s in detail["steps"] if s["rejected"] is None]
+    assert sides.count("left") >= 18 and sides.count("right") >= 18
+    # scores: pooled (stage None) and per stage, PCA efficiency a fraction
+    scores = detail["score_sets"][-1]["scores"]
+    pooled = {(s["measure"], s["side"]): s["value"] for s in scores if s["stage_id"] is None}
+    assert 0.3 < pooled[("pca_efficiency", "mean")] <= 1.0
+    assert {s["stage_index"] for s in scores if s["stage_id"] is not None} == {0, 1}
+    # the recording on disk is the one the database describes
+    recordings = {r["format"]: r for r in detail["recordings"]}
+    mcf = recordings["mcf"]
+    assert file_sha256(Path(mcf["path"])) == mcf["sha256"]
+    content = read_frame_file(Path(mcf["path"]))
+    assert not content.truncated and len(content.frames) == mcf["frames"]
+    labels = [m.label for m in content.marks]
+    assert labels.count("stage_start") == 2 and labels.count("stage_end") == 2
+    if system in ("optitrack", "art"):  # UDP sources: the datagrams too, byte for byte
+        pcap = read_udp(Path(recordings["pcapng"]["path"]))
+        assert len(pcap.datagrams) == recordings["pcapng"]["frames"] > 0
+
+
+def test_a_stream_that_goes_silent_mid_stage_aborts_with_the_belt_stopped(tmp_path: Path) -> None:
+    from datetime import UTC, datetime
+
+    from mocapbench.protocol.states import SessionState, Transition
+
+    url = f"sqlite:///{tmp_path / 'silent.db'}"
+    settings = _settings(tmp_path, url)
+    db = Database.from_url(url)
+    db.upgrade()
+    station: dict[str, object] = {}
+    silenced: list[datetime] = []
+
+    def keep(belt: object, mocap: object) -> None:
+        station.update(belt=belt, mocap=mocap)
+
+    def on_engine(engine: object) -> None:
+        def on_transition(t: Transition) -> None:
+            if t.target is SessionState.RECORDING and not silenced:
+                station["mocap"].emulator.playing = False  # type: ignore[attr-defined]
+                silenced.append(datetime.now(UTC))
+
+        engine.machine.add_listener(on_transition)  # type: ignore[attr-defined]
+
+    report = asyncio.run(
+        run_system("optitrack", settings, db, on_engine=on_engine, on_station=keep)
+    )
+    assert report.state == "aborted"
+    detail = db.session_detail(report.session_id)
+    abort = detail["journal"][-1]
+    assert abort["target"] == "aborted" and "stream" in abort["reason"]
+    waited = (abort["at"] - silenced[0]).total_seconds()
+    assert waited < settings.session.stream_lost_s + 1.5  # wall seconds, generous
+    belt = station["belt"].belt  # type: ignore[attr-defined]
+    assert not belt.running  # stopped on the abort, not left to the watchdog
+    mcf = next(r for r in detail["recordings"] if r["format"] == "mcf")
+    assert file_sha256(Path(mcf["path"])) == mcf["sha256"]
+    assert not read_frame_file(Path(mcf["path"])).truncated
