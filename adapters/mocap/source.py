@@ -159,14 +159,18 @@ def source_names() -> list[str]:
     return sorted(names)
 
 
-def open_source(name: str, **options: Any) -> MocapSource:
-    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``."""
+def source_factory(name: str) -> Callable[..., MocapSource]:
+    """The factory (usually the class) registered as ``name``; SourceError when unknown."""
     if name not in _registry:
         for ep in entry_points(group=SOURCE_ENTRY_POINTS, name=name):
             register_source(name, ep.load())
     try:
-        factory = _registry[name]
+        return _registry[name]
     except KeyError:
         known = ", ".join(source_names()) or "none"
         raise SourceError(f"unknown mocap source {name!r}; known sources: {known}") from None
-    return factory(**options)
+
+
+def open_source(name: str, **options: Any) -> MocapSource:
+    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``."""
+    return source_factory(name)(**options)

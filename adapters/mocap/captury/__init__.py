@@ -5,6 +5,7 @@ from mocapbench.adapters.mocap.source import register_source
 from .client import CapturySource
 from .codec import CapturyDecodeError, decode, encode
 from .emulator import DEFAULT_PORT, CapturyEmulator
+from .wire import WireDecoder
 
 register_source("captury", CapturySource)
 
@@ -13,6 +14,7 @@ __all__ = [
     "CapturyDecodeError",
     "CapturyEmulator",
     "CapturySource",
+    "WireDecoder",
     "decode",
     "encode",
 ]

@@ -6,6 +6,7 @@ from .client import BodyPoses, QualisysSource, SkeletonChangedError
 from .codec import DataPacket, QtmDecodeError, decode_data, encode_data
 from .emulator import QtmEmulator
 from .parameters import QtmParameters, QtmParametersError, parameters_xml, parse_parameters
+from .wire import WireDecoder
 
 register_source("qualisys", QualisysSource)
 
@@ -18,6 +19,7 @@ __all__ = [
     "QtmParametersError",
     "QualisysSource",
     "SkeletonChangedError",
+    "WireDecoder",
     "decode_data",
     "encode_data",
     "parameters_xml",

@@ -9,6 +9,7 @@ from .emulator import ViconEmulator
 from .tracker import TrackerDecodeError
 from .tracker_client import ViconTrackerSource
 from .tracker_emulator import ViconTrackerEmulator
+from .wire import WireDecoder
 
 register_source("vicon", ViconSource)
 register_source("vicon-tracker", ViconTrackerSource)
@@ -20,6 +21,7 @@ __all__ = [
     "ViconSource",
     "ViconTrackerEmulator",
     "ViconTrackerSource",
+    "WireDecoder",
     "decode",
     "encode",
 ]
