@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # tree of symlinks named as they are imported (mocapbench/<folder>).
 TYPECHECK_ROOT := $(VENV)/typecheck
 PACKAGES := motion scoring adapters protocol daemon config
-EXTRAS ?= test,modbus,serial,canopen
+EXTRAS ?= test,modbus,serial,canopen,postgres
 
 .PHONY: install demo test lint typecheck pytest bench clean
 
