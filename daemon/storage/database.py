@@ -29,7 +29,7 @@ from sqlalchemy import (
     text,
 )
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -58,6 +58,9 @@ if TYPE_CHECKING:
     from mocapbench.scoring.pipeline import SystemScore
 
 log = logging.getLogger(__name__)
+if logging.getLogger("alembic").level == logging.NOTSET:
+    # Alembic narrates every plugin and context at INFO; we log the migration ourselves.
+    logging.getLogger("alembic").setLevel(logging.WARNING)
 
 SUBJECT_CODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 STAGE_FIELDS = frozenset(
@@ -132,7 +135,8 @@ def safe_url(url: URL | str) -> str:
     try:
         parsed = url if isinstance(url, URL) else make_url(url)
     except ArgumentError:
-        return "<unparseable URL>"
+        # Whatever sits between a user's ':' and the last '@' may be a password.
+        return re.sub(r"(?<=:)(?!//).*(?=@[^@]*$)", "***", str(url), count=1)
     return parsed.render_as_string(hide_password=True)
 
 
@@ -143,7 +147,7 @@ def migrations_path() -> Path:
 
 def _one_line(exc: BaseException, password: str | None) -> str:
     """The driver's own message (not SQLAlchemy's wrapper), first line, password scrubbed."""
-    orig = exc.orig if isinstance(exc, DBAPIError) and exc.orig is not None else exc
+    orig = getattr(exc, "orig", None) or exc  # the driver's error, not SQLAlchemy's wrapper
     lines = [line.strip() for line in str(orig).strip().splitlines() if line.strip()]
     message = lines[0] if lines else type(orig).__name__
     if password:
@@ -282,7 +286,9 @@ class Database:
             if self.engine.dialect.name == "sqlite":
                 connection.exec_driver_sql("PRAGMA foreign_keys=ON")
         self._schema_checked = True
-        log.info("database %s at revision %s", self.url, self.head_revision())
+        head = self.head_revision()
+        if current != head:
+            log.info("database %s migrated from %s to revision %s", self.url, current, head)
 
     def status(self) -> dict[str, Any]:
         """Current and head revision, the URL without its password, and the rows per table."""
@@ -771,7 +777,7 @@ class Database:
         with self._read("read results") as session:
             rows = session.scalars(query).all()
             if session_id is not None and not rows:
-                raise StorageError(f"no session {session_id}")
+                self._session_row(session, session_id)  # unknown id: an error; filtered: []
             sets = self._score_sets(session, [row.id for row in rows])
             out = []
             for row in rows:
