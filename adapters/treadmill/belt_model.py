@@ -2,13 +2,25 @@
 
 Pure: time is passed in, so the sim driver, the Modbus, serial and CANopen emulators and the
 tests all share one model of what a real belt does.
+
+``time_scale`` k makes the motor k times faster than the clock it is given (demo and tests: the
+belt reaches 4 km/h in 1/k of the time a real one needs), while the comm-loss watchdog is compared
+with that clock unscaled: safety timeouts are always wall seconds.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .contract import KMH_PER_MPS, BeltState
+from .contract import KMH_PER_MPS, BeltState, TreadmillError
+
+
+def check_time_scale(time_scale: float, what: str = "belt") -> float:
+    """``time_scale`` as a float, or :class:`TreadmillError` unless it is finite and > 0."""
+    value = float(time_scale)
+    if not value > 0 or value == float("inf"):
+        raise TreadmillError(f"{what}: time_scale must be > 0, got {time_scale!r}")
+    return value
 
 
 @dataclass
@@ -17,6 +29,8 @@ class BeltModel:
 
     ``accel_mps2`` is the drive's own acceleration (a real belt cannot change speed instantly);
     ``stop_decel_mps2`` its deceleration when stopping, also on a watchdog trip.
+    ``time_scale`` k: the motor integrates k seconds per second of the given clock (the
+    accelerations are nominal, in session time); ``watchdog_s`` stays in clock (wall) seconds.
     """
 
     accel_mps2: float = 1.0
@@ -29,8 +43,12 @@ class BeltModel:
     fault: bool = False
     estop: bool = False
     watchdog_tripped: bool = False
+    time_scale: float = 1.0
     _last_time: float | None = None
     _last_contact: float | None = None
+
+    def __post_init__(self) -> None:
+        self.time_scale = check_time_scale(self.time_scale)
 
     def advance(self, now: float) -> None:
         if self._last_time is None:
@@ -50,7 +68,7 @@ class BeltModel:
 
     def _integrate(self, until: float) -> None:
         assert self._last_time is not None
-        dt = max(0.0, until - self._last_time)
+        dt = max(0.0, until - self._last_time) * self.time_scale
         self._last_time = max(self._last_time, until)
         goal = self.target_kmh if self.running else 0.0
         rate = self.accel_mps2 if self.running else self.stop_decel_mps2

@@ -19,7 +19,7 @@ from typing import Any
 
 import canopen
 
-from .belt_model import BeltModel
+from .belt_model import BeltModel, check_time_scale
 from .canopen_drive import (
     ABORT_CONNECTION_OPTION,
     CONSUMER_HEARTBEAT,
@@ -50,10 +50,14 @@ class Cia402DriveEmulator:
         rpm_per_kmh: float,
         belt: BeltModel | None = None,
         clock: Callable[[], float] = time.monotonic,
+        time_scale: float = 1.0,
     ) -> None:
+        scale = check_time_scale(time_scale, "CiA 402 drive emulator")
         self.node_id = node_id
         self.rpm_per_kmh = rpm_per_kmh
         self.belt = belt or BeltModel()
+        if scale != 1.0:  # the motor runs k times faster; the heartbeat consumer stays wall time
+            self.belt.time_scale = scale
         self.clock = clock
         self.state = S.SWITCH_ON_DISABLED
         self.abort_option = 0
@@ -70,6 +74,17 @@ class Cia402DriveEmulator:
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
         self._network: canopen.Network | None = None
+
+    @property
+    def time_scale(self) -> float:
+        """The belt runs this many times faster than the wall clock (watchdogs do not)."""
+        return self.belt.time_scale
+
+    def actual_kmh(self) -> float:
+        """The belt speed now (the model advanced to the clock)."""
+        with self._lock:
+            self.belt.advance(self.clock())
+            return self.belt.actual_kmh
 
     def attach(self, network: canopen.Network) -> None:
         self._network = network

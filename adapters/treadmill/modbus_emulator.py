@@ -21,7 +21,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from .belt_model import BeltModel
+from .belt_model import BeltModel, check_time_scale
 from .modbus_map import ModbusRegisterMap, StatusCondition, Table
 
 logger = logging.getLogger(__name__)
@@ -41,15 +41,29 @@ class ModbusDriveEmulator:
         refuse_setpoint_above_kmh: float | None = None,
         clock: Callable[[], float] = time.monotonic,
         tick_s: float = 0.005,
+        time_scale: float = 1.0,
     ) -> None:
+        scale = check_time_scale(time_scale, "Modbus drive emulator")
         self.map = register_map
         self.belt = belt or BeltModel()
+        if scale != 1.0:  # the motor runs k times faster; the comm-loss watchdog stays wall time
+            self.belt.time_scale = scale
         self.refuse_setpoint_above_kmh = refuse_setpoint_above_kmh
         self.clock = clock
         self.tick_s = tick_s
         self.writes: list[tuple[int, int]] = []  # (address, value) as received, for tests
         self._server: ModbusTcpServer | ModbusSerialServer | None = None
         self._tasks: list[asyncio.Task[None]] = []
+
+    @property
+    def time_scale(self) -> float:
+        """The belt runs this many times faster than the wall clock (watchdogs do not)."""
+        return self.belt.time_scale
+
+    def actual_kmh(self) -> float:
+        """The belt speed now (the model advanced to the clock)."""
+        self.belt.advance(self.clock())
+        return self.belt.actual_kmh
 
     # -- pymodbus plumbing ----------------------------------------------------------------
 

@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
-from .belt_model import BeltModel
+from .belt_model import BeltModel, check_time_scale
 from .contract import Treadmill, TreadmillError, TreadmillRefused, TreadmillStatus
 from .registry import TreadmillProfile
 
@@ -25,8 +25,12 @@ class SimTreadmill(Treadmill):
         watchdog_s: float = 1.0,
         resolution_kmh: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
+        time_scale: float = 1.0,
     ) -> None:
-        self.belt = BeltModel(accel_mps2=accel_mps2)
+        # time_scale: the motor runs k times faster than the clock; the watchdog stays wall time
+        self.belt = BeltModel(
+            accel_mps2=accel_mps2, time_scale=check_time_scale(time_scale, "sim treadmill")
+        )
         self.watchdog_s = watchdog_s if watchdog_s > 0 else None
         self.resolution_kmh = resolution_kmh
         self._armed_watchdog_s = watchdog_s
@@ -40,7 +44,18 @@ class SimTreadmill(Treadmill):
             accel_mps2=float(sim.get("accel_mps2", 1.0)),
             watchdog_s=float(sim.get("watchdog_s", 1.0)),
             resolution_kmh=float(sim.get("resolution_kmh", 0.01)),
+            time_scale=float(connection.get("time_scale", 1.0)),
         )
+
+    @property
+    def time_scale(self) -> float:
+        return self.belt.time_scale
+
+    def actual_kmh(self) -> float:
+        """The belt speed now, connected or not: a look at the belt, not a message to the
+        drive, so it does not feed the watchdog."""
+        self.belt.advance(self._clock())
+        return self.belt.actual_kmh
 
     def _now(self) -> float:
         if not self._connected:

@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 
 from . import trackmaster_codec as codec
-from .belt_model import BeltModel
+from .belt_model import BeltModel, check_time_scale
 from .contract import KMH_PER_MPH
 
 logger = logging.getLogger(__name__)
@@ -32,8 +32,12 @@ class TrackmasterEmulator:
         watchdog_s: float = codec.WATCHDOG_S,
         max_mph: float = 15.0,
         clock: Callable[[], float] = time.monotonic,
+        time_scale: float = 1.0,
     ) -> None:
+        scale = check_time_scale(time_scale, "Trackmaster emulator")
         self.belt = belt or BeltModel()
+        if scale != 1.0:  # the motor runs k times faster; the disconnect stop stays wall time
+            self.belt.time_scale = scale
         self.watchdog_s = watchdog_s
         self.max_mph = max_mph
         self.clock = clock
@@ -43,6 +47,16 @@ class TrackmasterEmulator:
         self._fd: int | None = None
         self._buffer = bytearray()
         self._ticker: asyncio.Task[None] | None = None
+
+    @property
+    def time_scale(self) -> float:
+        """The belt runs this many times faster than the wall clock (watchdogs do not)."""
+        return self.belt.time_scale
+
+    def actual_kmh(self) -> float:
+        """The belt speed now (the model advanced to the clock)."""
+        self.belt.advance(self.clock())
+        return self.belt.actual_kmh
 
     def attach(self, fd: int) -> None:
         os.set_blocking(fd, False)

@@ -336,15 +336,23 @@ def emulate_treadmill(
     accel: Annotated[
         float, typer.Option("--accel", help="The belt's own acceleration, m/s².")
     ] = 1.0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            help="Motor K times faster than the wall clock (demo); watchdogs stay wall time.",
+        ),
+    ] = 1.0,
 ) -> None:
     """An emulated treadmill: a Modbus drive (TCP, RTU on socket://) or a Trackmaster on a pty."""
-    from mocapbench.adapters.treadmill.belt_model import BeltModel
+    from mocapbench.adapters.treadmill.belt_model import BeltModel, check_time_scale
 
     loaded = load_profile(profile)
+    scale = check_time_scale(time_scale, "emulate treadmill")
 
     async def main() -> None:
         stop = _stop_requested()
-        belt = BeltModel(accel_mps2=accel)
+        belt = BeltModel(accel_mps2=accel, time_scale=scale)
         if loaded.protocol == "modbus":
             from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
             from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
