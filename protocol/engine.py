@@ -135,24 +135,41 @@ class _Abort(Exception):
 
 @dataclass
 class _CheckWindow:
-    """What the stream delivered while checking."""
+    """What the stream delivered while checking.
+
+    The rate is the least-squares slope of receive time over frame number, so the jitter of
+    single datagrams (and of an emulator that sends in bursts) does not move it much.
+    """
 
     frames: int = 0
     first: Frame | None = None
     last: Frame | None = None
-    first_host_ns: int = 0
-    last_host_ns: int = 0
+    _first_host_ns: int = 0
+    _sums: list[float] = field(default_factory=lambda: [0.0] * 5)  # x, y, xx, xy, (unused)
 
     def observe(self, frame: Frame, host_ns: int) -> None:
         if self.first is None:
-            self.first, self.first_host_ns = frame, host_ns
-        self.last, self.last_host_ns = frame, host_ns
+            self.first, self._first_host_ns = frame, host_ns
+        self.last = frame
         self.frames += 1
+        x = float(frame.frame_number - self.first.frame_number)
+        y = (host_ns - self._first_host_ns) * 1e-9
+        sums = self._sums
+        sums[0] += x
+        sums[1] += y
+        sums[2] += x * x
+        sums[3] += x * y
 
     @property
     def host_rate_hz(self) -> float:
-        span = (self.last_host_ns - self.first_host_ns) * 1e-9
-        return (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
+        """Frame numbers per wall second (dropped frames do not lower it)."""
+        n = self.frames
+        if n < 2:
+            return 0.0
+        sx, sy, sxx, sxy, _ = self._sums
+        var = sxx - sx * sx / n
+        cov = sxy - sx * sy / n
+        return var / cov if var > 0 and cov > 0 else 0.0
 
     @property
     def drop_fraction(self) -> float:
