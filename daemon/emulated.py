@@ -45,35 +45,47 @@ PAPER_SYSTEMS: dict[str, PaperSystem] = {
         "art",
         "dtrack",
         SystemSettings(
-            name="A.R.T.", vendor="Advanced Realtime Tracking", model="ARTTRACK (emulated)",
-            frame_rate_hz=250.0, post_processing="none (live stream, emulated)",
+            name="A.R.T.",
+            vendor="Advanced Realtime Tracking",
+            model="ARTTRACK (emulated)",
+            frame_rate_hz=250.0,
+            post_processing="none (live stream, emulated)",
         ),
     ),
     "vicon": PaperSystem(
         "vicon",
         "vicon",
         SystemSettings(
-            name="Vicon", vendor="Vicon Motion Systems", model="DataStream (emulated)",
-            frame_rate_hz=150.0, post_processing="none (live stream, emulated)",
+            name="Vicon",
+            vendor="Vicon Motion Systems",
+            model="DataStream (emulated)",
+            frame_rate_hz=150.0,
+            post_processing="none (live stream, emulated)",
         ),
     ),
     "optitrack": PaperSystem(
         "optitrack",
         "natnet",
         SystemSettings(
-            name="OptiTrack", vendor="NaturalPoint", model="Motive NatNet (emulated)",
-            frame_rate_hz=120.0, post_processing="none (live stream, emulated)",
+            name="OptiTrack",
+            vendor="NaturalPoint",
+            model="Motive NatNet (emulated)",
+            frame_rate_hz=120.0,
+            post_processing="none (live stream, emulated)",
         ),
     ),
     "captury": PaperSystem(
         "captury",
         "captury",
         SystemSettings(
-            name="The Captury", vendor="The Captury", model="CapturyLive (emulated)",
-            frame_rate_hz=50.0, post_processing="none (live stream, emulated)",
+            name="The Captury",
+            vendor="The Captury",
+            model="CapturyLive (emulated)",
+            frame_rate_hz=50.0,
+            post_processing="none (live stream, emulated)",
         ),
     ),
-}  # fmt: skip
+}
 
 
 @dataclass
@@ -102,7 +114,9 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 @asynccontextmanager
-async def emulated_belt(kind: str = "modbus-tcp", *, time_scale: float = 1.0) -> AsyncIterator[EmulatedBelt]:
+async def emulated_belt(
+    kind: str = "modbus-tcp", *, time_scale: float = 1.0
+) -> AsyncIterator[EmulatedBelt]:
     """An emulated drive of ``kind`` (modbus-tcp, trackmaster, canopen, sim) on this machine."""
     belt = BeltModel(accel_mps2=DRIVE_ACCEL_MPS2)
     if kind == "modbus-tcp":
@@ -194,7 +208,7 @@ def walker_frames(
     """The synthetic subject as system ``key`` captures it, walking on the emulated belt."""
     from mocapbench.motion.walker import belt_follower, skeleton_template, stream_frames
 
-    skeleton = skeleton_template(key).skeleton
+    skeleton = skeleton_template(key)
     frames = stream_frames(
         belt_follower(read_belt_kmh), skeleton=key, rate_hz=rate_hz, seed=seed, profile=key
     )
@@ -213,7 +227,7 @@ async def emulated_mocap(
 ) -> AsyncIterator[EmulatedMocap]:
     """The vendor's emulated server on loopback, streaming ``frames``; the source settings that
     reach it."""
-    opener = _MOCAP[vendor] if vendor in _MOCAP else None
+    opener = _MOCAP.get(vendor)
     if opener is None:
         raise MocapbenchError(f"no emulated server for {vendor!r}: choose {', '.join(_MOCAP)}")
     async with opener(skeleton, frames, rate_hz, time_scale, skeleton_key) as emulated:
@@ -227,9 +241,13 @@ async def _natnet(
     from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 
     emulator = NatNetEmulator(
-        skeleton, frames, rate_hz=rate_hz, command_port=0, multicast_group=None,
+        skeleton,
+        frames,
+        rate_hz=rate_hz,
+        command_port=0,
+        multicast_group=None,
         time_scale=time_scale,
-    )  # fmt: skip
+    )
     async with emulator:
         options = {"server": "127.0.0.1", "command_port": emulator.command_port}
         yield EmulatedMocap(SourceSettings(name="natnet", options=options), emulator)

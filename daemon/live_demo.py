@@ -79,7 +79,11 @@ async def run_system(
             if on_station is not None:
                 on_station(belt, mocap)
             station = settings.model_copy(
-                update={"source": mocap.settings, "treadmill": belt.settings, "system": paper.system}
+                update={
+                    "source": mocap.settings,
+                    "treadmill": belt.settings,
+                    "system": paper.system,
+                }
             )
             request = SessionRequest(
                 subject=f"demo-S{seed:02d}",

@@ -34,7 +34,7 @@ from .session_scores import (
     STAGE_START,
     recorded_stages,
     score_recorded,
-    score_rows,
+    session_score_rows,
     usable_stages,
 )
 from .settings import Settings, SystemSettings
@@ -161,11 +161,15 @@ class SessionRunner:
 
     # -- the run ---------------------------------------------------------------------------
 
-    async def run(self, *, on_engine: Callable[[SessionEngine], None] | None = None) -> SessionReport:
+    async def run(
+        self, *, on_engine: Callable[[SessionEngine], None] | None = None
+    ) -> SessionReport:
         time_scale = self.settings.session.time_scale
         source = self._source or open_mocap_source(self.settings.source)
         treadmill = self._treadmill or open_safe_treadmill(self.settings.treadmill, time_scale)
-        self.protocol.validate_for(treadmill.limits.max_kmh, treadmill.limits.accel_mps2 / time_scale)
+        self.protocol.validate_for(
+            treadmill.limits.max_kmh, treadmill.limits.accel_mps2 / time_scale
+        )
         session_id = self.session_id = self._create_session()
         folder = self.session_folder(session_id)
         recorder = self._recorder = SessionRecorder(folder, source, self._file_meta(session_id))
@@ -198,9 +202,13 @@ class SessionRunner:
         if outcome is None:
             self.db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
             self.db.add_journal(
-                session_id, at=datetime.now(UTC), source="idle", target="aborted",
-                reason=failure or "hardware failure", stage=None,
-            )  # fmt: skip
+                session_id,
+                at=datetime.now(UTC),
+                source="idle",
+                target="aborted",
+                reason=failure or "hardware failure",
+                stage=None,
+            )
             return SessionReport(session_id, "aborted", failure or "", folder, recordings=summaries)
         self._store_steps(session_id, outcome)
         report = SessionReport(
@@ -215,7 +223,9 @@ class SessionRunner:
     def _on_transition(self, transition: Transition) -> None:
         assert self.session_id is not None
         session_id = self.session_id
-        self.db.set_session_state(session_id, transition.target.value, ended=transition.target in ENDED)
+        self.db.set_session_state(
+            session_id, transition.target.value, ended=transition.target in ENDED
+        )
         self.db.add_journal(
             session_id,
             at=transition.at,
@@ -268,15 +278,20 @@ class SessionRunner:
                     session_id, path=str(summary.path), format=summary.format
                 )
             self.db.finish_recording(
-                row, sha256=summary.sha256, bytes=summary.bytes, frames=summary.frames,
+                row,
+                sha256=summary.sha256,
+                bytes=summary.bytes,
+                frames=summary.frames,
                 health=health,
-            )  # fmt: skip
+            )
 
     def _store_steps(self, session_id: int, outcome: SessionOutcome) -> None:
         for stage in outcome.stages:
             stage_id = self._stage_ids.get((stage.index, stage.attempt))
             rows = [
-                StepRow(s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, stage.spec.speed_kmh)
+                StepRow(
+                    s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, stage.spec.speed_kmh
+                )
                 for s in stage.steps
             ]
             self.db.add_steps(session_id, stage_id, rows)
@@ -308,11 +323,7 @@ class SessionRunner:
             report.score_error = str(exc)
             logger.warning("session %d: not scored: %s", session_id, exc)
             return
-        rows = score_rows(pooled, None)
-        for stage in stages:
-            result = per_stage[stage.index]
-            if isinstance(result, SystemScore):
-                rows += score_rows(result, self._stage_ids.get((stage.index, stage.attempt)))
+        rows = session_score_rows(pooled, per_stage, stages, self._stage_ids)
         self.db.add_scores(session_id, rows, origin="live")
         report.score = pooled
         if outcome.score_error:

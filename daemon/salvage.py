@@ -21,7 +21,7 @@ from .session_scores import (
     RecordedStage,
     recorded_stages,
     score_recorded,
-    score_rows,
+    session_score_rows,
     usable_stages,
 )
 from .settings import SystemSettings
@@ -45,20 +45,6 @@ def _stage_ids(detail: dict[str, Any]) -> dict[tuple[int, int], int]:
     }
 
 
-def _rows(
-    pooled: SystemScore,
-    per_stage: dict[int, SystemScore | str],
-    stages: list[RecordedStage],
-    ids: dict[tuple[int, int], int],
-) -> list[Any]:
-    rows = score_rows(pooled, None)
-    for stage in stages:
-        result = per_stage[stage.index]
-        if isinstance(result, SystemScore):
-            rows += score_rows(result, ids.get((stage.index, stage.attempt)))
-    return rows
-
-
 def rescore_session(
     db: Database, session_id: int, params: ScoringParameters
 ) -> tuple[int, SystemScore]:
@@ -69,8 +55,11 @@ def rescore_session(
     stages = usable_stages(recorded_stages(content), include_cut=detail.get("state") != "done")
     system = str(content.meta.get("system") or detail.get("system") or "system")
     pooled, per_stage = score_recorded(system, stages, params)
-    set_id = db.add_scores(session_id, _rows(pooled, per_stage, stages, _stage_ids(detail)),
-                           origin="rescore")  # fmt: skip
+    set_id = db.add_scores(
+        session_id,
+        session_score_rows(pooled, per_stage, stages, _stage_ids(detail)),
+        origin="rescore",
+    )
     return set_id, pooled
 
 
@@ -140,15 +129,27 @@ def _store_offline_steps(
         cut = cut_steps(take, params)
         frames = take.frame
         rows = [
-            StepRow(s.side, int(frames[s.start]), int(frames[s.stop]), s.start_time, s.stop_time,
-                    stage.speed_kmh)
+            StepRow(
+                s.side,
+                int(frames[s.start]),
+                int(frames[s.stop]),
+                s.start_time,
+                s.stop_time,
+                stage.speed_kmh,
+            )
             for s in cut.steps
         ] + [
-            StepRow(r.side, int(frames[r.start]), int(frames[r.stop]),
-                    float(take.time[r.start]), float(take.time[r.stop]), stage.speed_kmh,
-                    rejected=r.reason)
+            StepRow(
+                r.side,
+                int(frames[r.start]),
+                int(frames[r.stop]),
+                float(take.time[r.start]),
+                float(take.time[r.stop]),
+                stage.speed_kmh,
+                rejected=r.reason,
+            )
             for r in cut.rejected
-        ]  # fmt: skip
+        ]
         stage_id = ids[(stage.index, stage.attempt)]
         db.add_steps(session_id, stage_id, rows)
         db.update_stage(
@@ -176,19 +177,28 @@ def salvage_recording(
     _store_offline_steps(db, session_id, stages, ids, params)
     system = str(content.meta.get("system") or detail.get("system") or "system")
     pooled, per_stage = score_recorded(system, stages, params)
-    set_id = db.add_scores(session_id, _rows(pooled, per_stage, stages, ids), origin="salvage")
+    set_id = db.add_scores(
+        session_id, session_score_rows(pooled, per_stage, stages, ids), origin="salvage"
+    )
     recording = _frames_recording(db.session_detail(session_id))
     db.finish_recording(
-        int(recording["id"]), sha256=file_sha256(file), bytes=file.stat().st_size,
-        frames=len(content.frames), health={"salvaged": True, "truncated": content.truncated},
-    )  # fmt: skip
+        int(recording["id"]),
+        sha256=file_sha256(file),
+        bytes=file.stat().st_size,
+        frames=len(content.frames),
+        health={"salvaged": True, "truncated": content.truncated},
+    )
     previous = str(detail.get("state", "unknown"))
     db.add_journal(
-        session_id, at=datetime.now(UTC), source=previous, target=SALVAGED,
+        session_id,
+        at=datetime.now(UTC),
+        source=previous,
+        target=SALVAGED,
         reason=f"rebuilt from {file.name} after a crash"
         + (" (torn last record ignored)" if content.truncated else ""),
         stage=None,
-    )  # fmt: skip
+    )
     db.set_session_state(session_id, SALVAGED, ended=True)
-    return SalvageResult(session_id, len(stages), len(content.frames), content.truncated, set_id,
-                         pooled)  # fmt: skip
+    return SalvageResult(
+        session_id, len(stages), len(content.frames), content.truncated, set_id, pooled
+    )

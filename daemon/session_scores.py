@@ -18,14 +18,12 @@ from mocapbench.motion import MocapbenchError, Take
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore, score_system
 
-from .storage import ScoreRow
+from .storage import ScoreRow, rows_from_score
 
 logger = logging.getLogger(__name__)
 
 STAGE_START = "stage_start"
 STAGE_END = "stage_end"
-#: per side, the numbers stored as score rows
-SCORED_MEASURES = ("pca_efficiency", "entropy_bits", "entropy_log2_n", "sparc", "ldlj")
 
 
 @dataclass(frozen=True)
@@ -55,7 +53,9 @@ def recorded_stages(content: FrameFileContent) -> list[RecordedStage]:
     return found
 
 
-def _stage(content: FrameFileContent, start: Any, stop: int, completed: bool) -> list[RecordedStage]:
+def _stage(
+    content: FrameFileContent, start: Any, stop: int, completed: bool
+) -> list[RecordedStage]:
     if stop - start.frame_index < 2:
         return []
     info = start.info
@@ -101,20 +101,16 @@ def score_recorded(
     return pooled, per_stage
 
 
-def score_rows(score: SystemScore, stage_id: int | None) -> list[ScoreRow]:
-    """One row per side (left, right, mean) and measure, plus the step counts per side."""
-    params = score.parameters.as_dict()
-    rows = []
-    measures = score.side_measures()
-    for side, values in measures.items():
-        for measure in SCORED_MEASURES:
-            rows.append(
-                ScoreRow(measure, side, float(values[measure]), stage_id, params,
-                         score.software_version)
-            )  # fmt: skip
-    for side, side_score in score.sides.items():
-        rows.append(
-            ScoreRow("steps", side, float(side_score.n_steps), stage_id, params,
-                     score.software_version)
-        )  # fmt: skip
+def session_score_rows(
+    pooled: SystemScore,
+    per_stage: dict[int, SystemScore | str],
+    stages: Sequence[RecordedStage],
+    stage_ids: dict[tuple[int, int], int],
+) -> list[ScoreRow]:
+    """Rows of the pooled score (stage None) and of every stage that could be scored alone."""
+    rows = rows_from_score(pooled)
+    for stage in stages:
+        result = per_stage[stage.index]
+        if isinstance(result, SystemScore):
+            rows += rows_from_score(result, stage_id=stage_ids.get((stage.index, stage.attempt)))
     return rows

@@ -19,9 +19,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from mocapbench.daemon.cli import app, current_settings
-from mocapbench.motion import MocapbenchError
 from mocapbench.daemon.cli.score_commands import print_table
 from mocapbench.daemon.results import load_takes, score_document
+from mocapbench.motion import MocapbenchError
 from mocapbench.motion.bvh import write_bvh
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore, compare_systems, score_system
@@ -33,9 +33,9 @@ err_console = Console(stderr=True)
 
 @app.command("demo")
 def demo(
-    out: Annotated[Path, typer.Option("--out", help="Folder for the database, recordings and report.")] = Path(
-        "demo-output"
-    ),
+    out: Annotated[
+        Path, typer.Option("--out", help="Folder for the database, recordings and report.")
+    ] = Path("demo-output"),
     offline: Annotated[
         bool, typer.Option("--offline", help="Score simulated BVH exports instead (no hardware).")
     ] = False,

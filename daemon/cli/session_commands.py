@@ -147,9 +147,10 @@ class TerminalSession:
             None,
             lambda: typer.confirm(
                 "Checks passed. Is the subject on the belt and secured (harness, e-stop in "
-                "reach)? The belt will start", default=False,
+                "reach)? The belt will start",
+                default=False,
             ),
-        )  # fmt: skip
+        )
         if answer:
             self.engine.confirm()
         else:

@@ -53,9 +53,7 @@ time_scale = {TIME_SCALE}
     return path
 
 
-async def _session_process(
-    tmp_path: Path, act: Any
-) -> tuple[int | None, str, Any]:
+async def _session_process(tmp_path: Path, act: Any) -> tuple[int | None, str, Any]:
     """Runs ``session run`` against an emulated OptiTrack + Modbus station; ``act(proc, db,
     belt)`` decides what happens to it. Returns (exit code, stderr, belt)."""
     async with emulated_belt("modbus-tcp", time_scale=TIME_SCALE) as belt:
@@ -65,10 +63,18 @@ async def _session_process(
         ) as mocap:
             lab = _lab_profile(tmp_path / "lab.toml", tmp_path, mocap.settings, belt.settings)
             proc = await asyncio.create_subprocess_exec(
-                *CLI, "--config", str(lab), "session", "run", "--subject", "S01", "--yes",
-                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+                *CLI,
+                "--config",
+                str(lab),
+                "session",
+                "run",
+                "--subject",
+                "S01",
+                "--yes",
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
                 env={**os.environ, "COLUMNS": "120"},
-            )  # fmt: skip
+            )
             try:
                 await act(proc, Database.from_url(f"sqlite:///{tmp_path / 'lab.db'}"), belt)
                 _, err = await asyncio.wait_for(proc.communicate(), 60)
