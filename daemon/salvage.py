@@ -17,6 +17,7 @@ from mocapbench.scoring.pipeline import SystemScore
 
 from .recording import FRAMES_FILE, file_sha256
 from .runner import system_info
+from .score_overrides import parameters_from_dict
 from .session_scores import (
     RecordedStage,
     recorded_stages,
@@ -45,22 +46,34 @@ def _stage_ids(detail: dict[str, Any]) -> dict[tuple[int, int], int]:
     }
 
 
-def rescore_session(
+def score_session(
     db: Database, session_id: int, params: ScoringParameters
-) -> tuple[int, SystemScore]:
-    """Scores from the session's frames file with ``params``; a new score set (origin rescore)."""
+) -> tuple[dict[str, Any], list[RecordedStage], SystemScore, dict[int, SystemScore | str]]:
+    """The session's recorded stages scored from its frames file (nothing stored)."""
     detail = db.session_detail(session_id)
     path = Path(_frames_recording(detail)["path"])
     content = read_frame_file(path)
     stages = usable_stages(recorded_stages(content), include_cut=detail.get("state") != "done")
     system = str(content.meta.get("system") or detail.get("system") or "system")
     pooled, per_stage = score_recorded(system, stages, params)
-    set_id = db.add_scores(
-        session_id,
-        session_score_rows(pooled, per_stage, stages, _stage_ids(detail)),
-        origin="rescore",
-    )
-    return set_id, pooled
+    return detail, stages, pooled, per_stage
+
+
+def rescore_session(
+    db: Database, session_id: int, params: ScoringParameters
+) -> tuple[int, SystemScore]:
+    """Scores from the session's frames file with ``params``; a new score set (origin rescore)."""
+    detail, stages, pooled, per_stage = score_session(db, session_id, params)
+    rows = session_score_rows(pooled, per_stage, stages, _stage_ids(detail))
+    return db.add_scores(session_id, rows, origin="rescore"), pooled
+
+
+def latest_parameters(detail: dict[str, Any]) -> ScoringParameters:
+    """The parameters of the session's newest score set (defaults when never scored)."""
+    sets = detail.get("score_sets") or []
+    if not sets or not sets[-1].get("parameters"):
+        return ScoringParameters()
+    return parameters_from_dict(sets[-1]["parameters"])
 
 
 @dataclass(frozen=True)

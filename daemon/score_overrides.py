@@ -68,3 +68,20 @@ def parse_overrides(items: Sequence[str]) -> ScoringParameters:
         return dataclasses.replace(_DEFAULTS, **changes)
     except (TypeError, ValueError) as exc:
         raise MocapbenchError(f"--param: {exc}") from None
+
+
+def parameters_from_dict(data: dict[str, Any]) -> ScoringParameters:
+    """``ScoringParameters.as_dict()`` read back (e.g. from a stored score set)."""
+    fields = {f.name for f in dataclasses.fields(ScoringParameters)}
+    unknown = set(data) - fields
+    if unknown:
+        raise MocapbenchError(
+            f"stored scoring parameters name unknown fields: {', '.join(sorted(unknown))} "
+            "(written by a newer mocapbench?)"
+        )
+    values = dict(data)
+    if isinstance(values.get("joints"), dict):
+        values["joints"] = JointNames(**values["joints"])
+    if isinstance(values.get("variance_thresholds"), list):
+        values["variance_thresholds"] = tuple(values["variance_thresholds"])
+    return ScoringParameters(**values)

@@ -228,8 +228,6 @@ def _print_report(report: SessionReport) -> None:
         f"recordings in {report.folder}"
     )
     if report.score is not None:
-        from mocapbench.daemon.cli.score_commands import print_table
-
         print_table({report.score.system: report.score}, None)
     if report.score_error:
         err_console.print(f"not scored: {report.score_error}")
@@ -252,8 +250,6 @@ def rescore(
     params = parse_overrides(param or [])
     set_id, score = rescore_session(db, session, params)
     console.print(f"session {session}: score set {set_id} added (origin rescore)")
-    from mocapbench.daemon.cli.score_commands import print_table
-
     print_table({score.system: score}, None)
 
 
@@ -272,3 +268,44 @@ def salvage(
         + (" (torn tail ignored)" if result.truncated else "")
         + f"; score set {result.score_set}"
     )
+
+
+@app.command("report")
+def report_command(
+    session: Annotated[int, typer.Argument(help="Session id.")],
+    compare: Annotated[
+        list[int] | None,
+        typer.Option("--compare", help="Another session to compare with (repeatable)."),
+    ] = None,
+    output: Annotated[Path, typer.Option("-o", "--output", help="HTML file to write.")] = Path(
+        "report.html"
+    ),
+    url: UrlOpt = None,
+) -> None:
+    """An HTML report (figures like the paper's) of a session, or a comparison of sessions."""
+    from mocapbench.daemon.report import render_report
+    from mocapbench.daemon.results import score_document
+    from mocapbench.daemon.salvage import latest_parameters, score_session
+    from mocapbench.scoring.pipeline import SystemScore, compare_systems
+
+    db = open_database(current_settings(), url)
+    systems: dict[str, SystemScore] = {}
+    for session_id in [session, *(compare or [])]:
+        params = latest_parameters(db.session_detail(session_id))
+        detail, _, pooled, _ = score_session(db, session_id, params)
+        label = str(detail["system"])
+        if label in systems:  # two sessions of one system: both shown, told apart
+            label = f"{label} (session {session_id})"
+        systems[label] = pooled
+    comparison = compare_systems(systems) if len(systems) > 1 else None
+    document = score_document(systems, comparison)
+    output.write_text(render_report(document, systems), encoding="utf-8")
+    if comparison is not None:
+        print_table(systems, comparison)
+    console.print(f"report of {len(systems)} session(s) written to {output}")
+
+
+def print_table(systems: Any, comparison: Any) -> None:
+    from mocapbench.daemon.cli.score_commands import print_table as table
+
+    table(systems, comparison)
