@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -17,6 +18,10 @@ from typing import Any, ClassVar, Self
 from mocapbench.motion import Frame, MocapbenchError, Skeleton
 
 logger = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+#: ``tap(payload, source address, local address, time.time_ns())`` for every data datagram
+DatagramTap = Callable[[bytes, Address, Address, int], None]
 
 
 class SourceError(MocapbenchError):
@@ -106,13 +111,39 @@ class MocapSource(abc.ABC):
 
     Subclasses implement ``_connect``, ``_close`` and ``_next_frame``; they set
     ``self.skeleton`` once the vendor's description is known and feed ``self.health``.
+
+    ``rate_hz`` is the nominal frame rate (from the server's description or the client's
+    option; None while unknown). ``datagram_tap``, when set on a UDP-receiving source, is
+    called as ``tap(payload, source address, local address, time.time_ns())`` with every data
+    datagram received, before it is decoded (malformed ones too): the raw recorder's hook.
+    An exception in the tap is logged and counted in ``tap_errors``; the stream goes on.
     """
 
     name: ClassVar[str] = "abstract"
+    rate_hz: float | None = None
+    datagram_tap: DatagramTap | None = None
 
     def __init__(self) -> None:
         self.skeleton: Skeleton | None = None
         self.health = StreamHealth()
+        self.tap_errors = 0
+
+    def tap_datagram(self, data: bytes, source: tuple[Any, ...], local: tuple[Any, ...]) -> None:
+        """Hand one received data datagram to :attr:`datagram_tap` (if set), never raising."""
+        tap = self.datagram_tap
+        if tap is None:
+            return
+        try:
+            tap(
+                data,
+                (str(source[0]), int(source[1])),
+                (str(local[0]), int(local[1])),
+                time.time_ns(),
+            )
+        except Exception:
+            self.tap_errors += 1
+            if self.tap_errors == 1:
+                logger.exception("%s: datagram tap failed; counting further failures", self.name)
 
     async def __aenter__(self) -> Self:
         await self._connect()

@@ -2,7 +2,8 @@
 
 The socket (unicast, or a multicast group joined on ``interface``), the hand-off to the
 consumer through a bounded queue that keeps the newest frames when the consumer is slow, the
-end-of-stream marker, and the warn-once counting of malformed datagrams. A vendor client
+end-of-stream marker, the warn-once counting of malformed datagrams, and the raw
+:attr:`~.source.MocapSource.datagram_tap` (every datagram, before decoding). A vendor client
 subclasses it and implements :meth:`on_datagram`, calling :meth:`deliver` with each Frame.
 """
 
@@ -12,7 +13,6 @@ import abc
 import asyncio
 import logging
 import time
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
@@ -24,15 +24,21 @@ logger = logging.getLogger(__name__)
 
 
 class _Receiver(asyncio.DatagramProtocol):
-    def __init__(self, on_datagram: Callable[[bytes, int], None], label: str) -> None:
-        self._on_datagram = on_datagram
-        self._label = label
+    def __init__(self, source: UdpMocapSource) -> None:
+        self._source = source
+        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._local = transport.get_extra_info("sockname") or self._local
 
     def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._on_datagram(data, time.monotonic_ns())
+        host_time_ns = time.monotonic_ns()
+        if self._source.datagram_tap is not None:
+            self._source.tap_datagram(data, addr, self._local)
+        self._source.on_datagram(data, host_time_ns)
 
     def error_received(self, exc: Exception) -> None:
-        logger.warning("%s socket error: %s", self._label, exc)
+        logger.warning("%s socket error: %s", self._source.label, exc)
 
 
 class UdpMocapSource(MocapSource):
@@ -66,7 +72,7 @@ class UdpMocapSource(MocapSource):
     async def _connect(self) -> None:
         sock = open_udp_receiver(self.host, self.port, self.interface)
         loop = asyncio.get_running_loop()
-        receiver = _Receiver(self.on_datagram, self.label)
+        receiver = _Receiver(self)
         self._transport, _ = await loop.create_datagram_endpoint(lambda: receiver, sock=sock)
         logger.info("%s: listening on udp://%s:%d", self.label, *self.local_address)
 

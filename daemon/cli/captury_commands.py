@@ -26,6 +26,14 @@ def emulate_captury(
     profile: Annotated[str, typer.Option(help="Walker degradation profile.")] = "captury",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
     joint_layout: Annotated[
         int, typer.Option(help="Actor packet layout: 1 (actor), 2 (actor2) or 3 (actor3).")
     ] = 3,
@@ -48,6 +56,7 @@ def emulate_captury(
         port=port,
         rate_hz=rate,
         joint_layout=joint_layout,
+        time_scale=time_scale,
     )
     try:
         asyncio.run(_serve(emulator, count))

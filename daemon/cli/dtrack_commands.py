@@ -26,6 +26,14 @@ def emulate_dtrack(
     ] = "ideal",
     speed: Annotated[float, typer.Option("--speed", help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option("--seed", help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
     interface: Annotated[
         str | None, typer.Option("--interface", help="Local address for multicast sending.")
     ] = None,
@@ -53,7 +61,12 @@ def emulate_dtrack(
     except (KeyError, ValueError) as exc:
         raise MocapbenchError(f"walker: {exc}") from None
     emulator = DTrackEmulator(
-        target, body_for_skeleton(template), frames, rate_hz=rate, interface=interface
+        target,
+        body_for_skeleton(template),
+        frames,
+        rate_hz=rate,
+        interface=interface,
+        time_scale=time_scale,
     )
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(emulator.run(count))

@@ -46,6 +46,14 @@ def emulate_natnet(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
 ) -> None:
     """Emulated Motive: NatNet command and data ports, the synthetic walker as a skeleton
     plus labeled markers, until Ctrl-C."""
@@ -66,6 +74,7 @@ def emulate_natnet(
         data_port=data_port,
         multicast_group=None if unicast else multicast,
         skeleton_name=skeleton,
+        time_scale=time_scale,
     )
     try:
         asyncio.run(_serve(emulator))

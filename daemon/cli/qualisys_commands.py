@@ -28,6 +28,14 @@ def emulate_qualisys(
     profile: Annotated[str, typer.Option(help="Walker degradation profile.")] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
     count: Annotated[int | None, typer.Option(help="Stop after N frames.")] = None,
 ) -> None:
     """Emulated QTM: RT protocol 1.25 on TCP (frames over TCP or UDP), the synthetic walker
@@ -45,6 +53,7 @@ def emulate_qualisys(
         host=host,
         port=port,
         skeleton_name=skeleton,
+        time_scale=time_scale,
     )
     try:
         asyncio.run(_serve(emulator, count))

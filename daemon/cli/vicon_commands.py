@@ -32,6 +32,14 @@ def emulate_vicon(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
     subject: Annotated[str, typer.Option(help="Subject name the server reports.")] = "Walker",
 ) -> None:
     """Emulated Nexus/Tracker/Shōgun: DataStream (server push and client pull) of the
@@ -48,6 +56,7 @@ def emulate_vicon(
         port=port,
         rate_hz=rate,
         subject_name=subject,
+        time_scale=time_scale,
     )
     try:
         asyncio.run(_serve(emulator))
@@ -86,6 +95,14 @@ def emulate_vicon_tracker(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
+    time_scale: Annotated[
+        float,
+        typer.Option(
+            "--time-scale",
+            metavar="K",
+            help="Send K times faster than real time; frames keep the nominal rate and times.",
+        ),
+    ] = 1.0,
     interface: Annotated[
         str | None, typer.Option(help="Local address for multicast sending.")
     ] = None,
@@ -103,6 +120,7 @@ def emulate_vicon_tracker(
         target=(host, port),
         rate_hz=rate,
         interface=interface,
+        time_scale=time_scale,
     )
     err_console.print(
         f"Vicon Tracker UDP object stream to {host}:{port}, {rate:g} Hz; Ctrl-C to stop",

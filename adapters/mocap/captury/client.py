@@ -56,9 +56,18 @@ RESTART_TOLERANCE_S = 0.5  # server time this far behind host time after a recon
 class _PoseDatagrams(asyncio.DatagramProtocol):
     def __init__(self, source: CapturySource) -> None:
         self._source = source
+        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
+        self._peer: tuple[Any, ...] = ("0.0.0.0", 0)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._local = transport.get_extra_info("sockname") or self._local
+        self._peer = transport.get_extra_info("peername") or self._peer
 
     def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._source._on_packet(data, time.monotonic_ns())
+        host_time_ns = time.monotonic_ns()
+        if self._source.datagram_tap is not None:  # the raw UDP stream, before decoding
+            self._source.tap_datagram(data, addr or self._peer, self._local)
+        self._source._on_packet(data, host_time_ns)
 
     def error_received(self, exc: Exception) -> None:
         # a connected UDP socket reports ICMP port-unreachable here (server gone)

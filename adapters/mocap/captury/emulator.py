@@ -27,6 +27,7 @@ from fractions import Fraction
 from types import TracebackType
 from typing import Self
 
+from mocapbench.adapters.mocap.pacing import check_time_scale, wall_period_ns
 from mocapbench.motion import Frame, Skeleton
 
 from . import codec
@@ -74,7 +75,10 @@ class CapturyEmulator:
     """``async with CapturyEmulator(skeleton, frames) as emu: await emu.run()``.
 
     ``frames`` are canonical Frames of ``skeleton`` (the synthetic walker, a recorded take);
-    ``port`` 0 picks a free port (see :attr:`address`).
+    ``port`` 0 picks a free port (see :attr:`address`). ``time_scale`` k sends pose n at wall
+    offset n / (rate_hz * k); pose timestamps stay n / rate_hz (session time) and the server
+    clock (time requests) runs k times faster with them, so it still stamps poses with the
+    time they are sent (a client's latency estimate is only meaningful at k = 1).
     """
 
     def __init__(
@@ -88,9 +92,11 @@ class CapturyEmulator:
         actor_name: str = "walker",
         actor_id: int = DEFAULT_ACTOR_ID,
         joint_layout: int = 3,
+        time_scale: float = 1.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        self.time_scale = check_time_scale(time_scale, CapturyDecodeError, "Captury emulator")
         self.skeleton = skeleton
         self.frames = frames
         self.host = host
@@ -144,7 +150,7 @@ class CapturyEmulator:
             self._udp = None
 
     def server_time_us(self) -> int:
-        return (time.monotonic_ns() - self._started_ns) // 1000
+        return round((time.monotonic_ns() - self._started_ns) * self.time_scale) // 1000
 
     def frame_timestamp_us(self, index: int) -> int:
         return round(index * 1e6 / self.rate_hz)
@@ -254,7 +260,7 @@ class CapturyEmulator:
         tracks regardless; returns the number produced."""
         if self._server is None:
             await self.start()
-        period_ns = round(1e9 / self.rate_hz)
+        period_ns = wall_period_ns(self.rate_hz, self.time_scale)
         start = time.monotonic_ns()
         # the server clock (time requests) counts from here too, so a pose's timestamp is the
         # server time at which it is sent, as CapturyLive stamps poses with their capture time

@@ -48,7 +48,8 @@ class DTrackSource(UdpMocapSource):
     A malformed datagram is counted in ``health.malformed`` and skipped; a datagram without
     that human counts in ``without_human``. With ``controller`` (``HOST`` or ``HOST:PORT`` of
     the DTrack controller) the client opens a stateful firewall for the stream, as A.R.T.'s
-    SDK does, and keeps it open.
+    SDK does, and keeps it open. DTrack's output does not carry its frame rate: ``rate_hz``
+    (the controller's setting) gives the nominal rate to whoever needs it (None: unknown).
     """
 
     name = "dtrack"
@@ -63,8 +64,12 @@ class DTrackSource(UdpMocapSource):
         human_id: int = 0,
         queue_size: int = 4096,
         controller: str | None = None,
+        rate_hz: float | None = None,
     ) -> None:
         super().__init__(listen, interface=interface, queue_size=queue_size)
+        if rate_hz is not None and not rate_hz > 0:
+            raise SourceError(f"DTrack: rate_hz must be positive, got {rate_hz!r}")
+        self.rate_hz = rate_hz
         self.controller = None if controller is None else _controller_address(controller)
         self._firewall_task: asyncio.Task[None] | None = None
         self.body = body if isinstance(body, BodyDescription) else load_body(body)

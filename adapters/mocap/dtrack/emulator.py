@@ -9,11 +9,12 @@ import logging
 import time
 from collections.abc import Iterator
 
+from mocapbench.adapters.mocap.pacing import check_time_scale, wall_period_ns
 from mocapbench.adapters.net import open_udp_sender
 from mocapbench.motion import Frame
 
 from .body import BodyDescription
-from .codec import DTrackFrame, Timestamp2, encode
+from .codec import DTrackDecodeError, DTrackFrame, Timestamp2, encode
 from .frames import frame_to_human
 
 logger = logging.getLogger(__name__)
@@ -55,7 +56,9 @@ class DTrackEmulator:
 
     Frames are paced against the monotonic clock from the start (no drift from sleep overshoot);
     a frame that is late by more than one period is sent at once rather than skipped, and the
-    frame counter still counts up by one, as DTrack does.
+    frame counter still counts up by one, as DTrack does. The timestamps are session time:
+    the Unix time of the first datagram plus (datagrams sent) / ``rate_hz``; ``time_scale`` k
+    sends them k times faster than that (frame n at wall offset n / (rate_hz * k)).
     """
 
     def __init__(
@@ -68,9 +71,11 @@ class DTrackEmulator:
         human_id: int = 0,
         first_frame_counter: int = 1,
         interface: str | None = None,
+        time_scale: float = 1.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        self.time_scale = check_time_scale(time_scale, DTrackDecodeError, "DTrack emulator")
         self.target = target
         self.body = body
         self.frames = frames
@@ -79,15 +84,21 @@ class DTrackEmulator:
         self.interface = interface
         self.frame_counter = first_frame_counter
         self.sent = 0
+        self._messages = 0
+        self._epoch_unix: float | None = None  # session time 0 (the first datagram)
 
     def next_datagram(self) -> bytes | None:
         frame = next(self.frames, None)
         if frame is None:
             return None
+        if self._epoch_unix is None:
+            self._epoch_unix = time.time()
+        unix_time = self._epoch_unix + self._messages / self.rate_hz
         message = dtrack_message(
-            frame, self.body, self.frame_counter, time.time(), human_id=self.human_id
+            frame, self.body, self.frame_counter, unix_time, human_id=self.human_id
         )
         self.frame_counter += 1
+        self._messages += 1
         return encode(message)
 
     async def run(self, max_frames: int | None = None) -> int:
@@ -95,9 +106,14 @@ class DTrackEmulator:
         loop = asyncio.get_running_loop()
         sock = open_udp_sender(self.target, self.interface)
         transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, sock=sock)
-        period_ns = round(1e9 / self.rate_hz)
+        period_ns = wall_period_ns(self.rate_hz, self.time_scale)
         start = time.monotonic_ns()
-        logger.info("DTrack emulator: %g Hz to udp://%s:%d", self.rate_hz, *self.target)
+        logger.info(
+            "DTrack emulator: %g Hz (time scale %g) to udp://%s:%d",
+            self.rate_hz,
+            self.time_scale,
+            *self.target,
+        )
         try:
             while max_frames is None or self.sent < max_frames:
                 datagram = self.next_datagram()

@@ -20,7 +20,7 @@ import logging
 import socket
 import sys
 import time
-from typing import Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -60,12 +60,32 @@ Address = tuple[str, int]
 _T = TypeVar("_T")
 
 
+_FRAME_ID = int(MessageId.FRAMEOFDATA).to_bytes(2, "little")
+
+
+def is_data_datagram(data: bytes) -> bool:
+    """Frame data (NAT_FRAMEOFDATA), or too short to say what it is (malformed data)."""
+    return len(data) < 4 or data[:2] == _FRAME_ID
+
+
 class _Channel(asyncio.DatagramProtocol):
-    def __init__(self, client: NatNetSource) -> None:
+    """One socket: the command socket (replies, and frames in unicast) or the multicast data
+    socket. The raw tap gets every datagram of the data socket and the frame datagrams (and
+    headerless scraps) of the command socket: the data, not the conversation."""
+
+    def __init__(self, client: NatNetSource, *, data_socket: bool = False) -> None:
         self.client = client
+        self.data_socket = data_socket
+        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._local = transport.get_extra_info("sockname") or self._local
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
-        self.client._on_datagram(data)
+        client = self.client
+        if client.datagram_tap is not None and (self.data_socket or is_data_datagram(data)):
+            client.tap_datagram(data, addr, self._local)
+        client._on_datagram(data)
 
     def error_received(self, exc: Exception) -> None:
         logger.debug("NatNet socket error: %s", exc)
@@ -133,6 +153,8 @@ class NatNetSource(MocapSource):
     ``multicast=None`` follows the server info (3.0+), else multicast on ``multicast_group``;
     ``bitstream`` asks a unicast 4.x server to switch versions; ``up_axis`` is Motive's
     streaming up axis (``y`` by default, ``z`` if Motive is set to stream Z up).
+    ``rate_hz`` is the nominal frame rate: the option, else the server's answer to
+    ``FrameRate`` asked once on connect (None if it does not answer within a second).
     """
 
     name = "natnet"
@@ -153,9 +175,13 @@ class NatNetSource(MocapSource):
         keepalive_interval_s: float = 1.0,
         clock_sync_interval_s: float = 1.0,
         queue_size: int = 4096,
+        rate_hz: float | None = None,
     ) -> None:
         super().__init__()
         self.health: NatNetStreamHealth = NatNetStreamHealth()
+        if rate_hz is not None and not rate_hz > 0:
+            raise SourceError(f"NatNet: rate_hz must be positive, got {rate_hz!r}")
+        self.rate_hz = rate_hz
         self.server = server
         self.local_address = local_address
         self.command_port = command_port
@@ -236,6 +262,16 @@ class NatNetSource(MocapSource):
             self._tasks.append(asyncio.create_task(self._clock_sync_loop()))
         models = await self.request_model_definitions()
         self._use_models(models)
+        if self.rate_hz is None:
+            self.rate_hz = await self._ask_frame_rate()
+
+    async def _ask_frame_rate(self) -> float | None:
+        try:
+            rate = (await asyncio.wait_for(self.send_command("FrameRate"), 1.0)).as_float()
+        except (TimeoutError, SourceError, NatNetError) as exc:
+            logger.info("NatNet: frame rate unknown (%s)", exc or "no answer")
+            return None
+        return rate if rate > 0 else None
 
     async def _close(self) -> None:
         if self._closed:
@@ -335,7 +371,9 @@ class NatNetSource(MocapSource):
             ) from None
         self.multicast_group, self.data_port = group, port
         loop = asyncio.get_running_loop()
-        self._data, _ = await loop.create_datagram_endpoint(lambda: _Channel(self), sock=sock)
+        self._data, _ = await loop.create_datagram_endpoint(
+            lambda: _Channel(self, data_socket=True), sock=sock
+        )
 
     async def _keepalive_loop(self) -> None:
         while True:

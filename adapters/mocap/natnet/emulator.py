@@ -29,6 +29,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from mocapbench.adapters.mocap.pacing import check_time_scale
 from mocapbench.motion import Frame, Skeleton
 
 from . import codec
@@ -93,7 +94,10 @@ class NatNetEmulator:
     once, never skipped; numbers the source skipped leave gaps in time too). Port 0 binds a
     free port; the bound ports are ``command_port`` and ``data_port`` after start.
     ``on_frame_sent(frame_number, monotonic_ns)`` is called after each frame leaves
-    (benchmarks measure latency with it).
+    (benchmarks measure latency with it). ``time_scale`` k sends frame n at wall offset
+    n / (rate_hz * k); frame numbers, timestamps and ``FrameRate`` stay those of the nominal
+    rate (session time). The high-resolution clock (camera and transmit ticks, echo replies)
+    stays the host's monotonic clock: it measures latency, which is wall time.
     """
 
     def __init__(
@@ -111,12 +115,14 @@ class NatNetEmulator:
         skeleton_id: int = 1,
         app_name: str = "Motive",
         on_frame_sent: Callable[[int, int], None] | None = None,
+        time_scale: float = 1.0,
     ) -> None:
         self.bitstream = Version.parse(bitstream) if isinstance(bitstream, str) else bitstream
         codec.frame_layout(self.bitstream)  # rejects versions the codec cannot write
         if rate_hz <= 0:
             raise NatNetError(f"frame rate must be positive, got {rate_hz}")
         self.rate_hz = float(rate_hz)
+        self.time_scale = check_time_scale(time_scale, NatNetError, "NatNet emulator")
         self.host = host
         self.command_port = command_port
         self.data_port = data_port
@@ -245,7 +251,7 @@ class NatNetEmulator:
         # Each frame is due at its own frame number's time, so a frame the source dropped
         # leaves a gap in time as well as in numbering; a late frame goes out at once.
         loop = asyncio.get_running_loop()
-        period = 1.0 / self.rate_hz
+        period = 1.0 / (self.rate_hz * self.time_scale)  # wall seconds per frame
         origin: tuple[float, int] | None = None  # (loop time, frame number) of the schedule
         last = 0
         while True:

@@ -67,9 +67,15 @@ class BodyPoses:
 class _UdpReceiver(asyncio.DatagramProtocol):
     def __init__(self, source: QualisysSource) -> None:
         self._source = source
+        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._local = transport.get_extra_info("sockname") or self._local
 
     def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
         host_time_ns = time.monotonic_ns()
+        if self._source.datagram_tap is not None:  # the raw UDP stream, before decoding
+            self._source.tap_datagram(data, addr, self._local)
         try:
             packet = decode_packet(data)
         except QtmDecodeError as exc:
@@ -84,7 +90,8 @@ class QualisysSource(MocapSource):
     ``skeleton`` picks a skeleton by name (default: the first); ``udp_port`` streams frames
     over UDP to that local port (0: any free port) instead of the TCP connection;
     ``rigid_bodies`` also streams ``6DRes`` and keeps the latest poses in ``bodies``.
-    ``reconnect`` False ends the stream when the connection drops.
+    ``reconnect`` False ends the stream when the connection drops. ``rate_hz`` is QTM's
+    capture frequency from the General parameters (None if QTM does not say).
     """
 
     name = "qualisys"
@@ -268,6 +275,7 @@ class QualisysSource(MocapSource):
                 "start a new session for the new skeleton"
             )
         self.parameters = parameters
+        self.rate_hz = parameters.frequency_hz
         self._index = index
         self._skeleton_slot = parameters.skeletons.index(definition)  # data comes in this order
         self.skeleton = index.skeleton

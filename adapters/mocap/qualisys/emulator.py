@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocapbench.adapters.mocap.pacing import check_time_scale, wall_period_ns
 from mocapbench.motion import Frame, Skeleton
 
 from .codec import (
@@ -161,7 +162,11 @@ class _ClientProtocol(asyncio.Protocol):
 
 class QtmEmulator:
     """``async with QtmEmulator(skeleton, frames, rate_hz=...) as qtm: ...`` serves on
-    ``qtm.address`` (port 0 picks a free port) until the block ends."""
+    ``qtm.address`` (port 0 picks a free port) until the block ends.
+
+    ``time_scale`` k sends frame n at wall offset n / (rate_hz * k); frame numbers, timestamps
+    and the frequency in the parameters stay those of the nominal rate (session time).
+    """
 
     def __init__(
         self,
@@ -173,9 +178,11 @@ class QtmEmulator:
         port: int = DEFAULT_PORT,
         skeleton_name: str = "walker",
         first_frame_number: int = 1,
+        time_scale: float = 1.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        self.time_scale = check_time_scale(time_scale, QtmDecodeError, "QTM emulator")
         self.skeleton = skeleton
         self.definition = SkeletonDefinition.from_skeleton(skeleton_name, skeleton)
         self.segment_ids = np.array([s.id for s in self.definition.segments], dtype=np.int64)
@@ -261,7 +268,7 @@ class QtmEmulator:
         return True
 
     async def _pace(self) -> None:
-        period_ns = round(1e9 / self.rate_hz)
+        period_ns = wall_period_ns(self.rate_hz, self.time_scale)
         start = time.monotonic_ns()
         while self._limit is None or self.sent_frames < self._limit:
             self._broadcast()

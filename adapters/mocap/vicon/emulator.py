@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+from mocapbench.adapters.mocap.pacing import check_time_scale, wall_period_ns
 from mocapbench.motion import Frame, Skeleton
 
 from .codec import (
@@ -87,7 +88,9 @@ class ViconEmulator:
 
     Frames are produced on the monotonic clock from the start whether or not a client is
     connected (a live system does not wait), and each is pushed to the streaming clients and
-    kept as the answer to the next pull.
+    kept as the answer to the next pull. ``time_scale`` k produces frame n at wall offset
+    n / (rate_hz * k); frame numbers, timecode and the frame rate stay those of the nominal
+    rate (session time).
     """
 
     def __init__(
@@ -103,9 +106,11 @@ class ViconEmulator:
         latency_s: float = 0.0025,
         on_frame_sent: Callable[[int, int], None] | None = None,
         max_client_buffer: int = MAX_CLIENT_BUFFER,
+        time_scale: float = 1.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        self.time_scale = check_time_scale(time_scale, ViconDecodeError, "Vicon emulator")
         self.skeleton = skeleton
         self.frames = frames
         self.host = host
@@ -157,7 +162,7 @@ class ViconEmulator:
         """Serve until ``frames`` ends, ``max_frames`` were produced or the task is cancelled."""
         if self._server is None:
             await self.start()
-        period_ns = round(1e9 / self.rate_hz)
+        period_ns = wall_period_ns(self.rate_hz, self.time_scale)
         start = time.monotonic_ns()
         try:
             while max_frames is None or self.produced < max_frames:

@@ -35,6 +35,7 @@ class ViconTrackerSource(UdpMocapSource):
 
     name = "vicon-tracker"
     label = "Vicon Tracker"
+    rate_hz: float  # the option: the stream does not carry it
 
     def __init__(
         self,

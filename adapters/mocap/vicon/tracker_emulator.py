@@ -11,10 +11,11 @@ from collections.abc import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mocapbench.adapters.mocap.pacing import check_time_scale, wall_period_ns
 from mocapbench.adapters.net import open_udp_sender
 from mocapbench.motion import Frame, Skeleton
 
-from .tracker import DEFAULT_PORT, TrackerObject, split_frame
+from .tracker import DEFAULT_PORT, TrackerDecodeError, TrackerObject, split_frame
 from .tracker_client import EULER_ORDER
 
 logger = logging.getLogger(__name__)
@@ -42,7 +43,8 @@ class ViconTrackerEmulator:
     """Sends the datagrams of one frame of ``frames`` every 1/``rate_hz`` s to ``target``.
 
     Paced on the monotonic clock from the start, like the other emulators; Tracker's own
-    ceiling for this stream is 100 Hz (Tracker 3.10), not enforced here.
+    ceiling for this stream is 100 Hz (Tracker 3.10), not enforced here. ``time_scale`` k
+    sends frame n at wall offset n / (rate_hz * k); the frame numbers are the source's.
     """
 
     def __init__(
@@ -53,9 +55,11 @@ class ViconTrackerEmulator:
         target: tuple[str, int] = ("127.0.0.1", DEFAULT_PORT),
         rate_hz: float = 100.0,
         interface: str | None = None,
+        time_scale: float = 1.0,
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
+        self.time_scale = check_time_scale(time_scale, TrackerDecodeError, "Vicon Tracker emulator")
         self.skeleton = skeleton
         self.frames = frames
         self.target = target
@@ -72,7 +76,7 @@ class ViconTrackerEmulator:
         loop = asyncio.get_running_loop()
         sock = open_udp_sender(self.target, self.interface)
         transport, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, sock=sock)
-        period_ns = round(1e9 / self.rate_hz)
+        period_ns = wall_period_ns(self.rate_hz, self.time_scale)
         start = time.monotonic_ns()
         logger.info("Vicon Tracker emulator: %g Hz to udp://%s:%d", self.rate_hz, *self.target)
         try:
