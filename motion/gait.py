@@ -441,7 +441,7 @@ class GaitPlan:
             self.forgotten += drop
         for contacts in self.contacts:
             old = sum(1 for c in contacts if c.toe_off < t - 3.0)
-            del contacts[: min(old, len(contacts) - 3)]
+            del contacts[: max(0, min(old, len(contacts) - 3))]  # (a negative end drops all)
 
     # -- phase -----------------------------------------------------------------------------
     def phase(self, t: FloatArray) -> FloatArray:

@@ -37,6 +37,7 @@ __all__ = [
     "DegradationProfile",
     "Stage",
     "WalkerError",
+    "belt_follower",
     "degradation_profile",
     "profile_names",
     "skeleton_names",
@@ -253,6 +254,30 @@ def _events(engine: GaitEngine, end: float) -> dict[str, Any]:
         for side in (LEFT, 1 - LEFT)
     }
     return {"toe_off_s": toe_off, "heel_strike_s": strikes}
+
+
+def belt_follower(
+    read_kmh: Callable[[], float], *, standing_kmh: float = 0.6
+) -> Callable[[float], float]:
+    """A speed function for :func:`stream_frames` that follows a live belt.
+
+    ``read_kmh`` reads the belt now (e.g. ``SimTreadmill.actual_kmh`` or an emulated drive's
+    ``actual_kmh``); the stream time argument is ignored. The walker cannot stand still (the
+    gait model has no standing pose), so a stopped or slow belt is walked at ``standing_kmh``,
+    and a belt faster than :data:`MAX_WALKING_KMH` at that limit (the walker does not run).
+    """
+    if not (math.isfinite(standing_kmh) and 0.0 < standing_kmh <= MAX_WALKING_KMH):
+        raise WalkerError(
+            f"standing_kmh must be within 0..{MAX_WALKING_KMH} km/h, got {standing_kmh}"
+        )
+
+    def speed(_t: float) -> float:
+        value = float(read_kmh())
+        if math.isnan(value):
+            raise WalkerError("the belt reads NaN km/h")
+        return min(max(value, standing_kmh), MAX_WALKING_KMH)
+
+    return speed
 
 
 def stream_frames(
