@@ -315,7 +315,9 @@ def stream_frames(
 def _stream(
     engine: GaitEngine, skel: Skeleton, degrader: Degrader, rate_hz: float
 ) -> Iterator[Frame]:
-    chunk = max(1, round(0.25 * rate_hz))  # short chunks: speed changes show up quickly
+    chunk = max(
+        1, round(1.0 * rate_hz)
+    )  # per-chunk cost dominates; the plan looks ~1 s ahead anyway
     start = 0
     while True:
         frame_numbers = np.arange(start, start + chunk)
