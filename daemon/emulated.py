@@ -11,6 +11,7 @@ what they get back are ordinary source and treadmill settings, opened by registr
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import socket
 import tty
@@ -212,7 +213,10 @@ def walker_frames(
     frames = stream_frames(
         belt_follower(read_belt_kmh), skeleton=key, rate_hz=rate_hz, seed=seed, profile=key
     )
-    return skeleton, frames
+    # the first frame pays for imports and the gait plan (a second or two): pay it now, not
+    # inside an emulator's send loop, where it would stall every socket of the event loop
+    first = next(frames)
+    return skeleton, itertools.chain([first], frames)
 
 
 @asynccontextmanager

@@ -9,10 +9,14 @@ hardware behind the wire protocols. Everything runs ``time_scale`` times faster 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import asynccontextmanager
 from pathlib import Path
 
+from mocapbench.motion import MocapbenchError
 from mocapbench.protocol.engine import SessionEngine
 from mocapbench.protocol.states import SessionState, Transition
 
@@ -25,12 +29,13 @@ from .emulated import (
     walker_frames,
 )
 from .runner import SessionReport, SessionRequest, SessionRunner
-from .settings import Settings, StorageSettings
+from .settings import Settings, SourceSettings, StorageSettings, TreadmillSettings
 from .storage import Database
 
 logger = logging.getLogger(__name__)
 
 DEMO_SYSTEMS = ("art", "vicon", "optitrack", "captury")
+STATION_START_TIMEOUT_S = 30.0
 
 
 def demo_settings(base: Settings, out: Path, time_scale: float, protocol: str) -> Settings:
@@ -56,6 +61,43 @@ def confirm_when_ready(engine: SessionEngine) -> None:
     engine.machine.add_listener(on_transition)
 
 
+CLI = (sys.executable, "-m", "mocapbench.daemon.cli")
+
+
+@asynccontextmanager
+async def station_process(
+    key: str, *, belt_kind: str, time_scale: float, seed: int = 1, vendor: str | None = None
+) -> AsyncIterator[tuple[SourceSettings, TreadmillSettings, asyncio.subprocess.Process]]:
+    """``mocapbench emulate station`` as a process of its own; the settings that reach it."""
+    args = [*CLI, "emulate", "station", "--system", key, "--belt", belt_kind,
+            "--time-scale", str(time_scale), "--seed", str(seed)]  # fmt: skip
+    if vendor is not None:
+        args += ["--vendor", vendor]
+    proc = await asyncio.create_subprocess_exec(
+        *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        line = await asyncio.wait_for(proc.stdout.readline(), STATION_START_TIMEOUT_S)
+        if not line:
+            error = (await proc.stderr.read()).decode(errors="replace").strip()
+            raise MocapbenchError(f"the emulated {key} station did not start: {error}")
+        ready = json.loads(line)
+        yield (
+            SourceSettings(**ready["source"]),
+            TreadmillSettings(**ready["treadmill"]),
+            proc,
+        )
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+            try:
+                await asyncio.wait_for(proc.wait(), 5.0)
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
+
+
 async def run_system(
     key: str,
     settings: Settings,
@@ -65,40 +107,62 @@ async def run_system(
     belt_kind: str = "modbus-tcp",
     on_engine: Callable[[SessionEngine], None] | None = None,
     on_station: Callable[[EmulatedBelt, EmulatedMocap], None] | None = None,
+    in_process: bool = True,
+    vendor: str | None = None,
 ) -> SessionReport:
-    """One whole session of system ``key`` on an emulated station (``on_station`` sees the
-    emulated hardware, for tests that make it misbehave)."""
+    """One whole session of system ``key`` on an emulated station, in this process
+    (``on_station`` sees the emulated hardware, for tests that make it misbehave) or in a
+    process of its own (``in_process=False``, as the demo runs it)."""
     paper = PAPER_SYSTEMS[key]
     time_scale = settings.session.time_scale
+    if not in_process:
+        async with station_process(
+            key, belt_kind=belt_kind, time_scale=time_scale, seed=seed, vendor=vendor
+        ) as (source, treadmill, _):
+            return await _session(key, settings, db, source, treadmill, seed, on_engine)
     rate = float(paper.system.frame_rate_hz or 120.0)
     async with emulated_belt(belt_kind, time_scale=time_scale) as belt:
         skeleton, frames = walker_frames(key, belt.actual_kmh, rate, seed)
         async with emulated_mocap(
-            paper.source, skeleton, frames, rate_hz=rate, time_scale=time_scale, skeleton_key=key
+            vendor or paper.source,
+            skeleton,
+            frames,
+            rate_hz=rate,
+            time_scale=time_scale,
+            skeleton_key=key,
         ) as mocap:
             if on_station is not None:
                 on_station(belt, mocap)
-            station = settings.model_copy(
-                update={
-                    "source": mocap.settings,
-                    "treadmill": belt.settings,
-                    "system": paper.system,
-                }
-            )
-            request = SessionRequest(
-                subject=f"demo-S{seed:02d}",
-                operator="mocapbench demo",
-                system=paper.system,
-                protocol=settings.session.protocol,
-            )
-            runner = SessionRunner(station, request, db)
+            return await _session(key, settings, db, mocap.settings, belt.settings, seed, on_engine)
 
-            def attach(engine: SessionEngine) -> None:
-                confirm_when_ready(engine)
-                if on_engine is not None:
-                    on_engine(engine)
 
-            return await runner.run(on_engine=attach)
+async def _session(
+    key: str,
+    settings: Settings,
+    db: Database,
+    source: SourceSettings,
+    treadmill: TreadmillSettings,
+    seed: int,
+    on_engine: Callable[[SessionEngine], None] | None,
+) -> SessionReport:
+    paper = PAPER_SYSTEMS[key]
+    station = settings.model_copy(
+        update={"source": source, "treadmill": treadmill, "system": paper.system}
+    )
+    request = SessionRequest(
+        subject=f"demo-S{seed:02d}",
+        operator="mocapbench demo",
+        system=paper.system,
+        protocol=settings.session.protocol,
+    )
+    runner = SessionRunner(station, request, db)
+
+    def attach(engine: SessionEngine) -> None:
+        confirm_when_ready(engine)
+        if on_engine is not None:
+            on_engine(engine)
+
+    return await runner.run(on_engine=attach)
 
 
 async def run_demo(
@@ -117,5 +181,7 @@ async def run_demo(
             if on_engine is not None:
                 on_engine(key, engine)
 
-        reports[key] = await run_system(key, settings, db, seed=seed, on_engine=attach)
+        reports[key] = await run_system(
+            key, settings, db, seed=seed, on_engine=attach, in_process=False
+        )
     return reports

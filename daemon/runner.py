@@ -122,6 +122,7 @@ class SessionRunner:
         self.engine: SessionEngine | None = None
         self._stage_ids: dict[tuple[int, int], int] = {}
         self._attempts: dict[int, int] = {}
+        self._recording: tuple[int, int] | None = None  # (stage index, attempt) recording now
         self._recorder: SessionRecorder | None = None
 
     # -- set-up ----------------------------------------------------------------------------
@@ -237,31 +238,40 @@ class SessionRunner:
         self._track_stage(transition)
 
     def _track_stage(self, transition: Transition) -> None:
-        index = transition.stage
-        if index is None or not 0 <= index < len(self.protocol.stages):
-            return
-        spec = self.protocol.stages[index]
+        """Stage rows and the frames file's stage marks follow the transitions.
+
+        A transition's ``stage`` is the stage it leads into, so the end of a recording is
+        attributed to the stage that was recording, remembered here."""
         recorder = self._recorder
         assert recorder is not None and self.session_id is not None
+        if transition.source is SessionState.RECORDING and self._recording is not None:
+            index, attempt = self._recording
+            self._recording = None
+            completed = transition.target in STAGE_COMPLETED_BY
+            recorder.mark(STAGE_END, index=index, attempt=attempt, completed=completed)
+            self.db.update_stage(
+                self._stage_ids[(index, attempt)],
+                ended_at=transition.at,
+                state="completed" if completed else "interrupted",
+            )
+        if transition.stage is None or not 0 <= transition.stage < len(self.protocol.stages):
+            return
+        index = transition.stage
+        spec = self.protocol.stages[index]
         if transition.target is SessionState.RAMPING:
             attempt = self._attempts[index] = self._attempts.get(index, 0) + 1
             self._stage_ids[(index, attempt)] = self.db.add_stage(
                 self.session_id, index, spec.name, spec.speed_kmh, spec.steps, attempt
             )
-        attempt = self._attempts.get(index, 1)
-        stage_id = self._stage_ids.get((index, attempt))
-        if transition.target is SessionState.RECORDING:
+        elif transition.target is SessionState.RECORDING:
+            attempt = self._attempts.get(index, 1)
+            self._recording = (index, attempt)
             recorder.mark(
                 STAGE_START, index=index, name=spec.name, speed_kmh=spec.speed_kmh, attempt=attempt
             )
-            if stage_id is not None:
-                self.db.update_stage(stage_id, started_at=transition.at, state="recording")
-        elif transition.source is SessionState.RECORDING:
-            completed = transition.target in STAGE_COMPLETED_BY
-            recorder.mark(STAGE_END, index=index, completed=completed)
-            if stage_id is not None:
-                state = "completed" if completed else "interrupted"
-                self.db.update_stage(stage_id, ended_at=transition.at, state=state)
+            self.db.update_stage(
+                self._stage_ids[(index, attempt)], started_at=transition.at, state="recording"
+            )
 
     def _store_recordings(
         self,

@@ -19,7 +19,7 @@ from mocapbench.daemon.recording import file_sha256
 from mocapbench.daemon.settings import Settings, StorageSettings
 from mocapbench.daemon.storage import Database
 
-TIME_SCALE = 8.0
+TIME_SCALE = 4.0
 
 # (paper system, belt drive, database): every vendor, every belt protocol, both databases
 STATIONS = [
