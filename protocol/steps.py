@@ -7,14 +7,16 @@ same extrema rule, the same progression axis (computed from every frame since th
 as the offline code computes it from the whole take), and steps between consecutive
 contralateral toe-offs with the stance side = the side of the closing toe-off.
 
-Every ``hop_s`` of session time the window (the last ``window_s``) is run through the offline
-detector. An event is accepted once it lies at least ``margin_s`` before the window's right
-edge (where the zero-lag filter and the peak rule still see only half of the signal) and was
-not accepted before (the same side within a quarter second is the same event). ``margin_s``
-is ``max_delay_s - hop_s`` less two frames, so an event is reported at most ``max_delay_s``
-after it happened (session time: the frames' ``source_time``); one found later than that (the
-rare event the detector only sees once more signal arrived) is dropped and counted in
-``late_events``, never reported late.
+The window (the last ``window_s``) is run through the offline detector every ``scan_s`` of
+session time, and again at the moment a peak it saw becomes old enough: an event is accepted
+once it lies at least ``margin_s`` before the window's right edge (closer to the edge the
+zero-lag filter and the peak rule still see only half of the signal) and was not accepted
+before (the same side within a quarter second is the same event). A toe-off is visible to
+the detector well before ``margin_s`` has passed, so a scan sees it coming and the run that
+accepts it happens at ``time_s + margin_s``, which is ``max_delay_s`` less a few frames:
+an event is reported at most ``max_delay_s`` after it happened (session time: the frames'
+``source_time``). One found later than that (the rare event the detector only sees once
+more signal arrived) is dropped and counted in ``late_events``, never reported late.
 
 Plausibility as offline: a step's duration within ``min_step_s..max_step_s``, no run of more
 than ``max_gap_frames`` dropped frames inside it, no missing (non-finite) sample; and the
@@ -49,6 +51,9 @@ FloatArray = NDArray[np.float64]
 _POINTS = ("pelvis", "left_foot", "right_foot", "left_toe", "right_toe")
 _RECENT_STEPS = 10  # plausible steps per side the running duration median is taken over
 _SAME_EVENT_S = 0.25  # half the extrema rule's minimum distance between toe-offs of one foot
+# the extrema rule measures prominence against the signal's range: over less than a stride
+# and a half that range is not yet the gait's, and small bumps would pass for toe-offs
+STARTUP_S = 1.5
 
 
 @dataclass(frozen=True)
@@ -123,8 +128,10 @@ class LiveStepCounter:
         self.max_delay_s = float(max_delay_s)
         self.window_s = float(window_s)
         period = 1.0 / self.rate_hz
-        self.hop_s = max(period, min(0.04, self.max_delay_s / 8))
-        self.margin_s = self.max_delay_s - self.hop_s - 2 * period
+        # acceptance runs are scheduled on frames, so they can be a frame (or a dropped
+        # frame or two) late: keep that much of the delay budget in hand
+        self.margin_s = self.max_delay_s - max(0.03, 3 * period)
+        self.scan_s = min(0.15, self.margin_s / 3)
         if self.margin_s < 0.2:
             raise StepCounterError(
                 f"step counter: max_delay_s {max_delay_s} s leaves {self.margin_s:.3f} s for "
@@ -160,6 +167,7 @@ class LiveStepCounter:
         self.steps: list[LiveStep] = []
         self.rejected: list[RejectedLiveStep] = []
         self.late_events = 0
+        self.startup_events = 0
         self.detector_runs = 0
         self.reset()
 
@@ -173,8 +181,9 @@ class LiveStepCounter:
         self._frame = np.empty(cap, dtype=np.int64)
         self._finite = np.empty(cap, dtype=bool)
         self._base = 0  # absolute sample index of buffer row 0
+        self._start_s: float | None = None  # session time of the first frame since reset
         self._count = 0  # rows used
-        self._last_run_s: float | None = None
+        self._next_run_s = -np.inf  # session time of the next detector run
         self._last_event: _Event | None = None
         self._last_of_side: dict[str, _Event] = {}
         self._durations: dict[str, list[float]] = {s: [] for s in SIDES}
@@ -222,9 +231,10 @@ class LiveStepCounter:
         self._finite[row] = bool(np.isfinite(frame.orientation).all())
         self._count += 1
         now = frame.source_time
-        if self._last_run_s is not None and now - self._last_run_s < self.hop_s - 1e-9:
+        if self._start_s is None:
+            self._start_s = now
+        if now < self._next_run_s:
             return []
-        self._last_run_s = now
         return self._detect(now)
 
     def _compact(self) -> None:
@@ -291,6 +301,7 @@ class LiveStepCounter:
         return np.asarray(axis / np.linalg.norm(axis), dtype=np.float64)
 
     def _detect(self, now: float) -> list[LiveStep]:
+        self._next_run_s = now + self.scan_s
         axis = self._update_axis()
         first = max(0, self._count - self._window)
         rows = slice(first, self._count)
@@ -309,18 +320,26 @@ class LiveStepCounter:
         times = self._time[rows]
         edge = times[-1] - self.margin_s
         new: list[_Event] = []
+        next_run = now + self.scan_s
         for side in SIDES:
+            previous = self._last_of_side.get(side)
             for index in found[side]:
                 t = float(times[index])
-                if t > edge + 1e-9:
-                    continue
-                previous = self._last_of_side.get(side)
                 if previous is not None and t <= previous.time_s + _SAME_EVENT_S:
                     continue  # the event already reported (or one right before it)
+                if t > edge + 1e-9:
+                    next_run = min(next_run, t + self.margin_s)  # accept it then
+                    continue
                 row = first + int(index)
                 new.append(_Event(side, self._base + row, int(self._frame[row]), t))
+        self._next_run_s = next_run
         steps: list[LiveStep] = []
+        startup = self._start_s is not None and now - self._start_s < STARTUP_S
         for event in sorted(new, key=lambda e: e.sample):
+            if startup:
+                self.startup_events += 1
+                self._last_of_side[event.side] = event
+                continue
             if now - event.time_s > self.max_delay_s + 1e-9 or (
                 self._last_event is not None and event.sample <= self._last_event.sample
             ):

@@ -161,7 +161,8 @@ def _extrema(signal: FloatArray, rate_hz: float) -> NDArray[np.int64]:
     """Peaks at least 0.5 s apart (one per stride) standing out from the signal's range by a
     quarter of it; within 0.3 s of either end of the take a tenth is enough, because the
     signal there is cut before it can rise again on the far side of a true toe-off."""
-    spread = float(np.percentile(signal, 95) - np.percentile(signal, 5))
+    high, low = np.percentile(signal, [95, 5])
+    spread = float(high - low)
     distance = max(1, int(0.5 * rate_hz))
     peaks, prominences = find_peaks(signal, distance=distance, prominence=0.1 * spread)
     edge = int(0.3 * rate_hz)

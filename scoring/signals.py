@@ -61,15 +61,18 @@ def find_peaks(
 
 
 def _local_maxima(x: FloatArray) -> NDArray[np.int64]:
-    rising = np.flatnonzero(np.diff(x) > 0) + 1  # x[i - 1] < x[i]
-    out = []
-    for i in rising[rising < len(x) - 1]:
-        ahead = i + 1
-        while ahead < len(x) - 1 and x[ahead] == x[i]:  # walk over a flat top
-            ahead += 1
-        if x[ahead] < x[i]:
-            out.append((i + ahead - 1) // 2)
-    return np.asarray(out, dtype=np.int64)
+    """Samples higher than both neighbours; a flat top counts once, at its middle (rounded
+    down). Vectorised over runs of equal values: a run is a peak when the runs on either side
+    are lower; the first and last runs never are."""
+    n = len(x)
+    if n < 3:
+        return np.zeros(0, dtype=np.int64)
+    starts = np.flatnonzero(np.concatenate(([True], x[1:] != x[:-1])))
+    ends = np.concatenate((starts[1:], [n])) - 1
+    values = x[starts]
+    inner = (values[1:-1] > values[:-2]) & (values[1:-1] > values[2:])
+    peaks = (starts[1:-1][inner] + ends[1:-1][inner]) // 2
+    return np.asarray(peaks, dtype=np.int64)
 
 
 def _apart(x: FloatArray, peaks: NDArray[np.int64], distance: int) -> NDArray[np.int64]:

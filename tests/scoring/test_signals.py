@@ -22,6 +22,21 @@ def test_find_peaks_matches_scipy(seed: int) -> None:
         assert np.allclose(prom, props["prominences"])
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_find_peaks_matches_scipy_on_a_quantised_signal_full_of_flat_tops(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    x = np.round(np.cumsum(rng.normal(size=3000)) + 4 * np.sin(np.arange(3000) / 20))
+    x[:7] = x[0]  # flat at both ends: never a peak
+    x[-9:] = x[-1]
+    # distance 1: scipy breaks ties between equally high peaks in no documented order
+    for distance, prominence in [(1, 0.0), (1, 2.0)]:
+        ours, prom = find_peaks(x, distance, prominence)
+        theirs, props = signal.find_peaks(x, distance=distance, prominence=prominence)
+        assert len(ours) > 20
+        assert np.array_equal(ours, theirs)
+        assert np.allclose(prom, props["prominences"])
+
+
 def test_zero_lag_butterworth_matches_filtfilt_inside_the_signal() -> None:
     rate, cutoff = 120.0, 6.0
     t = np.arange(1200) / rate
