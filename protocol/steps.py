@@ -18,6 +18,13 @@ an event is reported at most ``max_delay_s`` after it happened (session time: th
 ``source_time``). One found later than that (the rare event the detector only sees once
 more signal arrived) is dropped and counted in ``late_events``, never reported late.
 
+For the first ``STARTUP_S`` (1.5 s) after a reset nothing is accepted: over less than a stride
+and a half the signal's range, which the extrema rule measures prominence against, is not yet
+the gait's. Frames are taken as they come, as the offline code takes a take's samples: a
+dropped frame is a missing sample (the filter and the 0.5 s peak distance count samples), an
+occluded joint keeps whatever position the source sent (NaN is bridged by ``fill_gaps`` as
+offline); a gap longer than ``max_step_s`` or frame numbers going back restart the counter.
+
 Plausibility as offline: a step's duration within ``min_step_s..max_step_s``, no run of more
 than ``max_gap_frames`` dropped frames inside it, no missing (non-finite) sample; and the
 duration outlier rule against the median of the side's recent plausible steps (the offline
