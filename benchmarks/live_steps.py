@@ -5,8 +5,8 @@ from the synthetic walker, fed frame by frame to ``LiveStepCounter`` as a live s
 
 * Delay: ``detected_s - time_s`` of every toe-off (session time: how long after the event the
   frame arrived that made the counter report it); p50 / p95 / max.
-* CPU per frame (``time.process_time``, best of N): the counter over the whole take, and its
-  slowest single ``push`` (a detector run) in wall microseconds.
+* CPU per frame (``time.process_time``, best of N): the counter over the whole take, and the
+  median wall time of a ``push`` that runs the detector (the longest a frame waits).
 * The naive peer: keep the growing take and run the offline ``cut_steps`` over all of it,
   as often as the live counter runs its detector (the same number of runs per second, so the
   same delay). Its cost per run grows with the session; it is measured at several session
@@ -32,14 +32,19 @@ NAIVE_AT_S = (10.0, 60.0, 110.0)
 
 
 def _run(take: Take, frames: list[Frame]) -> tuple[LiveStepCounter, float, float]:
+    """The counter over every frame: CPU per frame, and the median wall time of the pushes
+    that ran the detector."""
     counter = LiveStepCounter(take.skeleton, take.rate_hz)
-    slowest = 0
+    detector_pushes = []
     started = time.process_time()
     for frame in frames:
+        runs = counter.detector_runs
         t0 = time.perf_counter_ns()
         counter.push(frame)
-        slowest = max(slowest, time.perf_counter_ns() - t0)
-    return counter, (time.process_time() - started) / len(frames), slowest / 1e3
+        if counter.detector_runs != runs:
+            detector_pushes.append(time.perf_counter_ns() - t0)
+    cpu = (time.process_time() - started) / len(frames)
+    return counter, cpu, float(np.median(detector_pushes)) / 1e3
 
 
 def _agreement(take: Take, counter: LiveStepCounter) -> tuple[int, int]:
@@ -62,7 +67,7 @@ def main(argv: list[str]) -> None:
     repeats = 1 if "--quick" in argv else 3
     print(
         "| profile | rate (Hz) | frames | toe-offs | delay p50 / p95 / max (s) "
-        "| live CPU/frame (us) | slowest push (us) | steps matched |"
+        "| live CPU/frame (us) | detector run (us, median) | steps matched |"
     )
     print("|---|---|---|---|---|---|---|---|")
     naive_rows = []
