@@ -32,7 +32,10 @@ STATIONS = [
 
 def _settings(tmp_path: Path, url: str) -> Settings:
     base = demo_settings(Settings(), tmp_path, TIME_SCALE, "short")
-    return base.model_copy(update={"storage": StorageSettings(url=url)})
+    # the 5 % rate check is tested on its own (tests/protocol); here a loaded shared machine
+    # must not fail a whole-system test because an emulator caught up in a burst
+    session = base.session.model_copy(update={"rate_tolerance": 0.25})
+    return base.model_copy(update={"storage": StorageSettings(url=url), "session": session})
 
 
 @pytest.mark.parametrize(("system", "belt", "backend"), STATIONS)
