@@ -34,11 +34,21 @@ DRIVE_ACCEL_MPS2 = 1.0
 
 @dataclass(frozen=True)
 class PaperSystem:
-    """One of the paper's four systems as the demo emulates it."""
+    """A system as the demo and the tests emulate it (the paper's four, and Qualisys)."""
 
-    key: str  # walker skeleton template and degradation profile
+    key: str
     source: str  # mocapbench source (registry name) of its vendor's stream
     system: SystemSettings
+    skeleton: str = ""  # walker skeleton template (default: key)
+    profile: str = ""  # walker degradation profile (default: key)
+
+    @property
+    def walker_skeleton(self) -> str:
+        return self.skeleton or self.key
+
+    @property
+    def walker_profile(self) -> str:
+        return self.profile or self.key
 
 
 PAPER_SYSTEMS: dict[str, PaperSystem] = {
@@ -85,6 +95,20 @@ PAPER_SYSTEMS: dict[str, PaperSystem] = {
             frame_rate_hz=50.0,
             post_processing="none (live stream, emulated)",
         ),
+    ),
+    # beyond the paper: a marker-based system like Vicon's, on Qualisys' RT protocol
+    "qualisys": PaperSystem(
+        "qualisys",
+        "qualisys",
+        SystemSettings(
+            name="Qualisys",
+            vendor="Qualisys",
+            model="QTM RT (emulated)",
+            frame_rate_hz=100.0,
+            post_processing="none (live stream, emulated)",
+        ),
+        skeleton="vicon",
+        profile="vicon",
     ),
 }
 
@@ -209,9 +233,16 @@ def walker_frames(
     """The synthetic subject as system ``key`` captures it, walking on the emulated belt."""
     from mocapbench.motion.walker import belt_follower, skeleton_template, stream_frames
 
-    skeleton = skeleton_template(key)
+    emulated = PAPER_SYSTEMS.get(key)
+    skeleton_name = emulated.walker_skeleton if emulated else key
+    profile = emulated.walker_profile if emulated else key
+    skeleton = skeleton_template(skeleton_name)
     frames = stream_frames(
-        belt_follower(read_belt_kmh), skeleton=key, rate_hz=rate_hz, seed=seed, profile=key
+        belt_follower(read_belt_kmh),
+        skeleton=skeleton_name,
+        rate_hz=rate_hz,
+        seed=seed,
+        profile=profile,
     )
     # the first frame pays for imports and the gait plan (a second or two): pay it now, not
     # inside an emulator's send loop, where it would stall every socket of the event loop
@@ -227,20 +258,19 @@ async def emulated_mocap(
     *,
     rate_hz: float,
     time_scale: float = 1.0,
-    skeleton_key: str = "optitrack",
 ) -> AsyncIterator[EmulatedMocap]:
     """The vendor's emulated server on loopback, streaming ``frames``; the source settings that
     reach it."""
     opener = _MOCAP.get(vendor)
     if opener is None:
         raise MocapbenchError(f"no emulated server for {vendor!r}: choose {', '.join(_MOCAP)}")
-    async with opener(skeleton, frames, rate_hz, time_scale, skeleton_key) as emulated:
+    async with opener(skeleton, frames, rate_hz, time_scale) as emulated:
         yield emulated
 
 
 @asynccontextmanager
 async def _natnet(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float, _key: str
+    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
 ) -> AsyncIterator[EmulatedMocap]:
     from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 
@@ -259,16 +289,15 @@ async def _natnet(
 
 @asynccontextmanager
 async def _dtrack(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float, key: str
+    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
 ) -> AsyncIterator[EmulatedMocap]:
     import asyncio
 
     from mocapbench.adapters.mocap.dtrack.body import body_for_skeleton
     from mocapbench.adapters.mocap.dtrack.emulator import DTrackEmulator
-    from mocapbench.motion.walker import skeleton_template
 
     port = free_port(socket.SOCK_DGRAM)
-    body = body_for_skeleton(skeleton_template(key))
+    body = body_for_skeleton(skeleton)
     emulator = DTrackEmulator(
         ("127.0.0.1", port), body, frames, rate_hz=rate_hz, time_scale=time_scale
     )
@@ -284,7 +313,7 @@ async def _dtrack(
 
 @asynccontextmanager
 async def _vicon(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float, _key: str
+    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
 ) -> AsyncIterator[EmulatedMocap]:
     from mocapbench.adapters.mocap.vicon.emulator import ViconEmulator
 
@@ -296,7 +325,7 @@ async def _vicon(
 
 @asynccontextmanager
 async def _captury(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float, _key: str
+    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
 ) -> AsyncIterator[EmulatedMocap]:
     from mocapbench.adapters.mocap.captury.emulator import CapturyEmulator
 
@@ -308,7 +337,7 @@ async def _captury(
 
 @asynccontextmanager
 async def _qualisys(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float, _key: str
+    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
 ) -> AsyncIterator[EmulatedMocap]:
     from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
 

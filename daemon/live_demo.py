@@ -129,7 +129,6 @@ async def run_system(
             frames,
             rate_hz=rate,
             time_scale=time_scale,
-            skeleton_key=key,
         ) as mocap:
             if on_station is not None:
                 on_station(belt, mocap)

@@ -76,7 +76,6 @@ async def _serve(
             frames,
             rate_hz=rate,
             time_scale=time_scale,
-            skeleton_key=system,
         ) as mocap:
             ready = {
                 "source": mocap.settings.model_dump(mode="json"),

@@ -17,7 +17,7 @@ from mocapbench.daemon.emulated import emulated_belt, emulated_mocap, walker_fra
 from mocapbench.daemon.salvage import salvage_recording
 from mocapbench.daemon.storage import Database
 
-TIME_SCALE = 8.0
+TIME_SCALE = 4.0
 CLI = [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()"]
 
 
@@ -47,6 +47,7 @@ connection = {table(treadmill.connection)}
 [session]
 protocol = "short"
 time_scale = {TIME_SCALE}
+rate_tolerance = 0.25  # a loaded shared machine; the 5 % check is tested in tests/protocol
 """,
         encoding="utf-8",
     )
@@ -85,9 +86,14 @@ async def _session_process(tmp_path: Path, act: Any) -> tuple[int | None, str, A
             return proc.returncode, err.decode(errors="replace"), belt
 
 
-async def _wait_until_recording(db: Database, stage: int, timeout_s: float = 60.0) -> int:
+async def _wait_until_recording(
+    proc: Any, db: Database, stage: int, timeout_s: float = 60.0
+) -> int:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if proc.returncode is not None:
+            err = (await proc.stderr.read()).decode(errors="replace")
+            raise AssertionError(f"session process ended ({proc.returncode}) early: {err}")
         try:
             sessions = db.list_sessions()
         except Exception:  # the process has not created the schema yet
@@ -104,7 +110,7 @@ def test_ctrl_c_aborts_the_session_and_stops_the_belt(tmp_path: Path) -> None:
     outcome: dict[str, Any] = {}
 
     async def press_ctrl_c(proc: Any, db: Database, belt: Any) -> None:
-        outcome["session"] = await _wait_until_recording(db, 0)
+        outcome["session"] = await _wait_until_recording(proc, db, 0)
         assert belt.belt.running
         proc.send_signal(signal.SIGINT)
 
@@ -122,7 +128,7 @@ def test_kill_9_leaves_a_recording_that_salvage_scores(tmp_path: Path) -> None:
     outcome: dict[str, Any] = {}
 
     async def kill_it(proc: Any, db: Database, belt: Any) -> None:
-        outcome["session"] = await _wait_until_recording(db, 1)
+        outcome["session"] = await _wait_until_recording(proc, db, 1)
         await asyncio.sleep(1.0)  # a few steps into the second stage
         proc.kill()
         await proc.wait()

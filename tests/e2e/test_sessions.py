@@ -21,29 +21,31 @@ from mocapbench.daemon.storage import Database
 
 TIME_SCALE = 4.0
 
-# (paper system, belt drive, database): every vendor, every belt protocol, both databases
+# (system, belt drive, database, time scale): every vendor, every belt protocol, both databases;
+# everything runs in this one process, so the time scale keeps frames/s within what it can carry
 STATIONS = [
-    ("optitrack", "modbus-tcp", "sqlite"),
-    ("art", "canopen", "sqlite"),
-    ("vicon", "trackmaster", "postgresql"),
-    ("captury", "modbus-tcp", "postgresql"),
+    ("optitrack", "modbus-tcp", "sqlite", TIME_SCALE),
+    ("art", "canopen", "sqlite", 2.0),
+    ("vicon", "trackmaster", "postgresql", TIME_SCALE),
+    ("captury", "modbus-tcp", "postgresql", TIME_SCALE),
+    ("qualisys", "modbus-tcp", "sqlite", TIME_SCALE),
 ]
 
 
-def _settings(tmp_path: Path, url: str) -> Settings:
-    base = demo_settings(Settings(), tmp_path, TIME_SCALE, "short")
+def _settings(tmp_path: Path, url: str, time_scale: float = TIME_SCALE) -> Settings:
+    base = demo_settings(Settings(), tmp_path, time_scale, "short")
     # the 5 % rate check is tested on its own (tests/protocol); here a loaded shared machine
     # must not fail a whole-system test because an emulator caught up in a burst
     session = base.session.model_copy(update={"rate_tolerance": 0.25})
     return base.model_copy(update={"storage": StorageSettings(url=url), "session": session})
 
 
-@pytest.mark.parametrize(("system", "belt", "backend"), STATIONS)
+@pytest.mark.parametrize(("system", "belt", "backend", "time_scale"), STATIONS)
 def test_a_whole_session_reaches_done_with_scores(
-    system: str, belt: str, backend: str, tmp_path: Path
+    system: str, belt: str, backend: str, time_scale: float, tmp_path: Path
 ) -> None:
     with database_url(backend, tmp_path) as url:
-        settings = _settings(tmp_path, url)
+        settings = _settings(tmp_path, url, time_scale)
         db = Database.from_url(url)
         db.upgrade()
         report = asyncio.run(run_system(system, settings, db, belt_kind=belt))
