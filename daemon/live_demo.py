@@ -36,6 +36,15 @@ logger = logging.getLogger(__name__)
 
 DEMO_SYSTEMS = ("art", "vicon", "optitrack", "captury")
 STATION_START_TIMEOUT_S = 30.0
+#: the session process decodes, counts steps and records every frame in Python: the demo keeps
+#: each system's frames per wall second under this, slowing a fast system's time scale
+DEMO_MAX_FRAMES_PER_S = 600.0
+
+
+def system_time_scale(key: str, time_scale: float) -> float:
+    """The demo's time scale for system ``key``: ``time_scale``, capped by the frame budget."""
+    rate = float(PAPER_SYSTEMS[key].system.frame_rate_hz or 120.0)
+    return min(time_scale, DEMO_MAX_FRAMES_PER_S / rate)
 
 
 def demo_settings(base: Settings, out: Path, time_scale: float, protocol: str) -> Settings:
@@ -44,7 +53,8 @@ def demo_settings(base: Settings, out: Path, time_scale: float, protocol: str) -
             "data_dir": out / "data",
             "storage": StorageSettings(url=f"sqlite:///{out / 'mocapbench.db'}"),
             "session": base.session.model_copy(
-                update={"time_scale": time_scale, "protocol": protocol}
+                # a 1 s check at 5x real time still watches 5 s of stream
+                update={"time_scale": time_scale, "protocol": protocol, "check_duration_s": 1.0}
             ),
         }
     )
@@ -180,7 +190,14 @@ async def run_demo(
             if on_engine is not None:
                 on_engine(key, engine)
 
+        scale = system_time_scale(key, settings.session.time_scale)
+        session = settings.session.model_copy(update={"time_scale": scale})
         reports[key] = await run_system(
-            key, settings, db, seed=seed, on_engine=attach, in_process=False
+            key,
+            settings.model_copy(update={"session": session}),
+            db,
+            seed=seed,
+            on_engine=attach,
+            in_process=False,
         )
     return reports
