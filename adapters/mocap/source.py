@@ -159,14 +159,30 @@ def source_names() -> list[str]:
     return sorted(names)
 
 
-def open_source(name: str, **options: Any) -> MocapSource:
-    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``."""
+def source_factory(name: str) -> Callable[..., MocapSource]:
+    """The registered class (or factory) of the source ``name``."""
     if name not in _registry:
         for ep in entry_points(group=SOURCE_ENTRY_POINTS, name=name):
             register_source(name, ep.load())
     try:
-        factory = _registry[name]
+        return _registry[name]
     except KeyError:
         known = ", ".join(source_names()) or "none"
         raise SourceError(f"unknown mocap source {name!r}; known sources: {known}") from None
-    return factory(**options)
+
+
+def open_source(name: str, **options: Any) -> MocapSource:
+    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``.
+
+    ``name`` may also be a URL whose scheme names a source with a ``from_url`` constructor,
+    e.g. ``zmq://HOST:PORT/SOURCE`` (a source published on the ZeroMQ frame bus).
+    """
+    scheme, sep, _ = name.partition("://")
+    if sep:
+        factory = source_factory(scheme)
+        from_url = getattr(factory, "from_url", None)
+        if from_url is None:
+            raise SourceError(f"{name!r}: the {scheme!r} source cannot be given as a URL")
+        source: MocapSource = from_url(name, **options)
+        return source
+    return source_factory(name)(**options)
