@@ -155,7 +155,9 @@ class FramePublisher:
             raise BusError(f"hwm must be at least 1, got {hwm}")
         # A PUB send never blocks, so a synchronous socket (on the caller's context when one is
         # given, for inproc) sends at once; the methods are async for the callers' uniformity.
-        ctx = zmq.Context.shadow(context.underlying) if context else zmq.Context.instance()
+        ctx: zmq.Context[zmq.Socket[bytes]] = (
+            zmq.Context.shadow(context.underlying) if context else zmq.Context.instance()
+        )
         self._socket: zmq.Socket[bytes] = ctx.socket(zmq.XPUB)
         self._socket.setsockopt(zmq.XPUB_VERBOSE, 1)  # every subscription, not only the first
         self._socket.setsockopt(zmq.SNDHWM, hwm)
@@ -204,7 +206,7 @@ class FramePublisher:
             self._sources[source] = state
         else:
             if ident != state.skeleton_id:
-                logger.info("bus: skeleton of %s changed (%s -> %s)", source, state.skeleton_id, ident)
+                logger.info("bus: skeleton of %s is now %s", source, ident)
             state.skeleton, state.skeleton_id, state.message = skeleton, ident, message
         self._send_skeleton(state)
 
@@ -352,9 +354,10 @@ def _decode_frame(
     try:
         header = json.loads(parts[1])
         arrays = []
-        for spec, raw, (name, width, dtype) in zip(header["arrays"], parts[2:], _ARRAYS, strict=True):
+        specs = zip(header["arrays"], parts[2:], _ARRAYS, strict=True)
+        for spec, raw, (name, width, dtype) in specs:
             if spec["name"] != name or spec["dtype"] != dtype:
-                raise BusDecodeError(f"array {spec['name']!r} {spec['dtype']}: expected {name} {dtype}")
+                raise BusDecodeError(f"array {spec['name']!r}: expected {name} {dtype}")
             shape = tuple(int(n) for n in spec["shape"])
             if width is not None and (len(shape) != 2 or shape[1] != width):
                 raise BusDecodeError(f"{name} has shape {shape}")
@@ -515,7 +518,7 @@ class ZmqSource(MocapSource):
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             return None
-        if not await self._socket.poll(max(1, int(remaining * 1000)), zmq.POLLIN):
+        if not await self._socket.poll(max(1, int(remaining * 1000))):
             return None
         return list(await self._socket.recv_multipart())
 

@@ -29,6 +29,15 @@ class BVHSettings(BaseModel):
     up: Literal["auto", "y", "z"] = "auto"
 
 
+class BusSettings(BaseModel):
+    """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md)."""
+
+    publish: str = "tcp://0.0.0.0:5556"
+    hwm: int = Field(default=1000, ge=1)
+    status_every_s: float = Field(default=1.0, gt=0)
+    silence_s: float = Field(default=2.0, gt=0)
+
+
 class Settings(BaseSettings):
     """Every setting of a station; see config/default.toml for the documented defaults."""
 
@@ -40,6 +49,9 @@ class Settings(BaseSettings):
     data_dir: Path = Path("mocapbench-data")
     storage: StorageSettings = Field(default_factory=StorageSettings)
     bvh: BVHSettings = Field(default_factory=BVHSettings)
+    bus: BusSettings = Field(default_factory=BusSettings)
+    # options of each mocap source by registry name: [sources.dtrack] listen = "udp://..."
+    sources: dict[str, dict[str, Any]] = Field(default_factory=dict)
 
     @classmethod
     def settings_customise_sources(
