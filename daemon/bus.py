@@ -515,10 +515,9 @@ class ZmqSource(MocapSource):
     async def _receive(self, deadline: float) -> list[bytes] | None:
         """The next message, or None once ``deadline`` (monotonic seconds) passed."""
         assert self._socket is not None
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            return None
-        if not await self._socket.poll(max(1, int(remaining * 1000))):
+        # a message already waiting is taken even past the deadline (a consumer that paused)
+        remaining_ms = max(0, int((deadline - time.monotonic()) * 1000))
+        if not await self._socket.poll(remaining_ms):
             return None
         return list(await self._socket.recv_multipart())
 
