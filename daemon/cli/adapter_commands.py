@@ -132,7 +132,7 @@ class AdapterRunner:
         try:
             await self.run()
         except asyncio.CancelledError:
-            self.reason = "stopped by signal"
+            pass  # SIGTERM; run() published the end
 
     async def run(self) -> None:
         status_task: asyncio.Task[None] | None = None
@@ -151,6 +151,12 @@ class AdapterRunner:
                         published = await self._publish_skeleton(mocap)
                     await self.publisher.publish_frame(self.name, frame)
                     self.frames += 1
+        except asyncio.CancelledError:
+            self.reason = "the adapter was stopped"
+            raise
+        except Exception as exc:
+            self.reason = f"the source failed: {exc}"
+            raise
         finally:
             if status_task is not None:
                 status_task.cancel()

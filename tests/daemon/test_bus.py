@@ -6,7 +6,6 @@ import asyncio
 import json
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
@@ -332,17 +331,6 @@ def test_a_restarted_publisher_starts_a_new_sequence_without_false_drops():
     health = source.health.snapshot()
     assert len(got) == 55 and source.publisher_restarts == 1
     assert health.out_of_order == 0 and health.duplicates == 0 and health.dropped == 0
-
-
-@dataclass
-class RawPublisher:
-    """A publisher written from docs/zeromq.md with plain pyzmq: the format, not our code."""
-
-    socket: zmq.Socket[bytes]
-    endpoint: str
-
-    def send(self, *parts: bytes) -> None:
-        self.socket.send_multipart(list(parts))
 
 
 def raw_frame_parts(seq: int, skeleton: Skeleton, **overrides: Any) -> list[bytes]:
