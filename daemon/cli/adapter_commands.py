@@ -129,10 +129,8 @@ class AdapterRunner:
         loop = asyncio.get_running_loop()
         with contextlib.suppress(NotImplementedError):  # SIGTERM ends cleanly too
             loop.add_signal_handler(signal.SIGTERM, task.cancel)
-        try:
+        with contextlib.suppress(asyncio.CancelledError):  # SIGTERM; run() published the end
             await self.run()
-        except asyncio.CancelledError:
-            pass  # SIGTERM; run() published the end
 
     async def run(self) -> None:
         status_task: asyncio.Task[None] | None = None
