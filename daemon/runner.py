@@ -142,6 +142,14 @@ class SessionRunner:
             software_version=SOFTWARE_VERSION,
         )
 
+    def create(self) -> int:
+        """Write the session row now (state idle) and return its id; ``run`` then uses it.
+
+        The HTTP API hands the id out when a session is created, before it is started."""
+        if self.session_id is None:
+            self.session_id = self._create_session()
+        return self.session_id
+
     def session_folder(self, session_id: int) -> Path:
         return Path(self.settings.data_dir) / "sessions" / f"{session_id:06d}"
 
@@ -171,7 +179,7 @@ class SessionRunner:
         self.protocol.validate_for(
             treadmill.limits.max_kmh, treadmill.limits.accel_mps2 / time_scale
         )
-        session_id = self.session_id = self._create_session()
+        session_id = self.create()
         folder = self.session_folder(session_id)
         recorder = self._recorder = SessionRecorder(folder, source, self._file_meta(session_id))
         frames_row = self.db.add_recording(session_id, path=str(recorder.frames_path), format="mcf")

@@ -1,0 +1,627 @@
+"""The HTTP API of the daemon (FastAPI, versioned under /api/v1; README "The daemon and its
+HTTP API"). Read-only endpoints are open; every mutating one needs the bearer token, and the
+session actions that move the belt need the control lease as well.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import json
+import logging
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal, TypeVar
+
+from fastapi import (
+    APIRouter,
+    Depends,
+    FastAPI,
+    Header,
+    Query,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+)
+from fastapi import Path as PathParam
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, ConfigDict, Field
+
+from mocapbench.motion import MocapbenchError
+
+from .events import KINDS, jsonable
+from .security import LeaseConflict, token_matches
+from .state import ActiveSession, ApiError, Daemon, NotFound
+
+logger = logging.getLogger(__name__)
+
+PREFIX = "/api/v1"
+LEASE_HEADER = "X-Control-Lease"
+#: text without control characters (a NUL cannot be stored by PostgreSQL, a newline not logged)
+PLAIN = r"^[^\x00-\x1f\x7f]*$"
+MAX_SESSION_ID = 2**31 - 1  # an INTEGER column
+FIGURES = ("pca", "entropy", "durations")
+SSE_KEEPALIVE_S = 15.0
+T = TypeVar("T")
+
+# -- request and response bodies -------------------------------------------------------------
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ControlRequest(Strict):
+    client: str = Field(min_length=1, max_length=100, pattern=PLAIN, examples=["web page"])
+
+
+class LeaseOut(BaseModel):
+    lease: str
+    client: str
+    expires_s: float
+
+
+class ControlOut(BaseModel):
+    controller: str | None
+    expires_s: float
+
+
+class SessionCreate(Strict):
+    subject: str = Field(min_length=1, max_length=64, pattern=PLAIN, examples=["S01"])
+    operator: str = Field(min_length=1, max_length=100, pattern=PLAIN, examples=["operator"])
+    system: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
+    protocol: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
+
+
+class AbortRequest(Strict):
+    reason: str | None = Field(default=None, max_length=500, pattern=PLAIN)
+
+
+class SessionStateOut(BaseModel):
+    id: int
+    state: str
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    version: str
+    session: int | None
+    station: str
+
+
+class StageOut(BaseModel):
+    name: str
+    speed_kmh: float
+    steps: int
+    warmup_steps: int
+    settle: dict[str, float]
+
+
+class ProtocolOut(BaseModel):
+    name: str
+    description: str
+    ramp: dict[str, float]
+    stages: list[StageOut]
+
+
+class SourceOut(BaseModel):
+    name: str
+    connected: bool
+    error: str | None
+    skeleton: dict[str, Any] | None
+    health: dict[str, Any] | None
+
+
+class TreadmillOut(BaseModel):
+    driver: str
+    connected: bool
+    state: str
+    actual_kmh: float | None
+    target_kmh: float | None
+    commanded_kmh: float | None
+    watchdog_armed: bool | None
+    latched: str | None
+    max_kmh: float | None
+    error: str | None
+    controller: str | None
+
+
+SessionId = Annotated[int, PathParam(ge=1, le=MAX_SESSION_ID, description="Session id")]
+Filter = Annotated[str | None, Query(min_length=1, max_length=200, pattern=PLAIN)]
+ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"description": "No bearer token"},
+    403: {"description": "Wrong bearer token"},
+    409: {"description": "Conflict (control lease, session state)"},
+}
+
+# -- dependencies ------------------------------------------------------------------------------
+
+bearer = HTTPBearer(auto_error=False, description="The token in <data_dir>/api-token")
+
+
+def daemon_of(request: Request) -> Daemon:
+    daemon: Daemon = request.app.state.daemon
+    return daemon
+
+
+def require_token(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> None:
+    daemon = daemon_of(request)
+    if credentials is None:
+        raise ApiError("this endpoint needs 'Authorization: Bearer <token>'", 401)
+    if daemon.token is None or not token_matches(daemon.token, credentials.credentials):
+        raise ApiError("wrong token", 403)
+
+
+LeaseHeader = Annotated[
+    str | None,
+    Header(alias=LEASE_HEADER, max_length=200, description="The lease from POST /control"),
+]
+
+
+def require_lease(request: Request, lease: LeaseHeader = None) -> str:
+    """The holder's name; 409 unless ``X-Control-Lease`` is the lease in force."""
+    return daemon_of(request).control.check(lease).client
+
+
+Authorized = Depends(require_token)
+DaemonDep = Annotated[Daemon, Depends(daemon_of)]
+Controller = Annotated[str, Depends(require_lease)]
+
+
+def _state(active: ActiveSession) -> SessionStateOut:
+    return SessionStateOut(id=active.id, state=active.state)
+
+
+# -- the app ---------------------------------------------------------------------------------
+
+
+def create_app(daemon: Daemon, *, manage: bool = True) -> FastAPI:
+    """The API over ``daemon``; with ``manage`` the app's lifespan starts and stops it."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if manage:
+            await daemon.start()
+        try:
+            yield
+        finally:
+            if manage:
+                await daemon.stop()
+            app.state.executor.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(
+        title="mocapbench daemon",
+        version=daemon.version,
+        description="Sessions, live events and results of one mocapbench station.",
+        openapi_url=f"{PREFIX}/openapi.json",
+        docs_url=f"{PREFIX}/docs",
+        redoc_url=None,
+        lifespan=lifespan,
+    )
+    app.state.daemon = daemon
+    # scoring and matplotlib: one worker thread (pyplot is not thread-safe)
+    app.state.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="api-scoring")
+    app.state.scores = {}
+
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, exc: ApiError) -> JSONResponse:
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return JSONResponse({"detail": str(exc)}, status_code=exc.status, headers=headers)
+
+    @app.exception_handler(LeaseConflict)
+    async def lease_conflict(request: Request, exc: LeaseConflict) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = []
+        for error in exc.errors():
+            where = ".".join(str(p) for p in error.get("loc", ()))
+            problems.append(f"{where}: {error.get('msg', 'invalid')}")
+        return JSONResponse(
+            {"detail": "; ".join(problems) or "invalid request", "errors": jsonable(exc.errors())},
+            status_code=422,
+        )
+
+    app.include_router(api_router(), prefix=PREFIX)
+    try:  # the web page (helper J's mocapbench.daemon.web), when installed
+        web: Any = importlib.import_module("mocapbench.daemon.web")
+    except ModuleNotFoundError:
+        web = None
+    if web is not None:
+        app.include_router(web.web_router())
+    return app
+
+
+async def _in_executor(request: Request, work: Callable[[], T]) -> T:
+    loop = asyncio.get_running_loop()
+    return await loop.run_in_executor(request.app.state.executor, work)
+
+
+def api_router() -> APIRouter:
+    router = APIRouter()
+
+    # -- status (open) ---------------------------------------------------------------------
+
+    @router.get("/health", response_model=HealthOut, tags=["status"])
+    def health(daemon: DaemonDep) -> HealthOut:
+        """The daemon is up; the active session's id, if any."""
+        active = daemon.active
+        return HealthOut(
+            status="ok",
+            version=daemon.version,
+            session=active.id if active is not None and not active.finished else None,
+            station=daemon.settings.station.name,
+        )
+
+    @router.get("/sources", response_model=list[SourceOut], tags=["status"])
+    def sources(daemon: DaemonDep) -> list[dict[str, Any]]:
+        """The configured mocap source: connected, its skeleton, live stream health."""
+        return [jsonable(s) for s in daemon.sources()]
+
+    @router.get("/treadmill", response_model=TreadmillOut, tags=["status"])
+    def treadmill(daemon: DaemonDep) -> dict[str, Any]:
+        """The belt as last read back (the heartbeat reads it a few times a second)."""
+        return dict(jsonable(daemon.treadmill_status()))
+
+    @router.get("/protocols", response_model=list[ProtocolOut], tags=["protocols"])
+    def protocols(daemon: DaemonDep) -> list[dict[str, Any]]:
+        """The measuring protocols a session can run."""
+        out = []
+        for name in daemon.protocol_names():
+            try:
+                out.append(daemon.protocol(name).as_dict())
+            except ApiError as exc:
+                logger.warning("protocol %s not listed: %s", name, exc)
+        return out
+
+    @router.get("/protocols/{name}", response_model=ProtocolOut, tags=["protocols"])
+    def protocol(daemon: DaemonDep, name: Annotated[str, PathParam(max_length=200)]) -> Any:
+        return daemon.protocol(name).as_dict()
+
+    # -- control ---------------------------------------------------------------------------
+
+    @router.get("/control", response_model=ControlOut, tags=["control"])
+    def control_status(daemon: DaemonDep) -> ControlOut:
+        """Who controls the station now (None: nobody)."""
+        return ControlOut(controller=daemon.control.holder, expires_s=daemon.control.expires_s())
+
+    @router.post(
+        "/control",
+        response_model=LeaseOut,
+        dependencies=[Authorized],
+        responses=ERRORS,
+        tags=["control"],
+    )
+    def take_control(daemon: DaemonDep, body: ControlRequest) -> LeaseOut:
+        """Take control (409 while another client holds it and keeps renewing)."""
+        lease = daemon.control.acquire(body.client)
+        logger.info("control taken by %r", body.client)
+        return LeaseOut(lease=lease.id, client=lease.client, expires_s=daemon.control.duration_s)
+
+    @router.post(
+        "/control/renew",
+        response_model=LeaseOut,
+        dependencies=[Authorized],
+        responses=ERRORS,
+        tags=["control"],
+    )
+    def renew_control(daemon: DaemonDep, lease: LeaseHeader = None) -> LeaseOut:
+        """Keep control for another ``expires_s`` seconds."""
+        held = daemon.control.renew(lease)
+        return LeaseOut(lease=held.id, client=held.client, expires_s=daemon.control.duration_s)
+
+    @router.delete(
+        "/control",
+        status_code=204,
+        dependencies=[Authorized],
+        responses=ERRORS,
+        tags=["control"],
+    )
+    def release_control(daemon: DaemonDep, lease: LeaseHeader = None) -> Response:
+        daemon.control.release(lease)
+        return Response(status_code=204)
+
+    # -- sessions --------------------------------------------------------------------------
+
+    @router.post(
+        "/sessions",
+        status_code=201,
+        response_model=SessionStateOut,
+        dependencies=[Authorized],
+        responses=ERRORS,
+        tags=["sessions"],
+    )
+    def create_session(
+        daemon: DaemonDep, body: SessionCreate, controller: Controller
+    ) -> SessionStateOut:
+        """A new session (state idle) for the configured system (``system`` renames it) and
+        protocol; 409 while another session is active."""
+        try:
+            active = daemon.create_session(body.subject, body.operator, body.system, body.protocol)
+        except NotFound as exc:
+            raise ApiError(str(exc), 422) from None
+        return _state(active)
+
+    @router.get("/sessions", tags=["sessions"])
+    def list_sessions(
+        daemon: DaemonDep,
+        system: Filter = None,
+        subject: Filter = None,
+        state: Filter = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+    ) -> list[dict[str, Any]]:
+        """Session summaries, oldest first; ``since``/``until`` bound the creation time."""
+        rows = daemon.db.list_sessions(system=system, subject=subject, state=state)
+        low, high = _aware(since), _aware(until)
+        return [
+            jsonable(row)
+            for row in rows
+            if (low is None or row["created_at"] >= low)
+            and (high is None or row["created_at"] <= high)
+        ]
+
+    @router.get("/sessions/{session_id}", tags=["sessions"], responses={404: {}})
+    def session_detail(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
+        """Everything stored about the session, and ``live`` (the engine's progress) while
+        it runs."""
+        return dict(jsonable(daemon.session_detail(session_id)))
+
+    @router.get("/sessions/{session_id}/journal", tags=["sessions"], responses={404: {}})
+    def session_journal(daemon: DaemonDep, session_id: SessionId) -> list[dict[str, Any]]:
+        """Every state transition with its reason, in order."""
+        return list(jsonable(daemon.session_detail(session_id)["journal"]))
+
+    action = {"dependencies": [Authorized], "responses": ERRORS, "tags": ["session actions"]}
+
+    @router.post("/sessions/{session_id}/start", response_model=SessionStateOut, **action)
+    async def start_session(
+        daemon: DaemonDep, session_id: SessionId, controller: Controller
+    ) -> SessionStateOut:
+        """Begin the checks (stream, belt); the session then waits in ready for confirm."""
+        return _state(await daemon.start_session(session_id))
+
+    @router.post("/sessions/{session_id}/confirm", response_model=SessionStateOut, **action)
+    def confirm_session(
+        daemon: DaemonDep, session_id: SessionId, controller: Controller
+    ) -> SessionStateOut:
+        """The subject is on the belt and secured: the stages begin (the belt starts)."""
+        logger.info("session %d: confirmed by %r", session_id, controller)
+        return _state(daemon.confirm_session(session_id))
+
+    @router.post("/sessions/{session_id}/pause", response_model=SessionStateOut, **action)
+    def pause_session(
+        daemon: DaemonDep, session_id: SessionId, controller: Controller
+    ) -> SessionStateOut:
+        """Ramp the belt down and wait; the interrupted stage is repeated on resume."""
+        return _state(daemon.pause_session(session_id))
+
+    @router.post("/sessions/{session_id}/resume", response_model=SessionStateOut, **action)
+    def resume_session(
+        daemon: DaemonDep, session_id: SessionId, controller: Controller
+    ) -> SessionStateOut:
+        return _state(daemon.resume_session(session_id))
+
+    @router.post("/sessions/{session_id}/abort", response_model=SessionStateOut, **action)
+    def abort_session(
+        daemon: DaemonDep,
+        session_id: SessionId,
+        body: AbortRequest | None = None,
+        lease: LeaseHeader = None,
+    ) -> SessionStateOut:
+        """Stop the belt at once and end the session. Needs the token, not the lease: any
+        authorised client can stop the belt."""
+        who = daemon.control.holder if lease is not None else None
+        reason = (body.reason if body is not None else None) or "no reason given"
+        text = f"operator abort ({who or 'API'}): {reason}"
+        return _state(daemon.abort_session(session_id, text))
+
+    # -- results ---------------------------------------------------------------------------
+
+    @router.get("/sessions/{session_id}/results", tags=["results"], responses={404: {}})
+    def session_results(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
+        """Measures per stage and side: the latest score set of each origin."""
+        daemon.session_detail(session_id)  # 404 when unknown
+        rows = daemon.db.results(session_id=session_id)
+        return dict(jsonable(rows[0]))
+
+    @router.get("/results/compare", tags=["results"], responses={409: {}, 404: {}})
+    async def compare(
+        request: Request,
+        daemon: DaemonDep,
+        sessions: Annotated[list[int], Query(min_length=2, max_length=20)],
+    ) -> dict[str, Any]:
+        """Ranking and selectivity of the sessions' systems (scored from their recordings)."""
+        systems = await _systems(request, daemon, sessions)
+        return dict(jsonable(await _in_executor(request, lambda: _document(systems, True))))
+
+    @router.get(
+        "/sessions/{session_id}/report",
+        tags=["results"],
+        response_class=Response,
+        responses={200: {"content": {"text/html": {}}}, 404: {}, 409: {}},
+    )
+    async def report(
+        request: Request,
+        daemon: DaemonDep,
+        session_id: SessionId,
+        compare: Annotated[list[int] | None, Query(max_length=20)] = None,
+    ) -> Response:
+        """The HTML report of the session (and of ``compare`` sessions beside it)."""
+        systems = await _systems(request, daemon, [session_id, *(compare or [])])
+
+        def render() -> str:
+            from mocapbench.daemon.report import render_report
+
+            return render_report(_document(systems, len(systems) > 1), systems)
+
+        html = await _in_executor(request, render)
+        name = f"mocapbench-session-{session_id:06d}.html"
+        return Response(
+            html,
+            media_type="text/html; charset=utf-8",
+            headers={"Content-Disposition": f'attachment; filename="{name}"'},
+        )
+
+    @router.get(
+        "/sessions/{session_id}/figures/{name}.svg",
+        tags=["results"],
+        response_class=Response,
+        responses={200: {"content": {"image/svg+xml": {}}}, 404: {}, 409: {}},
+    )
+    async def figure(
+        request: Request, daemon: DaemonDep, session_id: SessionId, name: str
+    ) -> Response:
+        """A figure of the session's scores: ``pca`` (cumulative explained variance, like the
+        paper's Fig. 1), ``entropy`` (Fig. 2), ``durations`` (step durations)."""
+        if name not in FIGURES:
+            raise NotFound(f"no figure {name!r} (figures: {', '.join(FIGURES)})")
+        systems = await _systems(request, daemon, [session_id])
+
+        def draw() -> str:
+            from mocapbench.daemon import report as figures
+
+            drawing = {
+                "pca": figures.explained_variance_figure,
+                "entropy": figures.entropy_figure,
+                "durations": figures.durations_figure,
+            }[name]
+            return drawing(systems)
+
+        svg = await _in_executor(request, draw)
+        return Response(svg, media_type="image/svg+xml")
+
+    # -- live events -----------------------------------------------------------------------
+
+    @router.websocket("/events")
+    async def events(websocket: WebSocket, kinds: str | None = None) -> None:
+        """Live events as JSON text messages (``kinds``: a comma-separated filter)."""
+        daemon: Daemon = websocket.app.state.daemon
+        await websocket.accept()
+        subscription = daemon.bus.subscribe(_kinds(kinds))
+
+        async def drain_client() -> None:  # notices a client that went away
+            while True:
+                await websocket.receive_text()
+
+        reader = asyncio.create_task(drain_client())
+        try:
+            while True:
+                getter = asyncio.ensure_future(subscription.next())
+                done, _ = await asyncio.wait({getter, reader}, return_when=asyncio.FIRST_COMPLETED)
+                if reader in done:
+                    getter.cancel()
+                    return
+                message = getter.result()
+                if message is None:
+                    await websocket.close(code=1001)  # the daemon is stopping
+                    return
+                await websocket.send_text(json.dumps(message))
+        except (WebSocketDisconnect, RuntimeError):
+            return
+        finally:
+            reader.cancel()
+            daemon.bus.unsubscribe(subscription)
+
+    @router.get(
+        "/events/stream",
+        tags=["events"],
+        response_class=StreamingResponse,
+        responses={200: {"content": {"text/event-stream": {}}}},
+    )
+    async def event_stream(
+        request: Request,
+        daemon: DaemonDep,
+        kinds: Annotated[str | None, Query(max_length=200, pattern=PLAIN)] = None,
+    ) -> StreamingResponse:
+        """The live events as server-sent events (``event: <kind>``, ``data: <message>``)."""
+        subscription = daemon.bus.subscribe(_kinds(kinds))
+
+        async def stream() -> AsyncIterator[str]:
+            try:
+                yield ": mocapbench events\n\n"
+                while True:
+                    try:
+                        message = await asyncio.wait_for(subscription.next(), SSE_KEEPALIVE_S)
+                    except TimeoutError:
+                        yield ": keep-alive\n\n"
+                        continue
+                    if message is None:
+                        return
+                    yield f"event: {message['kind']}\ndata: {json.dumps(message)}\n\n"
+            finally:
+                daemon.bus.unsubscribe(subscription)
+
+        return StreamingResponse(
+            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+        )
+
+    return router
+
+
+def _kinds(text: str | None) -> list[str]:
+    if not text:
+        return []
+    wanted = [k.strip() for k in text.split(",") if k.strip()]
+    unknown = [k for k in wanted if k not in KINDS]
+    if unknown:
+        raise ApiError(f"unknown event kind(s) {', '.join(unknown)} (kinds: {', '.join(KINDS)})")
+    return wanted
+
+
+def _aware(value: datetime | None) -> datetime | None:
+    if value is None or value.tzinfo is not None:
+        return value
+    return value.replace(tzinfo=UTC)
+
+
+def _document(systems: dict[str, Any], compare: bool) -> dict[str, Any]:
+    from mocapbench.daemon.results import score_document
+    from mocapbench.scoring.pipeline import compare_systems
+
+    comparison = compare_systems(systems) if compare and len(systems) > 1 else None
+    return score_document(systems, comparison)
+
+
+async def _systems(request: Request, daemon: Daemon, session_ids: list[int]) -> dict[str, Any]:
+    """The sessions' pooled scores from their recordings, by system label (cached while the
+    session's score sets do not change)."""
+    systems: dict[str, Any] = {}
+    for session_id in session_ids:
+        detail = daemon.session_detail(session_id)  # 404 when unknown
+        if detail["active"]:
+            raise ApiError(f"session {session_id} is still running", 409)
+        label = str(detail["system"])
+        if label in systems:
+            label = f"{label} (session {session_id})"
+        systems[label] = await _pooled(request, daemon, session_id, detail)
+    return systems
+
+
+async def _pooled(request: Request, daemon: Daemon, session_id: int, detail: dict[str, Any]) -> Any:
+    cache: dict[int, tuple[Any, Any]] = request.app.state.scores
+    key = (detail["state"], len(detail["score_sets"]))
+    hit = cache.get(session_id)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+
+    def score() -> Any:
+        from mocapbench.daemon.salvage import latest_parameters, score_session
+
+        _, _, pooled, _ = score_session(daemon.db, session_id, latest_parameters(detail))
+        return pooled
+
+    try:
+        pooled = await _in_executor(request, score)
+    except MocapbenchError as exc:
+        raise ApiError(f"session {session_id} cannot be scored: {exc}", 409) from None
+    cache[session_id] = (key, pooled)
+    return pooled

@@ -1,0 +1,199 @@
+"""Shared helpers of the daemon/API tests: an emulated station as a process of its own
+(``mocapbench emulate station``), a lab profile that reaches it, ``mocapbench serve`` as a
+subprocess on a free loopback port, and a look at the belt over its own protocol."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from mocapbench.daemon.emulated import free_port
+
+TIME_SCALE = 4.0
+CLI = [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()"]
+START_TIMEOUT_S = 60.0
+
+
+@dataclass
+class Station:
+    source: dict[str, Any]
+    treadmill: dict[str, Any]
+    system: dict[str, Any]
+    proc: subprocess.Popen[bytes]
+
+
+@contextlib.contextmanager
+def emulated_station(
+    system: str = "optitrack", belt: str = "modbus-tcp", time_scale: float = TIME_SCALE
+) -> Iterator[Station]:
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "emulate",
+            "station",
+            "--system",
+            system,
+            "--belt",
+            belt,
+            "--time-scale",
+            str(time_scale),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if not line:
+            err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+            raise AssertionError(f"emulate station did not start: {err}")
+        ready = json.loads(line)
+        yield Station(ready["source"], ready["treadmill"], ready["system"], proc)
+    finally:
+        stop_process(proc)
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
+    return json.dumps(value)  # JSON scalars and strings are valid TOML
+
+
+def lab_profile(
+    tmp_path: Path,
+    station: Station | None,
+    *,
+    source: dict[str, Any] | None = None,
+    url: str | None = None,
+    extra_session: str = "",
+) -> Path:
+    """A lab TOML reaching ``station`` (or ``source``), data and SQLite under ``tmp_path``."""
+    src = source or (station.source if station else {"name": "natnet", "options": {}})
+    treadmill = station.treadmill if station else {"driver": "sim", "connection": {}}
+    system = station.system if station else {"name": "OptiTrack", "frame_rate_hz": 120.0}
+    database = url or f"sqlite:///{tmp_path / 'lab.db'}"
+    lines = [
+        f"data_dir = {_toml(str(tmp_path / 'data'))}",
+        'log_level = "INFO"',
+        "[storage]",
+        f"url = {_toml(database)}",
+        "[system]",
+        *(f"{k} = {_toml(v)}" for k, v in system.items() if v is not None),
+        "[source]",
+        f"name = {_toml(src['name'])}",
+        f"options = {_toml(src.get('options', {}))}",
+        "[treadmill]",
+        f"driver = {_toml(treadmill['driver'])}",
+        *([f"profile = {_toml(treadmill['profile'])}"] if treadmill.get("profile") else []),
+        f"connection = {_toml(treadmill.get('connection', {}))}",
+        "[session]",
+        'protocol = "short"',
+        f"time_scale = {TIME_SCALE}",
+        "rate_tolerance = 0.25  # a loaded shared machine; the 5 % check is tested in protocol/",
+        extra_session,
+    ]
+    path = tmp_path / "lab.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+@dataclass
+class DaemonProcess:
+    url: str
+    token: str
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+    @property
+    def auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"}
+
+    def stderr(self) -> str:
+        return self.log.read_text(encoding="utf-8", errors="replace")
+
+
+@contextlib.contextmanager
+def daemon_process(
+    lab: Path, tmp_path: Path, *args: str, env: dict[str, str] | None = None
+) -> Iterator[DaemonProcess]:
+    """``mocapbench --config LAB serve --port P`` until /health answers."""
+    port = free_port()
+    log = tmp_path / f"serve-{port}.log"
+    with log.open("wb") as stream:
+        proc = subprocess.Popen(
+            [*CLI, "--config", str(lab), "serve", "--port", str(port), *args],
+            stdout=stream,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **(env or {}), "COLUMNS": "200"},
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(f"serve ended ({proc.returncode}): {log.read_text()}")
+            try:
+                if httpx.get(f"{url}/api/v1/health", timeout=2.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise AssertionError(f"serve did not answer: {log.read_text()}")
+            time.sleep(0.1)
+        token = (tmp_path / "data" / "api-token").read_text().strip()
+        yield DaemonProcess(url, token, proc, log)
+    finally:
+        stop_process(proc, 20.0)
+
+
+def belt_status(treadmill: dict[str, Any]) -> Any:
+    """The emulated drive's state, read over its own protocol (a driver of our own, read-only:
+    it never sends a run command)."""
+    import asyncio
+
+    from mocapbench.adapters.treadmill.registry import load_profile, open_treadmill
+
+    async def read() -> Any:
+        driver = open_treadmill(
+            treadmill["driver"], load_profile(treadmill["profile"]), **treadmill["connection"]
+        )
+        await driver.connect()
+        try:
+            return await driver.status()
+        finally:
+            await driver.close()
+
+    return asyncio.run(read())
+
+
+def wait_for(predicate: Any, timeout_s: float, what: str, period_s: float = 0.1) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(period_s)
