@@ -380,7 +380,7 @@ def api_router() -> APIRouter:
         """Every state transition with its reason, in order."""
         return list(jsonable(daemon.session_detail(session_id)["journal"]))
 
-    action = {"dependencies": [Authorized], "responses": ERRORS, "tags": ["session actions"]}
+    action: dict[str, Any] = {"dependencies": [Authorized], "responses": ERRORS, "tags": ["session actions"]}
 
     @router.post("/sessions/{session_id}/start", response_model=SessionStateOut, **action)
     async def start_session(

@@ -47,7 +47,7 @@ class HubSourceView(MocapSource):
         self._attached = False
 
     # the base class assigns these in __init__; a view reads them from the hub's source
-    @property  # type: ignore[override]
+    @property
     def skeleton(self) -> Skeleton | None:
         source = self._hub.source
         return source.skeleton if source is not None else None
@@ -56,7 +56,7 @@ class HubSourceView(MocapSource):
     def skeleton(self, value: Skeleton | None) -> None:
         pass
 
-    @property  # type: ignore[override]
+    @property
     def health(self) -> StreamHealth:
         source = self._hub.source
         return source.health if source is not None else self._fallback_health
@@ -65,7 +65,7 @@ class HubSourceView(MocapSource):
     def health(self, value: StreamHealth) -> None:
         pass
 
-    @property  # type: ignore[override]
+    @property
     def rate_hz(self) -> float | None:
         source = self._hub.source
         return source.rate_hz if source is not None else None
@@ -74,7 +74,7 @@ class HubSourceView(MocapSource):
     def rate_hz(self, value: float | None) -> None:
         pass
 
-    @property  # type: ignore[override]
+    @property
     def datagram_tap(self) -> DatagramTap | None:
         return self._hub.datagram_tap
 
