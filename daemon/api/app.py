@@ -30,6 +30,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
 
 from mocapbench.motion import MocapbenchError
 
@@ -143,16 +144,16 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 bearer = HTTPBearer(auto_error=False, description="The token in <data_dir>/api-token")
 
 
-def daemon_of(request: Request) -> Daemon:
+async def daemon_of(request: Request) -> Daemon:
     daemon: Daemon = request.app.state.daemon
     return daemon
 
 
-def require_token(
+async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> None:
-    daemon = daemon_of(request)
+    daemon = await daemon_of(request)
     if credentials is None:
         raise ApiError("this endpoint needs 'Authorization: Bearer <token>'", 401)
     if daemon.token is None or not token_matches(daemon.token, credentials.credentials):
@@ -165,9 +166,9 @@ LeaseHeader = Annotated[
 ]
 
 
-def require_lease(request: Request, lease: LeaseHeader = None) -> str:
+async def require_lease(request: Request, lease: LeaseHeader = None) -> str:
     """The holder's name; 409 unless ``X-Control-Lease`` is the lease in force."""
-    return daemon_of(request).control.check(lease).client
+    return (await daemon_of(request)).control.check(lease).client
 
 
 Authorized = Depends(require_token)
@@ -251,7 +252,7 @@ def api_router() -> APIRouter:
     # -- status (open) ---------------------------------------------------------------------
 
     @router.get("/health", response_model=HealthOut, tags=["status"])
-    def health(daemon: DaemonDep) -> HealthOut:
+    async def health(daemon: DaemonDep) -> HealthOut:
         """The daemon is up; the active session's id, if any."""
         active = daemon.active
         return HealthOut(
@@ -262,12 +263,12 @@ def api_router() -> APIRouter:
         )
 
     @router.get("/sources", response_model=list[SourceOut], tags=["status"])
-    def sources(daemon: DaemonDep) -> list[dict[str, Any]]:
+    async def sources(daemon: DaemonDep) -> list[dict[str, Any]]:
         """The configured mocap source: connected, its skeleton, live stream health."""
         return [jsonable(s) for s in daemon.sources()]
 
     @router.get("/treadmill", response_model=TreadmillOut, tags=["status"])
-    def treadmill(daemon: DaemonDep) -> dict[str, Any]:
+    async def treadmill(daemon: DaemonDep) -> dict[str, Any]:
         """The belt as last read back (the heartbeat reads it a few times a second)."""
         return dict(jsonable(daemon.treadmill_status()))
 
@@ -289,7 +290,7 @@ def api_router() -> APIRouter:
     # -- control ---------------------------------------------------------------------------
 
     @router.get("/control", response_model=ControlOut, tags=["control"])
-    def control_status(daemon: DaemonDep) -> ControlOut:
+    async def control_status(daemon: DaemonDep) -> ControlOut:
         """Who controls the station now (None: nobody)."""
         return ControlOut(controller=daemon.control.holder, expires_s=daemon.control.expires_s())
 
@@ -300,7 +301,7 @@ def api_router() -> APIRouter:
         responses=ERRORS,
         tags=["control"],
     )
-    def take_control(daemon: DaemonDep, body: ControlRequest) -> LeaseOut:
+    async def take_control(daemon: DaemonDep, body: ControlRequest) -> LeaseOut:
         """Take control (409 while another client holds it and keeps renewing)."""
         lease = daemon.control.acquire(body.client)
         logger.info("control taken by %r", body.client)
@@ -313,7 +314,7 @@ def api_router() -> APIRouter:
         responses=ERRORS,
         tags=["control"],
     )
-    def renew_control(daemon: DaemonDep, lease: LeaseHeader = None) -> LeaseOut:
+    async def renew_control(daemon: DaemonDep, lease: LeaseHeader = None) -> LeaseOut:
         """Keep control for another ``expires_s`` seconds."""
         held = daemon.control.renew(lease)
         return LeaseOut(lease=held.id, client=held.client, expires_s=daemon.control.duration_s)
@@ -325,7 +326,7 @@ def api_router() -> APIRouter:
         responses=ERRORS,
         tags=["control"],
     )
-    def release_control(daemon: DaemonDep, lease: LeaseHeader = None) -> Response:
+    async def release_control(daemon: DaemonDep, lease: LeaseHeader = None) -> Response:
         daemon.control.release(lease)
         return Response(status_code=204)
 
@@ -339,7 +340,7 @@ def api_router() -> APIRouter:
         responses=ERRORS,
         tags=["sessions"],
     )
-    def create_session(
+    async def create_session(
         daemon: DaemonDep, body: SessionCreate, controller: Controller
     ) -> SessionStateOut:
         """A new session (state idle) for the configured system (``system`` renames it) and
@@ -370,17 +371,21 @@ def api_router() -> APIRouter:
         ]
 
     @router.get("/sessions/{session_id}", tags=["sessions"], responses={404: {}})
-    def session_detail(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
+    async def session_detail(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
         """Everything stored about the session, and ``live`` (the engine's progress) while
         it runs."""
-        return dict(jsonable(daemon.session_detail(session_id)))
+        return dict(jsonable(await _detail(daemon, session_id)))
 
     @router.get("/sessions/{session_id}/journal", tags=["sessions"], responses={404: {}})
     def session_journal(daemon: DaemonDep, session_id: SessionId) -> list[dict[str, Any]]:
         """Every state transition with its reason, in order."""
-        return list(jsonable(daemon.session_detail(session_id)["journal"]))
+        return list(jsonable(daemon.stored_detail(session_id)["journal"]))
 
-    action: dict[str, Any] = {"dependencies": [Authorized], "responses": ERRORS, "tags": ["session actions"]}
+    action: dict[str, Any] = {
+        "dependencies": [Authorized],
+        "responses": ERRORS,
+        "tags": ["session actions"],
+    }
 
     @router.post("/sessions/{session_id}/start", response_model=SessionStateOut, **action)
     async def start_session(
@@ -390,7 +395,7 @@ def api_router() -> APIRouter:
         return _state(await daemon.start_session(session_id))
 
     @router.post("/sessions/{session_id}/confirm", response_model=SessionStateOut, **action)
-    def confirm_session(
+    async def confirm_session(
         daemon: DaemonDep, session_id: SessionId, controller: Controller
     ) -> SessionStateOut:
         """The subject is on the belt and secured: the stages begin (the belt starts)."""
@@ -398,20 +403,20 @@ def api_router() -> APIRouter:
         return _state(daemon.confirm_session(session_id))
 
     @router.post("/sessions/{session_id}/pause", response_model=SessionStateOut, **action)
-    def pause_session(
+    async def pause_session(
         daemon: DaemonDep, session_id: SessionId, controller: Controller
     ) -> SessionStateOut:
         """Ramp the belt down and wait; the interrupted stage is repeated on resume."""
         return _state(daemon.pause_session(session_id))
 
     @router.post("/sessions/{session_id}/resume", response_model=SessionStateOut, **action)
-    def resume_session(
+    async def resume_session(
         daemon: DaemonDep, session_id: SessionId, controller: Controller
     ) -> SessionStateOut:
         return _state(daemon.resume_session(session_id))
 
     @router.post("/sessions/{session_id}/abort", response_model=SessionStateOut, **action)
-    def abort_session(
+    async def abort_session(
         daemon: DaemonDep,
         session_id: SessionId,
         body: AbortRequest | None = None,
@@ -429,7 +434,7 @@ def api_router() -> APIRouter:
     @router.get("/sessions/{session_id}/results", tags=["results"], responses={404: {}})
     def session_results(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
         """Measures per stage and side: the latest score set of each origin."""
-        daemon.session_detail(session_id)  # 404 when unknown
+        daemon.stored_detail(session_id)  # 404 when unknown
         rows = daemon.db.results(session_id=session_id)
         return dict(jsonable(rows[0]))
 
@@ -567,6 +572,13 @@ def api_router() -> APIRouter:
     return router
 
 
+async def _detail(daemon: Daemon, session_id: int) -> dict[str, Any]:
+    """The stored detail read in a worker thread (the loop runs the session), then the live
+    part on the loop."""
+    detail = await run_in_threadpool(daemon.stored_detail, session_id)
+    return daemon.with_live(detail)
+
+
 def _kinds(text: str | None) -> list[str]:
     if not text:
         return []
@@ -596,7 +608,7 @@ async def _systems(request: Request, daemon: Daemon, session_ids: list[int]) -> 
     session's score sets do not change)."""
     systems: dict[str, Any] = {}
     for session_id in session_ids:
-        detail = daemon.session_detail(session_id)  # 404 when unknown
+        detail = await _detail(daemon, session_id)  # 404 when unknown
         if detail["active"]:
             raise ApiError(f"session {session_id} is still running", 409)
         label = str(detail["system"])

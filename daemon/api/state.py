@@ -311,20 +311,29 @@ class Daemon:
 
     # -- sessions -------------------------------------------------------------------------
 
-    def session_detail(self, session_id: int) -> dict[str, Any]:
+    def stored_detail(self, session_id: int) -> dict[str, Any]:
+        """The session as stored (storage.session_detail); reads the database only, so it may
+        run in a worker thread."""
         try:
-            detail = self.db.session_detail(session_id)
+            return self.db.session_detail(session_id)
         except StorageError as exc:
             if str(exc) == f"no session {session_id}":
                 raise NotFound(str(exc)) from None
             raise Unavailable(f"database: {exc}") from None
+
+    def with_live(self, detail: dict[str, Any]) -> dict[str, Any]:
+        """``active`` and ``live`` (the engine's progress while it runs); on the loop."""
         active = self.active
+        mine = active is not None and active.id == detail["id"] and not active.finished
         live = None
-        if active is not None and active.id == session_id and not active.finished:
-            live = active.engine.progress() if active.engine is not None else None
-        detail["active"] = bool(active is not None and active.id == session_id)
+        if mine and active is not None and active.engine is not None:
+            live = active.engine.progress()
+        detail["active"] = mine
         detail["live"] = live
         return detail
+
+    def session_detail(self, session_id: int) -> dict[str, Any]:
+        return self.with_live(self.stored_detail(session_id))
 
     def _require_active(self, session_id: int) -> ActiveSession:
         active = self.active

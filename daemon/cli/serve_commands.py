@@ -43,6 +43,9 @@ def serve(
             help="Allow a non-loopback --host (needs an existing token file; put TLS in front).",
         ),
     ] = False,
+    lease_s: Annotated[
+        float, typer.Option("--lease-s", help="Seconds a control lease lasts without renewal.")
+    ] = 10.0,
     create_token: Annotated[
         bool,
         typer.Option("--create-token", help="Only create the API token file (if missing), exit."),
@@ -60,6 +63,8 @@ def serve(
         else:
             err_console.print(f"API token file {path} exists; left as it is")
         return
+    if not lease_s > 0:
+        raise MocapbenchError("--lease-s must be positive")
     if not 0 < port < 65536:
         raise MocapbenchError(f"--port {port} is not a TCP port")
     if is_loopback(host):
@@ -75,7 +80,7 @@ def serve(
         token = read_token(path)  # never generated for a remote bind: refuse without one
     db = open_database(settings)
     try:
-        asyncio.run(_serve(settings, db, token, host, port))
+        asyncio.run(_serve(settings, db, token, host, port, lease_s))
     finally:
         db.close()
 
@@ -87,12 +92,12 @@ def _announce(path: Path, token: str) -> None:
     )
 
 
-async def _serve(settings: Any, db: Any, token: str, host: str, port: int) -> None:
+async def _serve(settings: Any, db: Any, token: str, host: str, port: int, lease_s: float) -> None:
     import uvicorn
 
     from mocapbench.daemon.api import Daemon, create_app
 
-    daemon = Daemon(settings, db, token=token)
+    daemon = Daemon(settings, db, token=token, lease_s=lease_s)
     config = uvicorn.Config(
         create_app(daemon),
         host=host,
