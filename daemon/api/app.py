@@ -132,6 +132,7 @@ class TreadmillOut(BaseModel):
 
 
 SessionId = Annotated[int, PathParam(ge=1, le=MAX_SESSION_ID, description="Session id")]
+SessionRef = Annotated[int, Field(ge=1, le=MAX_SESSION_ID)]
 Filter = Annotated[str | None, Query(min_length=1, max_length=200, pattern=PLAIN)]
 ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"description": "No bearer token"},
@@ -442,7 +443,7 @@ def api_router() -> APIRouter:
     async def compare(
         request: Request,
         daemon: DaemonDep,
-        sessions: Annotated[list[int], Query(min_length=2, max_length=20)],
+        sessions: Annotated[list[SessionRef], Query(min_length=2, max_length=20)],
     ) -> dict[str, Any]:
         """Ranking and selectivity of the sessions' systems (scored from their recordings)."""
         systems = await _systems(request, daemon, sessions)
@@ -458,7 +459,7 @@ def api_router() -> APIRouter:
         request: Request,
         daemon: DaemonDep,
         session_id: SessionId,
-        compare: Annotated[list[int] | None, Query(max_length=20)] = None,
+        compare: Annotated[list[SessionRef] | None, Query(max_length=20)] = None,
     ) -> Response:
         """The HTML report of the session (and of ``compare`` sessions beside it)."""
         systems = await _systems(request, daemon, [session_id, *(compare or [])])
