@@ -1,0 +1,318 @@
+"""The daemon end to end: ``mocapbench serve`` as a process, an emulated station as another
+(``mocapbench emulate station``: NatNet server + Modbus TCP drive), driven over HTTP with httpx
+as the web page would: control, create, start, confirm, live events over the WebSocket and as
+server-sent events, results, figures and the report; an abort mid-stage and a SIGTERM of the
+daemon mid-session both leave the belt stopped (read back over Modbus) and the session aborted
+in the database."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+from api_testing import (
+    DaemonProcess,
+    belt_status,
+    daemon_process,
+    emulated_station,
+    lab_profile,
+    wait_for,
+)
+from websockets.sync.client import connect as ws_connect
+
+from mocapbench.adapters.capture.framefile import read_frame_file
+from mocapbench.daemon.recording import file_sha256
+from mocapbench.daemon.storage import Database
+
+SESSION_TIMEOUT_S = 180.0
+
+
+class Operator:
+    """The web page's side: holds the lease (renewed on every call) and the token."""
+
+    def __init__(self, daemon: DaemonProcess, name: str = "e2e operator") -> None:
+        self.http = httpx.Client(base_url=daemon.url, timeout=30.0)
+        self.auth = daemon.auth
+        response = self.http.post("/api/v1/control", json={"client": name}, headers=self.auth)
+        assert response.status_code == 200, response.text
+        self.headers = {**self.auth, "X-Control-Lease": response.json()["lease"]}
+
+    def post(self, path: str, **kwargs: Any) -> httpx.Response:
+        self.http.post("/api/v1/control/renew", headers=self.headers).raise_for_status()
+        return self.http.post(path, headers=self.headers, **kwargs)
+
+    def detail(self, session: int) -> dict[str, Any]:
+        response = self.http.get(f"/api/v1/sessions/{session}")
+        assert response.status_code == 200, response.text
+        return dict(response.json())
+
+    def create_and_start(self) -> int:
+        created = self.post("/api/v1/sessions", json={"subject": "S01", "operator": "e2e"})
+        assert created.status_code == 201, created.text
+        session = int(created.json()["id"])
+        started = self.post(f"/api/v1/sessions/{session}/start")
+        assert started.status_code == 200, started.text
+        return session
+
+    def wait_state(self, session: int, states: set[str], timeout_s: float) -> dict[str, Any]:
+        def reached() -> dict[str, Any] | None:
+            self.http.post("/api/v1/control/renew", headers=self.headers)
+            detail = self.detail(session)
+            ended = not detail["active"]
+            return detail if detail["state"] in states or ended else None
+
+        return dict(wait_for(reached, timeout_s, f"session {session} in {states}", 0.2))
+
+    def run_to_recording(self, session: int) -> dict[str, Any]:
+        ready = self.wait_state(session, {"ready"}, 60)
+        assert ready["state"] == "ready", ready["journal"][-1]
+        assert self.post(f"/api/v1/sessions/{session}/confirm").status_code == 200
+        return self.wait_state(session, {"recording"}, 60)
+
+
+class Listener(threading.Thread):
+    """Collects the live events until the session's ``finished`` event (WebSocket or SSE)."""
+
+    def __init__(self, url: str, sse: bool) -> None:
+        super().__init__(daemon=True)
+        self.url, self.sse = url, sse
+        self.messages: list[dict[str, Any]] = []
+        self.connected = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self._sse() if self.sse else self._websocket()
+        except BaseException as exc:  # handed to the test
+            self.error = exc
+
+    def _keep(self, message: dict[str, Any]) -> bool:
+        self.messages.append(message)
+        data = message.get("data") or {}
+        return not (message["kind"] == "session" and data.get("event") == "finished")
+
+    def _websocket(self) -> None:
+        with ws_connect(self.url.replace("http", "ws", 1) + "/api/v1/events") as ws:
+            self.connected.set()
+            while self._keep(json.loads(ws.recv(timeout=SESSION_TIMEOUT_S))):
+                pass
+
+    def _sse(self) -> None:
+        timeout = httpx.Timeout(30.0, read=SESSION_TIMEOUT_S)
+        with httpx.stream("GET", self.url + "/api/v1/events/stream", timeout=timeout) as stream:
+            assert stream.headers["content-type"].startswith("text/event-stream")
+            kind = None
+            for line in stream.iter_lines():
+                self.connected.set()
+                if line.startswith("event: "):
+                    kind = line[len("event: ") :]
+                elif line.startswith("data: "):
+                    message = json.loads(line[len("data: ") :])
+                    assert message["kind"] == kind
+                    if not self._keep(message):
+                        return
+
+    def of(self, kind: str) -> list[dict[str, Any]]:
+        return [m for m in self.messages if m["kind"] == kind]
+
+
+@contextlib.contextmanager
+def station_daemon(tmp_path: Path) -> Iterator[tuple[Any, DaemonProcess]]:
+    with emulated_station() as station:
+        lab = lab_profile(tmp_path, station)
+        with daemon_process(lab, tmp_path) as daemon:
+            # the hub holds the stream before any session: wait until it delivers
+            wait_for(
+                lambda: (httpx.get(daemon.url + "/api/v1/sources").json()[0]["health"] or {}).get(
+                    "frames"
+                ),
+                30,
+                "the stream",
+            )
+            yield station, daemon
+
+
+def test_a_whole_session_over_http_with_live_events(tmp_path: Path) -> None:
+    with station_daemon(tmp_path) as (_, daemon):
+        sources = httpx.get(daemon.url + "/api/v1/sources").json()
+        assert sources[0]["connected"] and sources[0]["skeleton"] is not None
+        parents = sources[0]["skeleton"]["parents"]
+        listeners = [Listener(daemon.url, sse=False), Listener(daemon.url, sse=True)]
+        for listener in listeners:
+            listener.start()
+            assert listener.connected.wait(10), "event stream did not open"
+        operator = Operator(daemon)
+        session = operator.create_and_start()
+        operator.run_to_recording(session)
+        live = operator.detail(session)["live"]
+        assert live["state"] in ("recording", "ramping", "settling")
+        assert live["health"]["nominal_rate_hz"] == 120.0
+        detail = operator.wait_state(session, {"done", "aborted"}, SESSION_TIMEOUT_S)
+        wait_for(lambda: not operator.detail(session)["active"], 60, "the scores")
+        for listener in listeners:
+            listener.join(30)
+            assert listener.error is None, listener.error
+        detail = operator.detail(session)
+        log = daemon.stderr()
+
+    assert detail["state"] == "done", (detail["journal"][-1], log[-3000:])
+    assert detail["live"] is None
+    journal = [(j["source"], j["target"]) for j in detail["journal"]]
+    assert journal[0] == ("idle", "checking") and journal[-1] == ("scoring", "done")
+    assert ("ready", "ramping") in journal and ("recording", "ramping") in journal
+    websocket = listeners[0]
+    for listener in listeners:
+        kinds = {m["kind"] for m in listener.messages}
+        assert {"transition", "progress", "step", "stage", "health", "session"} <= kinds
+        assert {m["session"] for m in listener.of("step")} == {session}
+        targets = [m["data"]["target"] for m in listener.of("transition")]
+        assert targets == [target for _, target in journal]  # every transition, in order
+        counted = [m for m in listener.of("step") if not m["data"]["warmup"]]
+        assert len(counted) >= 40  # 20 + 20 steps of the short protocol
+        assert [m["data"]["stage"] for m in listener.of("stage")] == [0, 1]
+        finished = listener.of("session")[-1]["data"]
+        assert finished["event"] == "finished" and finished["state"] == "done"
+        assert finished["scored"] is True
+    skeletons = websocket.of("skeleton")
+    assert len(skeletons) > 50  # decimated to ~30 Hz over a session of several seconds
+    assert all(len(m["data"]["joints"]) == len(parents) for m in skeletons[:20])
+    assert skeletons[0]["data"]["parents"] == parents
+    seconds = (
+        time.mktime(time.strptime(skeletons[-1]["at"][:19], "%Y-%m-%dT%H:%M:%S"))
+        - time.mktime(time.strptime(skeletons[0]["at"][:19], "%Y-%m-%dT%H:%M:%S"))
+    ) or 1.0
+    assert len(skeletons) / seconds < 45  # decimated, not every frame (480 frames/s)
+
+    # results, the figures, the report, a comparison: after the daemon stopped, from the files
+    with station_daemon(tmp_path) as (_, daemon):
+        http = httpx.Client(base_url=daemon.url, timeout=120.0)
+        results = http.get(f"/api/v1/sessions/{session}/results").json()
+        scores = results["score_sets"][0]["scores"]
+        pooled = {(s["measure"], s["side"]): s["value"] for s in scores if s["stage_id"] is None}
+        assert 0.3 < pooled[("pca_efficiency", "mean")] <= 1.0
+        assert {s["stage_index"] for s in scores if s["stage_id"] is not None} == {0, 1}
+        for name in ("pca", "entropy", "durations"):
+            figure = http.get(f"/api/v1/sessions/{session}/figures/{name}.svg")
+            assert figure.status_code == 200
+            assert figure.headers["content-type"] == "image/svg+xml"
+            assert figure.text.startswith("<svg")
+        report = http.get(f"/api/v1/sessions/{session}/report")
+        assert report.status_code == 200 and report.headers["content-type"].startswith("text/html")
+        assert "attachment" in report.headers["content-disposition"]
+        assert "OptiTrack" in report.text and "<svg" in report.text
+        compare = http.get("/api/v1/results/compare", params={"sessions": [session, session]})
+        assert compare.status_code == 200, compare.text
+        assert set(compare.json()["ranking"]) and len(compare.json()["systems"]) == 2
+
+
+def _belt_stopped(treadmill: dict[str, Any]) -> bool:
+    status = belt_status(treadmill)
+    return status.state.value == "stopped" and status.actual_kmh == 0.0
+
+
+def test_abort_mid_stage_stops_the_belt(tmp_path: Path) -> None:
+    with station_daemon(tmp_path) as (station, daemon):
+        operator = Operator(daemon)
+        session = operator.create_and_start()
+        recording = operator.run_to_recording(session)
+        assert recording["state"] == "recording"
+        assert belt_status(station.treadmill).state.value == "running"
+        # any authorised client may abort, lease or not
+        aborted = operator.http.post(
+            f"/api/v1/sessions/{session}/abort",
+            json={"reason": "subject stumbled"},
+            headers=daemon.auth,
+        )
+        assert aborted.status_code == 200, aborted.text
+        detail = operator.wait_state(session, {"aborted"}, 30)
+        wait_for(lambda: _belt_stopped(station.treadmill), 10, "the belt to stop")
+        treadmill = httpx.get(daemon.url + "/api/v1/treadmill").json()
+        assert treadmill["connected"] and treadmill["latched"] is None
+    assert detail["state"] == "aborted"
+    assert "subject stumbled" in detail["journal"][-1]["reason"]
+    assert detail["journal"][-1]["source"] in ("recording", "ramping", "settling")
+
+
+def test_sigterm_mid_session_aborts_it_with_the_belt_stopped(tmp_path: Path) -> None:
+    with station_daemon(tmp_path) as (station, daemon):
+        operator = Operator(daemon)
+        session = operator.create_and_start()
+        operator.run_to_recording(session)
+        assert belt_status(station.treadmill).state.value == "running"
+        daemon.proc.send_signal(signal.SIGTERM)
+        code = daemon.proc.wait(30)
+        # the daemon stopped the belt itself before exiting (not the drive's watchdog)
+        assert _belt_stopped(station.treadmill)
+        log = daemon.stderr()
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log
+    db = Database.from_url(f"sqlite:///{tmp_path / 'lab.db'}")
+    detail = db.session_detail(session)
+    db.close()
+    assert detail["state"] == "aborted"
+    assert detail["journal"][-1]["reason"] == "daemon stopped (SIGTERM)"
+    assert detail["ended_at"] is not None
+    mcf = next(r for r in detail["recordings"] if r["format"] == "mcf")
+    assert file_sha256(Path(mcf["path"])) == mcf["sha256"]  # closed and checksummed
+    assert not read_frame_file(Path(mcf["path"])).truncated
+
+
+def test_two_clients_racing_for_control(tmp_path: Path) -> None:
+    lab = lab_profile(tmp_path, None)
+    with daemon_process(lab, tmp_path, "--lease-s", "1.5") as daemon:
+        barrier = threading.Barrier(8)
+        answers: dict[str, httpx.Response] = {}
+
+        def claim(name: str) -> None:
+            with httpx.Client(base_url=daemon.url, timeout=30) as http:
+                barrier.wait()
+                answers[name] = http.post(
+                    "/api/v1/control", json={"client": name}, headers=daemon.auth
+                )
+
+        threads = [threading.Thread(target=claim, args=(f"client-{i}",)) for i in range(8)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(30)
+        codes = sorted(r.status_code for r in answers.values())
+        assert codes == [200] + [409] * 7
+        winner = next(name for name, r in answers.items() if r.status_code == 200)
+        lease = {**daemon.auth, "X-Control-Lease": answers[winner].json()["lease"]}
+        loser = next(name for name in answers if name != winner)
+        assert winner in answers[loser].json()["detail"]
+        http = httpx.Client(base_url=daemon.url, timeout=30)
+        # the winner's lease works; the loser's token alone does not
+        created = http.post(
+            "/api/v1/sessions", json={"subject": "S1", "operator": "w"}, headers=lease
+        )
+        assert created.status_code == 201, created.text
+        session = created.json()["id"]
+        refused = http.post(f"/api/v1/sessions/{session}/start", headers=daemon.auth)
+        assert refused.status_code == 409
+        assert http.get("/api/v1/treadmill").json()["controller"] == winner
+        # the winner stops renewing: after expiry the loser takes control
+        taken = wait_for(
+            lambda: (
+                r
+                if (
+                    r := http.post("/api/v1/control", json={"client": loser}, headers=daemon.auth)
+                ).status_code
+                == 200
+                else None
+            ),
+            10,
+            "the lease to lapse",
+            0.25,
+        )
+        assert taken.json()["client"] == loser
+        assert http.post("/api/v1/control/renew", headers=lease).status_code == 409
+        abort = http.post(f"/api/v1/sessions/{session}/abort", headers=daemon.auth)
+        assert abort.status_code == 200 and abort.json()["state"] == "aborted"
