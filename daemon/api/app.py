@@ -9,6 +9,7 @@ import asyncio
 import importlib
 import json
 import logging
+import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -47,6 +48,8 @@ PLAIN = r"^[^\x00-\x1f\x7f]*$"
 MAX_SESSION_ID = 2**31 - 1  # an INTEGER column
 FIGURES = ("pca", "entropy", "durations")
 SSE_KEEPALIVE_S = 15.0
+#: how old the stored part of GET /sessions/{id} may be (the live part is always current)
+DETAIL_TTL_S = 0.5
 T = TypeVar("T")
 
 # -- request and response bodies -------------------------------------------------------------
@@ -211,6 +214,8 @@ def create_app(daemon: Daemon, *, manage: bool = True) -> FastAPI:
     # scoring and matplotlib: one worker thread (pyplot is not thread-safe)
     app.state.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="api-scoring")
     app.state.scores = {}
+    app.state.details = {}
+    app.state.detail_locks = {}
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -371,11 +376,25 @@ def api_router() -> APIRouter:
             and (high is None or row["created_at"] <= high)
         ]
 
-    @router.get("/sessions/{session_id}", tags=["sessions"], responses={404: {}})
-    async def session_detail(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
+    @router.get(
+        "/sessions/{session_id}",
+        tags=["sessions"],
+        response_class=Response,
+        responses={200: {"content": {"application/json": {}}}, 404: {}},
+    )
+    async def session_detail(
+        request: Request, daemon: DaemonDep, session_id: SessionId
+    ) -> Response:
         """Everything stored about the session, and ``live`` (the engine's progress) while
-        it runs."""
-        return dict(jsonable(await _detail(daemon, session_id)))
+        it runs. The stored part is read at most every DETAIL_TTL_S per session, however many
+        clients poll (a session's own timing comes first); ``live`` is always current."""
+        stored = await _stored_json(request, daemon, session_id)
+        active = daemon.active
+        mine = active is not None and active.id == session_id and not active.finished
+        live = active.engine.progress() if mine and active and active.engine else None
+        tail = json.dumps({"active": mine, "live": jsonable(live)}, allow_nan=False)
+        body = stored[:-1] + b"," + tail[1:].encode() if stored != b"{}" else tail.encode()
+        return Response(body, media_type="application/json")
 
     @router.get("/sessions/{session_id}/journal", tags=["sessions"], responses={404: {}})
     def session_journal(daemon: DaemonDep, session_id: SessionId) -> list[dict[str, Any]]:
@@ -571,6 +590,39 @@ def api_router() -> APIRouter:
         )
 
     return router
+
+
+async def _stored_json(request: Request, daemon: Daemon, session_id: int) -> bytes:
+    """The stored detail as JSON bytes, cached DETAIL_TTL_S unless the daemon changed it since
+    (a transition, a stage, a session event); one read per session at a time."""
+    cache: dict[int, tuple[float, int, bytes]] = request.app.state.details
+    locks: dict[int, asyncio.Lock] = request.app.state.detail_locks
+
+    def fresh() -> bytes | None:
+        hit = cache.get(session_id)
+        if hit is None or hit[1] != daemon.bus.revision:
+            return None
+        return hit[2] if time.monotonic() - hit[0] < DETAIL_TTL_S else None
+
+    body = fresh()
+    if body is not None:
+        return body
+    lock = locks.setdefault(session_id, asyncio.Lock())
+    async with lock:
+        body = fresh()
+        if body is not None:
+            return body
+        revision = daemon.bus.revision
+
+        def read() -> bytes:
+            detail = daemon.stored_detail(session_id)
+            return json.dumps(jsonable(detail), allow_nan=False).encode()
+
+        body = await run_in_threadpool(read)
+        if len(cache) > 64:
+            cache.clear()
+        cache[session_id] = (time.monotonic(), revision, body)
+        return body
 
 
 async def _detail(daemon: Daemon, session_id: int) -> dict[str, Any]:

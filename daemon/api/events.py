@@ -29,6 +29,7 @@ logger = logging.getLogger(__name__)
 
 KINDS = ("transition", "progress", "step", "health", "quality", "stage", "skeleton", "session")
 CLIENT_QUEUE = 256
+STORED_KINDS = frozenset({"transition", "stage", "session"})
 
 
 def jsonable(value: Any) -> Any:
@@ -79,6 +80,8 @@ class EventBus:
     queue_size: int = CLIENT_QUEUE
     published: int = 0
     dropped: int = 0
+    #: counts the events that change what is stored (transitions, stages, sessions)
+    revision: int = 0
     _subscriptions: set[Subscription] = field(default_factory=set)
     _closed: bool = False
 
@@ -102,6 +105,8 @@ class EventBus:
         self._subscriptions.discard(subscription)
 
     def publish(self, kind: str, data: Any, session: int | None = None) -> None:
+        if kind in STORED_KINDS:
+            self.revision += 1
         if self._closed:
             return
         message = {
