@@ -36,7 +36,9 @@ from mocapbench.adapters.mocap.vicon.tracker_client import ViconTrackerSource
 from mocapbench.motion import Frame
 from mocapbench.motion.walker import skeleton_template, stream_frames
 
-RATE = 100.0
+# 50 Hz x 4 = 200 frames/s: within what every emulator + client pair manages in one process
+# on a loaded machine (DTrack and Vicon Tracker top out near 400 frames/s there)
+RATE = 50.0
 K = 4.0
 SESSION_S = 2.0
 N = round(SESSION_S * RATE)  # frames in 2 s of session time
@@ -226,11 +228,11 @@ def test_at_time_scale_one_the_pace_is_the_nominal_rate() -> None:
     async def main() -> list[Frame]:
         async with dtrack(1.0) as harness:
             await take(harness.source, 2)
-            return await take(harness.source, 51)
+            return await take(harness.source, 26)
 
     frames = run(main())
     wall_s = (frames[-1].host_time_ns - frames[0].host_time_ns) * 1e-9
-    assert wall_s > 0.4  # 50 periods of 10 ms; a time-scaled stream would be far quicker
+    assert wall_s > 0.4  # 25 periods of 20 ms; a time-scaled stream would be far quicker
 
 
 @pytest.mark.parametrize(
