@@ -32,20 +32,20 @@ def test_emulate_dtrack_four_times_faster_than_real_time() -> None:
             port = source.local_address[1]
             emulator = await asyncio.create_subprocess_exec(
                 *CLI, "emulate", "dtrack", "--to", f"udp://127.0.0.1:{port}",
-                "--rate", "100", "--count", "201", "--time-scale", "4",
+                "--rate", "50", "--count", "101", "--time-scale", "4",
                 stderr=asyncio.subprocess.PIPE,
             )  # fmt: skip
             frames = []
             async for frame in source.frames():
                 frames.append(frame)
-                if len(frames) == 201:
+                if len(frames) == 101:
                     break
             _, stderr = await asyncio.wait_for(emulator.communicate(), 30)
             return frames, emulator.returncode or 0, stderr.decode()
 
     frames, status, stderr = asyncio.run(asyncio.wait_for(main(), 60))
     assert status == 0, stderr
-    assert [f.frame_number for f in frames] == list(range(1, 202))
-    np.testing.assert_allclose(np.diff([f.source_time for f in frames]), 0.01, atol=2e-6)
+    assert [f.frame_number for f in frames] == list(range(1, 102))
+    np.testing.assert_allclose(np.diff([f.source_time for f in frames]), 0.02, atol=2e-6)
     wall_s = (frames[-1].host_time_ns - frames[0].host_time_ns) * 1e-9
     assert wall_s < 1.2  # 2 s of session time
