@@ -13,9 +13,9 @@ is what the client decoded: the skeleton once, then every Frame as it arrived, w
 All integers little-endian. A frame payload is ``int64 frame_number, float64 source_time,
 int64 host_time_ns``, then ``position (J,3)`` and ``orientation (J,4)`` as float64 and
 ``valid (J,)`` as one byte per joint. float64 because a recording must give back exactly the
-values the live run used (a float32 copy would differ from the Frames that were scored by up to
-~0.05 mm at 1 m and break the "same Take" guarantee) and because the bytes are cheap: 25 joints
-are 1.4 kB a frame, 0.35 MB/s at 250 Hz.
+values the live run used (a float32 copy would differ from the Frames that were scored, by up
+to 0.06 µm at 1 m and more farther out, and break the "same Take" guarantee) and because the
+bytes are cheap: 24 joints are 1.4 kB a frame, 0.35 MB/s at 250 Hz.
 
 Every record is written with one ``write`` and flushed to the operating system at once (unless
 ``flush_every_s`` asks for less), so a ``kill -9`` of the writer loses nothing already written.
