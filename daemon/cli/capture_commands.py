@@ -68,8 +68,7 @@ def record(
     if (listen is None) == (source is None):
         raise MocapbenchError(
             "give either --listen udp://HOST:PORT (raw datagrams to pcapng) or --source NAME "
-            "(decoded frames to a .mcf frames file), "
-            + ("not both" if listen else "one of them")
+            "(decoded frames to a .mcf frames file), " + ("not both" if listen else "one of them")
         )
     if source is not None:
         if interface is not None:

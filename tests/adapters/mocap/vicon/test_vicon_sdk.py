@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,7 +43,7 @@ def test_the_other_vicon_sources_do_not_need_the_sdk(sdk_absent: None) -> None:
     assert open_source("vicon-tracker").name == "vicon-tracker"
 
 
-def test_record_with_vicon_sdk_is_a_one_line_error_without_the_sdk(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_record_with_vicon_sdk_is_a_one_line_error_without_the_sdk(tmp_path: Path) -> None:
     try:
         import vicon_dssdk  # type: ignore[import-not-found]  # noqa: F401
     except ImportError:
