@@ -83,7 +83,7 @@ def test_a_malformed_payload_is_one_line_and_exit_2(tmp_path: Path) -> None:
     result = run_cli("decode", "--vendor", "dtrack", str(bad))
     assert result.returncode == 2
     assert "fewer blocks" in result.stderr and "Traceback" not in result.stderr
-    unknown = run_cli("decode", "--vendor", "vicon", str(bad))
+    unknown = run_cli("decode", "--vendor", "nosuch", str(bad))
     assert unknown.returncode == 2 and "natnet, dtrack" in unknown.stderr
 
 
