@@ -295,6 +295,12 @@ def _parse_6dmt(rest: str) -> tuple[MeasurementTool, ...]:
 
 
 def _parse_6dj(rest: str) -> tuple[int, tuple[Human, ...]]:
+    fast = _parse_6dj_exact(rest)
+    return fast if fast is not None else _parse_6dj_general(rest)
+
+
+def _parse_6dj_general(rest: str) -> tuple[int, tuple[Human, ...]]:
+    """Any valid 6dj line (extra values in blocks, trailing blocks); the error for any other."""
     (calibrated, n), blocks = _head("6dj", rest, 2)
     humans = []
     for _ in range(n):
@@ -314,6 +320,86 @@ def _parse_6dj(rest: str) -> tuple[int, tuple[Human, ...]]:
             )
         humans.append(Human(_int(ident), tuple(joints)))
     return calibrated, tuple(humans)
+
+
+# The fast path for 6dj lines as DTrack sends them: every block holds exactly the values the
+# format defines. The line is split once into tokens with each bracket a token of its own
+# (inside a block these are exactly what block.split() gives); a joint is then 23 tokens,
+#   [ id quality ] [ x y z eta theta phi ] [ b0 ... b8 ]
+# at fixed offsets, so strided slices check the layout and read each value column at once.
+_JOINT_TOKENS = 23
+_OPEN_AT, _CLOSE_AT = (0, 4, 12), (3, 11, 22)  # bracket offsets within one joint's tokens
+_POSITION_AT, _ANGLES_AT, _ROTATION_AT = range(5, 8), range(8, 11), range(13, 22)
+
+
+def _bracket_tokens(text: str) -> list[str]:
+    return text.replace("[", " [ ").replace("]", " ] ").split()
+
+
+def _parse_6dj_exact(rest: str) -> tuple[int, tuple[Human, ...]] | None:
+    """The line's humans when every block has exactly its defined values, else None.
+
+    None means "not this layout" (or not valid): the general parser then decodes the line or
+    raises, so results and errors are the general parser's by construction.
+    """
+    opener = rest.find("[")
+    head = (rest if opener < 0 else rest[:opener]).split()
+    if len(head) < 2:
+        return None
+    try:
+        calibrated, n_humans = int(head[0]), int(head[1])
+    except ValueError:
+        return None
+    text = "" if opener < 0 else rest[opener:]
+    tokens = _bracket_tokens(text)
+    if calibrated < 0 or n_humans < 0:
+        return None
+    at = 0
+    humans = []
+    for _ in range(n_humans):
+        header = tokens[at : at + 4]
+        if len(header) < 4 or header[0] != "[" or header[3] != "]":
+            return None
+        try:  # a bracket in place of a value fails here too
+            ident, n_joints = int(header[1]), int(header[2])
+        except ValueError:
+            return None
+        if n_joints < 0:
+            return None
+        joints = tokens[at + 4 : at + 4 + _JOINT_TOKENS * n_joints]
+        at += 4 + _JOINT_TOKENS * n_joints
+        if len(joints) != _JOINT_TOKENS * n_joints or not _brackets_in_place(joints, n_joints):
+            return None
+        columns = [joints[k::_JOINT_TOKENS] for k in range(_JOINT_TOKENS)]
+        try:  # a value that is not a number, or a bracket out of place, fails here
+            human = Human(
+                ident,
+                tuple(
+                    map(
+                        HumanJoint,
+                        map(int, columns[1]),
+                        map(float, columns[2]),
+                        zip(*(map(float, columns[k]) for k in _POSITION_AT)),
+                        zip(*(map(float, columns[k]) for k in _ANGLES_AT)),
+                        zip(*(map(float, columns[k]) for k in _ROTATION_AT)),
+                    )
+                ),
+            )
+        except ValueError:
+            return None
+        humans.append(human)
+    # trailing blocks (the general parser checks and ignores them), or brackets elsewhere than
+    # at the offsets checked: each bracket is a token, so the counts tell
+    n_blocks = sum(1 + 3 * len(h.joints) for h in humans)
+    if at != len(tokens) or text.count("[") != n_blocks or text.count("]") != n_blocks:
+        return None
+    return calibrated, tuple(humans)
+
+
+def _brackets_in_place(joints: list[str], n_joints: int) -> bool:
+    """Brackets at every bracket offset of n_joints joints (the caller counts all brackets)."""
+    opens = all(joints[k::_JOINT_TOKENS].count("[") == n_joints for k in _OPEN_AT)
+    return opens and all(joints[k::_JOINT_TOKENS].count("]") == n_joints for k in _CLOSE_AT)
 
 
 def _parse_6di(rest: str) -> tuple[InertialBody, ...]:
@@ -463,8 +549,10 @@ _LINE_PARSERS: dict[str, Callable[[str, dict[str, object]], None]] = {
 
 
 _FIXED = {decimals: f"{{:.{decimals}f}}".format for decimals in (3, 6)}
-# "-0.000" after rounding: DTrack never prints a negative zero
-_NEGATIVE_ZERO = re.compile(r"(?<![\d.])-(0\.0+)(?![\d.])")
+# "-0.000" after rounding: DTrack never prints a negative zero. (The "-" comes first so that
+# the regex engine can jump from one "-" to the next; the look-behind then looks at the
+# character before it.)
+_NEGATIVE_ZERO = re.compile(r"-(?<![\d.]-)(0\.0+)(?![\d.])")
 
 
 class _Format:
@@ -518,12 +606,27 @@ def _encode_6dmt(f: _Format, tools: tuple[MeasurementTool, ...]) -> str:
 def _encode_6dj(f: _Format, calibrated: int, humans: tuple[Human, ...]) -> str:
     parts = [f"6dj {calibrated} {len(humans)}"]
     for h in humans:
-        joints = "".join(
-            f"[{j.id} {f.num(j.quality, 3)}]{f.pose((*j.position, *j.angles), j.rotation)}"
-            for j in h.joints
-        )
+        joints = None if f.exact else _fixed_joints(h.joints)
+        if joints is None:
+            joints = "".join(
+                f"[{j.id} {f.num(j.quality, 3)}]{f.pose((*j.position, *j.angles), j.rotation)}"
+                for j in h.joints
+            )
         parts.append(f"[{h.id} {len(h.joints)}]{joints}")
     return " ".join(parts)
+
+
+# One format call per joint: the same "{}" and "{:.Nf}" conversions as the general code.
+_FIXED_JOINT = "[{} {:.3f}][" + " ".join(["{:.3f}"] * 6) + "][" + " ".join(["{:.6f}"] * 9) + "]"
+
+
+def _fixed_joints(joints: tuple[HumanJoint, ...]) -> str | None:
+    """The joints' blocks at DTrack precision; None when a joint does not have 3 + 3 + 9
+    values (the general code then writes whatever it holds)."""
+    values = [(j.id, j.quality, *j.position, *j.angles, *j.rotation) for j in joints]
+    if any(len(v) != 17 for v in values):
+        return None
+    return "".join([_FIXED_JOINT.format(*v) for v in values])
 
 
 def _encode_6di(f: _Format, bodies: tuple[InertialBody, ...]) -> str:

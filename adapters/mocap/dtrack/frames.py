@@ -8,6 +8,8 @@ orientation are NaN rather than a made-up value.
 
 from __future__ import annotations
 
+from itertools import chain
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -25,10 +27,16 @@ def are_rotations(matrices: np.ndarray) -> np.ndarray:
     """Per ``(N, 3, 3)`` matrix: finite, orthonormal within DTrack's print precision, and
     right-handed."""
     finite = np.isfinite(matrices).all(axis=(1, 2))
-    safe = np.where(finite[:, None, None], matrices, 0.0)
+    safe = matrices if finite.all() else np.where(finite[:, None, None], matrices, 0.0)
     gram = np.einsum("nki,nkj->nij", safe, safe)
-    orthonormal = np.abs(gram - np.eye(3)).max(axis=(1, 2)) < ORTHONORMAL_TOLERANCE
+    orthonormal = np.abs(gram - _IDENTITY).max(axis=(1, 2)) < ORTHONORMAL_TOLERANCE
     return finite & orthonormal & (np.linalg.det(safe) > 0)
+
+
+_IDENTITY = np.eye(3)
+# Rows of the table quaternions_from_rotations builds: 1 + each of the four diagonal sums,
+# then xy, yx, xz, zx, yz, zy. Per branch (w, x, y, z largest) the rows of (x, y, z, w).
+_BRANCH_ROWS = np.array([[5, 7, 9, 0], [1, 4, 6, 5], [4, 2, 8, 7], [6, 8, 3, 9]])
 
 
 def quaternions_from_rotations(matrices: np.ndarray) -> np.ndarray:
@@ -37,32 +45,28 @@ def quaternions_from_rotations(matrices: np.ndarray) -> np.ndarray:
     The algorithm scipy's ``Rotation.from_matrix`` uses for orthonormal input (per matrix, the
     best-conditioned of four formulas), without its per-call orthogonalisation, which cost
     ~80 % of a frame's conversion; input is checked by ``are_rotations`` first, and the tests
-    compare the result with scipy.
+    compare the result with scipy. All matrices at once: one table of the ten sums the four
+    formulas use, one gather of each matrix's formula.
     """
-    m = matrices
-    diagonal = np.stack(
-        [
-            m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
-            m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-            -m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-            -m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
-        ],
-        axis=1,
-    )
-    xy, yx = m[:, 0, 1] + m[:, 1, 0], m[:, 2, 1] - m[:, 1, 2]
-    xz, zx = m[:, 0, 2] + m[:, 2, 0], m[:, 0, 2] - m[:, 2, 0]
-    yz, zy = m[:, 1, 2] + m[:, 2, 1], m[:, 1, 0] - m[:, 0, 1]
-    one = 1.0 + diagonal
-    candidates = np.stack(
-        [
-            np.stack([yx, zx, zy, one[:, 0]], axis=1),  # w largest
-            np.stack([one[:, 1], xy, xz, yx], axis=1),  # x largest
-            np.stack([xy, one[:, 2], yz, zx], axis=1),  # y largest
-            np.stack([xz, yz, one[:, 3], zy], axis=1),  # z largest
-        ],
-        axis=1,
-    )
-    quat = candidates[np.arange(len(m)), np.argmax(diagonal, axis=1)]
+    n = len(matrices)
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = matrices.reshape(n, 9).T
+    table = np.empty((10, n))
+    both = m00 + m11
+    np.add(both, m22, out=table[0])  # trace
+    np.subtract(m00, m11, out=table[1])
+    table[1] -= m22
+    np.subtract(m11, m00, out=table[2])
+    table[2] -= m22
+    np.subtract(m22, both, out=table[3])
+    branch = np.argmax(table[:4], axis=0)
+    table[:4] += 1.0
+    np.add(m01, m10, out=table[4])
+    np.subtract(m21, m12, out=table[5])
+    np.add(m02, m20, out=table[6])
+    np.subtract(m02, m20, out=table[7])
+    np.add(m12, m21, out=table[8])
+    np.subtract(m10, m01, out=table[9])
+    quat = table[_BRANCH_ROWS[branch], np.arange(n)[:, None]]
     return quat / np.linalg.norm(quat, axis=1, keepdims=True)
 
 
@@ -84,17 +88,21 @@ def human_to_frame(
     orientation = np.full((n_joints, 4), np.nan)
     valid = np.zeros(n_joints, dtype=bool)
     index_of = body.index_of_id
-    known = [(index_of[j.id], j) for j in human.joints if j.id in index_of]
+    known = [j for j in human.joints if j.id in index_of]
     if not known:
         return Frame(frame_number, source_time, host_time_ns, position, orientation, valid)
-    rows = np.array([index for index, _ in known])
-    quality = np.array([j.quality for _, j in known])
-    where = np.array([j.position for _, j in known], dtype=np.float64)
+    n = len(known)
+    rows = np.fromiter([index_of[j.id] for j in known], np.intp, n)
+    quality = np.fromiter([j.quality for j in known], np.float64, n)
+    where = np.fromiter(chain.from_iterable([j.position for j in known]), np.float64, 3 * n)
+    where = where.reshape(n, 3)
     # column-wise b0..b8: reshaped row-wise it is the transpose
-    matrices = np.array([j.rotation for _, j in known], dtype=np.float64).reshape(-1, 3, 3)
+    matrices = np.fromiter(chain.from_iterable([j.rotation for j in known]), np.float64, 9 * n)
+    matrices = matrices.reshape(n, 3, 3)
     matrices = matrices.transpose(0, 2, 1)
     usable = (quality >= 0) & np.isfinite(where).all(axis=1) & are_rotations(matrices)
-    rows, where, matrices = rows[usable], where[usable], matrices[usable]
+    if not usable.all():
+        rows, where, matrices = rows[usable], where[usable], matrices[usable]
     if len(rows):
         position[rows] = where / MM_PER_M
         orientation[rows] = quaternions_from_rotations(matrices)
