@@ -8,7 +8,8 @@ ART-Human skeleton with the A.R.T. degradation profile), built once before timin
 * decode: ``codec.decode(datagram)``.
 * decode + to-Frame: ``decode`` and ``DTrackSource.frame_from_message`` (the client's path).
 
-Each is the best of ``--repeats`` passes over all frames (default 7), in microseconds per frame.
+Each is the best of ``--repeats`` passes over all frames (default 7), in microseconds per frame,
+as wall time and as this process's CPU time (the second is steadier on a loaded machine).
 Run: ``python -m benchmarks dtrack_codec [--frames=N] [--repeats=R]``.
 """
 
@@ -16,6 +17,9 @@ from __future__ import annotations
 
 import itertools
 import sys
+import time
+from collections.abc import Callable
+from typing import Any
 
 from benchmarks import best_of
 from mocapbench.adapters.mocap.dtrack import DTrackEmulator, DTrackSource
@@ -29,6 +33,16 @@ def walker_frames(n: int) -> list[Frame]:
 
     stream = walker.stream_frames(4.0, skeleton="art", rate_hz=250, profile="art")
     return list(itertools.islice(stream, n))
+
+
+def best_cpu_of(repeats: int, work: Callable[[], Any]) -> float:
+    """The least process CPU time of ``repeats`` runs of ``work``."""
+    times = []
+    for _ in range(repeats):
+        started = time.process_time()
+        work()
+        times.append(time.process_time() - started)
+    return min(times)
 
 
 def main(argv: list[str]) -> None:
@@ -60,15 +74,16 @@ def main(argv: list[str]) -> None:
         f"DTrack codec: {len(frames)} walker frames (art skeleton, {body.skeleton.n_joints} "
         f"joints, 6dj), {size:.0f} B per datagram, best of {repeats}"
     )
-    print("| step | us per frame | frames/s |")
-    print("| --- | ---: | ---: |")
+    print("| step | wall us per frame | CPU us per frame | frames/s (CPU) |")
+    print("| --- | ---: | ---: | ---: |")
     for label, work in (
         ("encode (next_datagram)", encode_all),
         ("decode", decode_all),
         ("decode + to-Frame", to_frames),
     ):
-        per_frame = best_of(repeats, work) / len(datagrams)
-        print(f"| {label} | {per_frame * 1e6:.0f} | {1 / per_frame:.0f} |")
+        wall = best_of(repeats, work) / len(datagrams)
+        cpu = best_cpu_of(repeats, work) / len(datagrams)
+        print(f"| {label} | {wall * 1e6:.0f} | {cpu * 1e6:.0f} | {1 / cpu:.0f} |")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ from mocapbench.adapters.mocap.dtrack.codec import (
     Vec3,
 )
 
-
 # -- decoding -----------------------------------------------------------------------------------
 
 

@@ -379,9 +379,9 @@ def _parse_6dj_exact(rest: str) -> tuple[int, tuple[Human, ...]] | None:
                         HumanJoint,
                         map(int, columns[1]),
                         map(float, columns[2]),
-                        zip(*(map(float, columns[k]) for k in _POSITION_AT)),
-                        zip(*(map(float, columns[k]) for k in _ANGLES_AT)),
-                        zip(*(map(float, columns[k]) for k in _ROTATION_AT)),
+                        zip(*(map(float, columns[k]) for k in _POSITION_AT), strict=True),
+                        zip(*(map(float, columns[k]) for k in _ANGLES_AT), strict=True),
+                        zip(*(map(float, columns[k]) for k in _ROTATION_AT), strict=True),
                     )
                 ),
             )
