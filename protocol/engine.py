@@ -250,6 +250,7 @@ class SessionEngine:
         self._counter: LiveStepCounter | None = None
         self._quality = RunningQuality(system, self.params)
         self._quality_task: asyncio.Future[Any] | None = None
+        self._quality_pending: _StageRecording | None = None
         self._latest_quality: dict[str, Any] | None = None
         self._stage_index: int | None = None
         self._attempt = 1
@@ -348,8 +349,9 @@ class SessionEngine:
             if self._abort_reason is None:
                 self._abort_reason = reason
                 logger.warning("session abort requested: %s", reason)
-            if self._plan_task is not None and not self._plan_task.done():
-                self._plan_task.cancel()
+            for task in (self._plan_task, self._stage_task):
+                if task is not None and not task.done():
+                    task.cancel()
 
         self._in_loop(request)
 
@@ -452,6 +454,10 @@ class SessionEngine:
                 raise asyncio.CancelledError
 
     async def _finish_aborted(self, reason: str) -> SessionOutcome:
+        stage_task = self._stage_task
+        if stage_task is not None and not stage_task.done():
+            stage_task.cancel()  # nothing may command the belt after the quick stop
+            await asyncio.gather(stage_task, return_exceptions=True)
         self._recording = None
         await self.treadmill.stop(success=False)  # never raises: the device watchdog is last
         with contextlib.suppress(TreadmillError):
@@ -497,8 +503,7 @@ class SessionEngine:
             self._attempt += 1
         self._stage_index = None
         m.go(S.RAMP_DOWN, f"all {len(self.stages)} stages recorded")
-        self._target_kmh = 0.0
-        await self.treadmill.stop(success=True)
+        await self._ramp_down_and_stop()
         m.go(S.SCORING, "belt stopped")
         score, error = await self._score()
         m.go(S.DONE, "scored" if error is None else f"recorded; scoring failed: {error}")
@@ -508,8 +513,7 @@ class SessionEngine:
         self._pause_requested = False
         self._recording = None
         self.machine.go(S.PAUSING, "operator pause: belt ramps down", index)
-        self._target_kmh = 0.0
-        await self.treadmill.stop(success=True)
+        await self._ramp_down_and_stop()
         self.machine.go(S.PAUSED, "belt stopped; waiting for resume", index)
         self._resumed.clear()
         await self._resumed.wait()
@@ -602,6 +606,14 @@ class SessionEngine:
             if math.isclose(step, target, abs_tol=1e-9):
                 return
             await asyncio.sleep(self.treadmill.limits.ramp_tick_s)
+
+    async def _ramp_down_and_stop(self) -> None:
+        """To zero at the protocol's acceleration, then a clean stop."""
+        self._target_kmh = 0.0
+        status = await self.treadmill.status()
+        if status.state is BeltState.RUNNING and not self.treadmill.latched:
+            await self._ramp_to(0.0)
+        await self.treadmill.stop(success=True)
 
     async def _settle(self, stage: StageSpec, target: float) -> None:
         detector = SteadyStateDetector(target, stage.settle.tolerance_kmh, stage.settle.hold_s)
@@ -737,37 +749,42 @@ class SessionEngine:
         return Take.from_frames(self.source.skeleton, frames, meta)
 
     def _start_quality(self, rec: _StageRecording) -> None:
+        """Evaluate the stage so far in a worker thread; while one evaluation runs, the next
+        request waits and then evaluates the newest frames."""
         if self._quality_task is not None and not self._quality_task.done():
-            return  # the previous evaluation is still running: skip this one
+            self._quality_pending = rec
+            return
+        self._quality_pending = None
         frames, belt, counted = list(rec.frames), list(rec.belt_kmh), len(rec.steps)
 
         def evaluate() -> QualitySnapshot | None:
             return self._quality.evaluate(self._take(frames, belt, rec.spec))
 
-        loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(None, evaluate)
+        future = asyncio.get_running_loop().run_in_executor(None, evaluate)
         self._quality_task = future
 
         def done(fut: asyncio.Future[QualitySnapshot | None]) -> None:
             if fut.cancelled():
                 return
             exc = fut.exception()
+            snapshot = fut.result() if exc is None else None
             if exc is not None:
                 logger.warning("running quality failed: %s", exc)
-                return
-            snapshot = fut.result()
-            if snapshot is None:
-                return
-            data = {
+            data: dict[str, Any] = {
                 "stage": rec.index,
                 "stage_name": rec.spec.name,
                 "counted": counted,
-                "steps": dict(snapshot.steps),
-                "pca_efficiency": dict(snapshot.pca_efficiency),
-                "entropy_bits": dict(snapshot.entropy_bits),
+                "available": snapshot is not None,
+                "steps": dict(snapshot.steps) if snapshot else None,
+                "pca_efficiency": dict(snapshot.pca_efficiency) if snapshot else None,
+                "entropy_bits": dict(snapshot.entropy_bits) if snapshot else None,
             }
-            self._latest_quality = data
+            if snapshot is not None:
+                self._latest_quality = data
             self._publish("quality", data)
+            pending = self._quality_pending
+            if pending is not None and not self.machine.state.is_terminal:
+                self._start_quality(pending)
 
         future.add_done_callback(done)
 

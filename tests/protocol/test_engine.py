@@ -1,0 +1,402 @@
+"""The session engine with real parts: a NatNet emulator on loopback streaming the synthetic
+walker, whose speed follows a simulated belt inside SafeTreadmill, all K times faster than the
+clock. Bounds on times are generous: they say "within the configured time", not "fast"."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+from session_testing import (
+    LIMITS,
+    ONE_STAGE,
+    SETTINGS,
+    K,
+    Session,
+    confirm_when_ready,
+    run,
+    run_session,
+)
+from treadmill_helpers import max_acceleration_mps2, wait_for
+
+from mocapbench.adapters.mocap.natnet.client import NatNetSource
+from mocapbench.adapters.treadmill.contract import BeltState
+from mocapbench.adapters.treadmill.safety import SafeTreadmill, SafetyLimits
+from mocapbench.adapters.treadmill.sim import SimTreadmill
+from mocapbench.motion import MocapbenchError
+from mocapbench.protocol.definition import (
+    MeasuringProtocol,
+    ProtocolError,
+    RampLimits,
+    SettleRule,
+    StageSpec,
+    load_protocol,
+)
+from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionEvent
+from mocapbench.protocol.states import SessionState, TransitionRefused
+
+S = SessionState
+
+
+def assert_safely_stopped(session: Session) -> None:
+    """Aborted: the driver was told stop(success=False) and the belt reads stopped."""
+    assert session.outcome is not None and session.outcome.state is S.ABORTED
+    assert session.engine.machine.state is S.ABORTED
+    assert session.engine.machine.journal[-1].target is S.ABORTED
+    assert False in session.sim.stops
+    assert session.final_status is not None
+    assert session.final_status.state is not BeltState.RUNNING
+
+
+async def belt_comes_to_rest(session: Session) -> None:
+    await wait_for(lambda: session.sim.actual_kmh() == 0.0, timeout_s=10.0)
+
+
+# -- a whole session --------------------------------------------------------------------------
+
+
+def test_a_short_session_runs_every_stage_and_ends_done_with_scores() -> None:
+    protocol = load_protocol("short")
+    session = run(run_session(protocol))
+    outcome = session.outcome
+    assert outcome is not None and outcome.state is S.DONE, outcome
+    assert outcome.score is not None and outcome.score_error is None
+    assert session.states() == [
+        "checking",
+        "ready",
+        "ramping",
+        "settling",
+        "recording",
+        "ramping",
+        "settling",
+        "recording",
+        "ramp_down",
+        "scoring",
+        "done",
+    ]
+    # every stage: 20 counted steps after 2 warm-up steps, both sides, the belt at its speed
+    assert [r.spec.name for r in outcome.stages] == ["4kmh", "6kmh"]
+    for result, speed in zip(outcome.stages, (4.0, 6.0), strict=True):
+        assert len(result.steps) == 20 and result.attempt == 1
+        sides = [s.side for s in result.steps]
+        assert 8 <= sides.count("left") <= 12 and 8 <= sides.count("right") <= 12
+        assert result.belt_kmh_mean == pytest.approx(speed, abs=0.15)
+        assert result.first_frame <= result.steps[0].start_frame
+        assert result.steps[-1].stop_frame <= result.last_frame
+        assert result.start_s < result.end_s
+    assert outcome.stages[0].last_frame < outcome.stages[1].first_frame
+    # the scorer found (nearly) the steps the live counter counted
+    measures = outcome.score.side_measures()
+    assert 0.5 < measures["mean"]["pca_efficiency"] <= 1.0
+    assert {s: outcome.score.sides[s].n_steps for s in ("left", "right")} == {
+        s: pytest.approx(sum(1 for r in outcome.stages for st in r.steps if st.side == s), abs=2)
+        for s in ("left", "right")
+    }
+    # transitions were published as they were journaled
+    published = [
+        (e.data["source"], e.data["target"]) for e in session.events if e.kind == "transition"
+    ]
+    assert published == session.transitions()
+    kinds = {e.kind for e in session.events}
+    assert {"progress", "step", "stage", "quality", "health"} <= kinds
+    quality = [e.data for e in session.events if e.kind == "quality"]
+    assert {q["stage_name"] for q in quality} == {"4kmh", "6kmh"}
+    assert not any(q["available"] for q in quality)  # 10 steps a side is too few for a number
+    recording_progress = [
+        e.data for e in session.events if e.kind == "progress" and e.data["state"] == "recording"
+    ]
+    assert recording_progress and max(p["steps_counted"] for p in recording_progress) > 5
+    assert recording_progress[-1]["belt"]["target_kmh"] in (4.0, 6.0)
+    # the recorder's view: every frame from checking on, tagged with the stage while recording
+    assert set(session.tagged) == {None, "4kmh", "6kmh"}
+    assert sum(session.tagged.values()) == session.engine.frames_received
+    for result in outcome.stages:
+        assert session.tagged[result.spec.name] >= result.last_frame - result.first_frame + 1 - 5
+    # the belt: started once after confirm, ramped down and stopped cleanly, never quick-stopped
+    assert session.sim.starts == 1
+    assert False not in session.sim.stops and session.sim.stops
+    assert session.final_status is not None and session.final_status.state is BeltState.STOPPED
+
+
+def test_running_quality_is_published_every_few_steps_during_a_stage() -> None:
+    stage = StageSpec("4kmh", 4.0, 40, warmup_steps=2, settle=SettleRule(0.15, 1.0))
+    protocol = MeasuringProtocol("long", "", (stage,), RampLimits(1.0))
+    session = run(run_session(protocol))
+    assert session.outcome is not None and session.outcome.state is S.DONE
+    quality = [e.data for e in session.events if e.kind == "quality"]
+    assert quality and all(q["counted"] % 10 == 0 for q in quality)
+    numbers = [q for q in quality if q["available"]]
+    assert numbers, quality
+    for q in numbers:
+        assert set(q["pca_efficiency"]) == {"left", "right"}
+        assert all(0.5 < v <= 1.0 for v in q["pca_efficiency"].values())
+        assert all(v > 0 for v in q["entropy_bits"].values())
+        assert all(n >= 12 for n in q["steps"].values())
+    assert session.engine.progress()["quality"] == numbers[-1]
+
+
+def test_the_ramp_follows_the_protocol_acceleration_in_session_time() -> None:
+    samples: list[tuple[float, float]] = []
+
+    def sample(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "progress" and event.data["belt"]["actual_kmh"] is not None:
+            samples.append((time.monotonic(), session.sim.actual_kmh()))
+
+    protocol = load_protocol("short")  # 0.2 m/s²
+    fast = EngineSettings(**{**SETTINGS.__dict__, "progress_hz": 20.0})
+    session = run(run_session(protocol, script=sample, settings=fast))
+    assert session.outcome is not None and session.outcome.state is S.DONE
+    worst = max_acceleration_mps2(samples, window_s=0.25) / K  # per session second
+    assert 0.05 < worst <= 0.2 * 1.25  # in session time; SafeTreadmill alone would allow 2 m/s²
+
+
+# -- aborts -----------------------------------------------------------------------------------
+
+ABORT_STATES = [
+    S.CHECKING,
+    S.READY,
+    S.RAMPING,
+    S.SETTLING,
+    S.RECORDING,
+    S.PAUSING,
+    S.PAUSED,
+    S.RAMP_DOWN,
+    S.SCORING,
+]
+
+
+@pytest.mark.parametrize("state", ABORT_STATES, ids=[s.value for s in ABORT_STATES])
+def test_an_operator_abort_in_every_state_stops_the_belt(state: SessionState) -> None:
+    def script(session: Session, event: SessionEvent) -> None:
+        if event.kind != "transition":
+            return
+        target = event.data["target"]
+        if target == S.READY and state is not S.READY:
+            session.engine.confirm()
+        if target == S.RECORDING and state in (S.PAUSING, S.PAUSED):
+            session.engine.pause()
+        if target == state:
+            if state is S.READY:  # from another thread, as a terminal UI would
+                threading.Thread(target=session.engine.abort, args=("operator",)).start()
+            else:
+                session.engine.abort("operator")
+
+    async def scenario() -> Session:
+        session = await run_session(ONE_STAGE, script=script)
+        await belt_comes_to_rest(session)
+        return session
+
+    session = run(scenario())
+    assert_safely_stopped(session)
+    assert session.outcome is not None and session.outcome.reason == "operator"
+    assert session.transitions()[-1] == (state.value, "aborted")
+    assert session.engine.machine.journal[-1].reason == "operator"
+
+
+def test_an_abort_before_the_session_starts_ends_it_from_idle() -> None:
+    session = run(run_session(ONE_STAGE, before_run=lambda s: s.engine.abort("changed my mind")))
+    assert_safely_stopped(session)
+    assert session.transitions() == [("idle", "aborted")]
+    assert session.outcome is not None and session.outcome.reason == "changed my mind"
+    assert session.sim.starts == 0
+
+
+def test_a_source_that_goes_silent_mid_stage_aborts_within_stream_lost_s() -> None:
+    settings = EngineSettings(**{**SETTINGS.__dict__, "stream_lost_s": 0.5})
+
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "step" and event.data["counted"] == 3 and "silenced" not in session.notes:
+            session.emulator.playing = False  # Motive stops streaming
+            session.notes["silenced"] = time.monotonic()
+            session.notes["frames_at_silence"] = session.engine.frames_received
+
+    session = run(run_session(ONE_STAGE, script=script, settings=settings))
+    assert_safely_stopped(session)
+    assert session.outcome is not None and session.outcome.reason.startswith("stream lost")
+    assert session.transitions()[-1] == ("recording", "aborted")
+    took = session.wall_at["aborted"] - session.notes["silenced"]
+    assert 0.4 < took < 0.5 + 1.5  # the configured 0.5 s, plus polling and a loaded machine
+    # nothing received was lost on the way to the recorder
+    assert sum(session.tagged.values()) == session.engine.frames_received
+    assert session.engine.frames_received >= session.notes["frames_at_silence"]
+
+
+@pytest.mark.parametrize("estop", [False, True], ids=["fault", "estop"])
+def test_a_belt_fault_or_emergency_stop_aborts(estop: bool) -> None:
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "step" and event.data["counted"] == 2 and "tripped" not in session.notes:
+            session.notes["tripped"] = True
+            session.sim.belt.trip(time.monotonic(), estop=estop)
+
+    session = run(run_session(ONE_STAGE, script=script))
+    assert_safely_stopped(session)
+    reason = session.outcome.reason if session.outcome else ""
+    assert reason.startswith("treadmill:") and ("estop" if estop else "fault") in reason
+    assert session.belt.latched is not None  # held until an operator reset
+
+
+def test_lost_contact_with_the_treadmill_aborts() -> None:
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "transition" and event.data["target"] == S.SETTLING:
+            session.sim.no_answer = True
+
+    session = run(run_session(ONE_STAGE, script=script))
+    assert session.outcome is not None and session.outcome.state is S.ABORTED
+    assert "treadmill" in session.outcome.reason
+    assert "answer" in session.outcome.reason or "stopped answering" in session.outcome.reason
+    assert False in session.sim.stops  # the quick stop was sent (the device watchdog is next)
+
+
+def test_a_subject_whose_steps_cannot_be_detected_aborts_the_stage() -> None:
+    settings = EngineSettings(**{**SETTINGS.__dict__, "max_step_gap_s": 2.0})
+
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "step" and event.data["counted"] == 2:
+            session.walker.frozen = True  # markers frozen: no toe-off any more
+
+    session = run(run_session(ONE_STAGE, script=script, settings=settings))
+    assert_safely_stopped(session)
+    assert session.outcome is not None
+    assert session.outcome.reason.startswith("step detection failing: no step for 2.")
+
+
+# -- checks -----------------------------------------------------------------------------------
+
+
+def test_failed_checks_go_back_to_idle_with_every_reason_and_never_start_the_belt() -> None:
+    settings = EngineSettings(**{**SETTINGS.__dict__, "nominal_rate_hz": 100.0})
+
+    def before(session: Session) -> None:
+        session.sim.belt.running = True  # someone left the belt running
+
+    session = run(run_session(ONE_STAGE, settings=settings, before_run=before))
+    assert session.transitions() == [
+        ("idle", "checking"),
+        ("checking", "idle"),
+        ("idle", "aborted"),
+    ]
+    checks = session.engine.machine.journal[1].reason
+    assert checks.startswith("checks failed: ")
+    assert "frame rate 60" in checks and "nominal 100 Hz" in checks
+    assert "belt is running" in checks
+    assert session.outcome is not None and session.outcome.reason == checks
+    assert session.sim.starts == 0
+
+
+def test_a_silent_source_fails_the_checks() -> None:
+    session = run(
+        run_session(ONE_STAGE, before_run=lambda s: setattr(s.emulator, "playing", False))
+    )
+    reason = session.engine.machine.journal[1].reason
+    assert session.transitions()[1] == ("checking", "idle")
+    assert "no stream" in reason
+    assert session.sim.starts == 0
+
+
+# -- pause and resume -------------------------------------------------------------------------
+
+
+def test_pause_ramps_the_belt_down_and_resume_repeats_the_stage_from_zero_steps() -> None:
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        engine = session.engine
+        if event.kind == "step" and event.data["counted"] == 3 and "paused" not in session.notes:
+            session.notes["paused"] = event.data["stop_frame"]
+            engine.pause()
+        if event.kind == "transition" and event.data["target"] == S.PAUSED:
+            session.notes["belt_when_paused"] = (
+                session.sim.belt.running,
+                session.belt.commanded_kmh,
+            )
+            engine.resume()
+
+    session = run(run_session(ONE_STAGE, script=script))
+    outcome = session.outcome
+    assert outcome is not None and outcome.state is S.DONE and outcome.score is not None
+    assert session.states() == [
+        "checking",
+        "ready",
+        "ramping",
+        "settling",
+        "recording",
+        "pausing",
+        "paused",
+        "ramping",
+        "settling",
+        "recording",
+        "ramp_down",
+        "scoring",
+        "done",
+    ]
+    assert session.notes["belt_when_paused"] == (False, 0.0)
+    (stage,) = outcome.stages
+    assert stage.attempt == 2 and len(stage.steps) == 12
+    assert stage.steps[0].start_frame > session.notes["paused"]  # steps of attempt 1 dropped
+    assert session.sim.starts == 2 and False not in session.sim.stops
+    paused = [t for t in session.engine.machine.journal if t.target is S.RAMPING][1]
+    assert "again from zero steps" in paused.reason and paused.stage == 0
+
+
+def test_actions_the_state_does_not_allow_are_refused() -> None:
+    refusals: list[str] = []
+
+    def attempt(action: Any) -> None:
+        try:
+            action()
+        except TransitionRefused as exc:
+            refusals.append(str(exc))
+
+    def script(session: Session, event: SessionEvent) -> None:
+        engine = session.engine
+        if event.kind != "transition":
+            return
+        target = event.data["target"]
+        if target == S.CHECKING:
+            attempt(engine.confirm)
+            attempt(engine.pause)
+            attempt(engine.resume)
+        if target == S.READY:
+            attempt(engine.pause)
+            engine.confirm()
+            engine.abort("enough")
+
+    async def scenario() -> tuple[Session, list[str]]:
+        session = await run_session(ONE_STAGE, script=script)
+        before = len(refusals)
+        attempt(session.engine.confirm)  # aborted: nothing is allowed any more
+        attempt(session.engine.resume)
+        session.engine.abort("again")  # an abort after the end changes nothing
+        return session, refusals[before:]
+
+    session, after = run(scenario())
+    assert len(refusals) == 6 and len(after) == 2
+    assert "confirm is only possible in ready, not in checking" in refusals[0]
+    assert "pause is only possible while ramping, settling or recording" in refusals[1]
+    assert "resume is only possible in paused, not in checking" in refusals[2]
+    assert "not in ready" in refusals[3]
+    assert session.outcome is not None and session.outcome.reason == "enough"
+
+
+def test_the_protocol_is_checked_against_the_treadmill_and_an_engine_runs_once() -> None:
+    async def scenario() -> None:
+        belt = SafeTreadmill(SimTreadmill(), SafetyLimits(max_kmh=5.0))
+        with pytest.raises(ProtocolError, match="cap of 5"):
+            SessionEngine(load_protocol("paper"), NatNetSource(), belt)
+        with pytest.raises(ProtocolError, match="acceleration limit"):
+            slow = SafeTreadmill(SimTreadmill(), SafetyLimits(accel_mps2=0.1))
+            SessionEngine(load_protocol("paper"), NatNetSource(), slow)
+        with pytest.raises(MocapbenchError, match="time_scale must be > 0"):
+            EngineSettings(time_scale=0.0)
+        session = await run_session(ONE_STAGE, before_run=lambda s: s.engine.abort())
+        with pytest.raises(MocapbenchError, match="runs one session"):
+            await session.engine.run()
+
+    run(scenario())
+    assert LIMITS.max_kmh == 8.0
