@@ -514,8 +514,8 @@ class SessionEngine:
         self._recording = None
         self.machine.go(S.PAUSING, "operator pause: belt ramps down", index)
         await self._ramp_down_and_stop()
+        self._resumed.clear()  # before PAUSED: a listener may resume at once
         self.machine.go(S.PAUSED, "belt stopped; waiting for resume", index)
-        self._resumed.clear()
         await self._resumed.wait()
         return f"operator resumed: stage {self.protocol.stages[index].name} again from zero steps"
 

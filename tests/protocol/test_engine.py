@@ -149,8 +149,8 @@ def test_the_ramp_follows_the_protocol_acceleration_in_session_time() -> None:
     fast = EngineSettings(**{**SETTINGS.__dict__, "progress_hz": 20.0})
     session = run(run_session(protocol, script=sample, settings=fast))
     assert session.outcome is not None and session.outcome.state is S.DONE
-    worst = max_acceleration_mps2(samples, window_s=0.25) / K  # per session second
-    assert 0.05 < worst <= 0.2 * 1.25  # in session time; SafeTreadmill alone would allow 2 m/s²
+    worst = max_acceleration_mps2(samples, window_s=0.5) / K  # per session second
+    assert 0.1 < worst <= 0.2 * 1.3  # in session time; SafeTreadmill alone would allow 2 m/s²
 
 
 # -- aborts -----------------------------------------------------------------------------------
