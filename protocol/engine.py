@@ -692,9 +692,16 @@ class SessionEngine:
         except asyncio.CancelledError:
             raise
         except Exception as exc:
-            self.abort(f"stream failed: {exc}")
+            if self._stream_matters():
+                self.abort(f"stream failed: {exc}")
             return
-        self.abort("stream ended")
+        if self._stream_matters():
+            self.abort("stream ended")
+
+    def _stream_matters(self) -> bool:
+        """Once everything is recorded (scoring), the stream may go."""
+        state = self.machine.state
+        return not (state is S.SCORING or state.is_terminal)
 
     def _on_recording_frame(self, rec: _StageRecording, frame: Frame) -> None:
         assert self._counter is not None and self.nominal_rate_hz is not None
@@ -824,7 +831,9 @@ class SessionEngine:
                 if silent > self.settings.stream_lost_s:
                     self.abort(f"stream lost: no frame for {silent:.2f} s")
                     return
-            if now - last_poll >= self.settings.belt_poll_s and state is not S.CHECKING:
+            # while checking, the check reads the belt; while scoring, it is stopped and done with
+            belt_watched = state not in (S.CHECKING, S.SCORING)
+            if belt_watched and now - last_poll >= self.settings.belt_poll_s:
                 last_poll = now
                 try:
                     status = await self.treadmill.status()

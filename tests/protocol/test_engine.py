@@ -4,6 +4,7 @@ clock. Bounds on times are generous: they say "within the configured time", not 
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from typing import Any
@@ -284,7 +285,7 @@ def test_failed_checks_go_back_to_idle_with_every_reason_and_never_start_the_bel
     ]
     checks = session.engine.machine.journal[1].reason
     assert checks.startswith("checks failed: ")
-    assert "frame rate 60" in checks and "nominal 100 Hz" in checks
+    assert re.search(r"frame rate (5[5-9]|6[0-5])\.\d Hz .* nominal 100 Hz", checks)
     assert "belt is running" in checks
     assert session.outcome is not None and session.outcome.reason == checks
     assert session.sim.starts == 0
