@@ -248,6 +248,7 @@ class SessionEngine:
         self._check: _CheckWindow | None = None
         self._recording: _StageRecording | None = None
         self._counter: LiveStepCounter | None = None
+        self._counting = False
         self._quality = RunningQuality(system, self.params)
         self._quality_task: asyncio.Future[Any] | None = None
         self._quality_pending: _StageRecording | None = None
@@ -537,9 +538,7 @@ class SessionEngine:
             )
         else:
             nominal = (
-                self.settings.nominal_rate_hz
-                or getattr(self.source, "rate_hz", None)
-                or window.source_rate_hz()
+                self.settings.nominal_rate_hz or self.source.rate_hz or window.source_rate_hz()
             )
             measured = window.host_rate_hz / self.settings.time_scale
             if not nominal:
@@ -574,6 +573,7 @@ class SessionEngine:
         stage = self.protocol.stages[index]
         m = self.machine
         m.go(S.RAMPING, reason, index)
+        self._start_counting()
         status = await self.treadmill.status()
         if status.state is not BeltState.RUNNING:
             await self.treadmill.start()
@@ -587,6 +587,20 @@ class SessionEngine:
             return await self._record(index, stage)
         finally:
             self._recording = None
+            self._counting = False
+
+    def _start_counting(self) -> None:
+        """The step counter runs from the stage's ramp on, so it has its window and its
+        walking direction by the time recording starts; only steps that begin after the
+        recording start count."""
+        skeleton = self.source.skeleton
+        rate = self.nominal_rate_hz
+        if skeleton is None or rate is None:
+            raise _Abort("the source lost its skeleton description")
+        if self._counter is None:
+            self._counter = LiveStepCounter(skeleton, rate, self.params)
+        self._counter.reset()
+        self._counting = True
 
     async def _ramp_to(self, target: float) -> None:
         """Move the setpoint at the protocol's acceleration (session time); SafeTreadmill may
@@ -638,9 +652,6 @@ class SessionEngine:
         rate = self.nominal_rate_hz
         if skeleton is None or rate is None:
             raise _Abort("the source lost its skeleton description")
-        if self._counter is None:
-            self._counter = LiveStepCounter(skeleton, rate, self.params)
-        self._counter.reset()
         rec = _StageRecording(index, stage, self._attempt, asyncio.Event())
         self._recording = rec
         await rec.done.wait()
@@ -685,8 +696,10 @@ class SessionEngine:
                     except Exception:
                         self.listener_errors += 1
                         logger.exception("frame listener %r failed", listener)
+                counter = self._counter
+                steps = counter.push(frame) if self._counting and counter is not None else []
                 if rec is not None:
-                    self._on_recording_frame(rec, frame)
+                    self._on_recording_frame(rec, frame, steps)
                 if self.frames_received % 32 == 0:
                     await asyncio.sleep(0)  # a backlog must not starve the other tasks
         except asyncio.CancelledError:
@@ -703,13 +716,18 @@ class SessionEngine:
         state = self.machine.state
         return not (state is S.SCORING or state.is_terminal)
 
-    def _on_recording_frame(self, rec: _StageRecording, frame: Frame) -> None:
-        assert self._counter is not None and self.nominal_rate_hz is not None
+    def _on_recording_frame(
+        self, rec: _StageRecording, frame: Frame, new_steps: list[LiveStep]
+    ) -> None:
+        assert self.nominal_rate_hz is not None
         rec.frames.append(frame)
         rec.belt_kmh.append(self._belt_kmh if self._belt_kmh is not None else float("nan"))
         if rec.last_step_frame is None:
             rec.last_step_frame = frame.frame_number
-        for step in self._counter.push(frame):
+        first = rec.frames[0].frame_number
+        for step in new_steps:
+            if step.start_frame < first:
+                continue  # began while settling
             rec.last_step_frame = max(rec.last_step_frame, step.stop_frame)
             warmup = len(rec.warmup) < rec.spec.warmup_steps
             (rec.warmup if warmup else rec.steps).append(step)

@@ -1,8 +1,9 @@
 """Helpers for the session engine tests: real parts on loopback, k times faster than the clock.
 
 A NatNet emulator streams the synthetic walker; the walker's speed follows a simulated belt
-inside SafeTreadmill; both run ``K`` times faster than the wall clock (the emulator sends frame
-n at n / (RATE * K) while the frames carry the nominal RATE and session times).
+inside SafeTreadmill; both run ``K`` times faster than the wall clock (``time_scale``: the
+emulator sends frame n at n / (RATE * K) while the frames carry the nominal RATE and session
+times; the belt's motor integrates K times faster).
 """
 
 from __future__ import annotations
@@ -21,15 +22,13 @@ from mocapbench.adapters.treadmill.safety import SafeTreadmill, SafetyLimits
 from mocapbench.adapters.treadmill.sim import SimTreadmill
 from mocapbench.motion import Frame
 from mocapbench.motion.skeletons import skeleton_template
-from mocapbench.motion.walker import stream_frames
+from mocapbench.motion.walker import belt_follower, stream_frames
 from mocapbench.protocol.definition import MeasuringProtocol, RampLimits, SettleRule, StageSpec
 from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionEvent, SessionOutcome
 from mocapbench.protocol.states import SessionState
 
 K = 4.0  # time scale
 RATE = 60.0  # nominal frame rate of the emulated system
-# the walker cannot plan a gait much below 1 km/h: a subject on a stopped belt "walks" slowly
-STANDING_KMH = 1.0
 LIMITS = SafetyLimits(max_kmh=8.0, accel_mps2=8.0, ramp_tick_s=0.02, heartbeat_s=0.1)
 SETTINGS = EngineSettings(
     time_scale=K, check_duration_s=1.0, stream_lost_s=1.0, quality_every_steps=10
@@ -75,12 +74,10 @@ class Walker:
         self.sim = sim
         self.frozen = False
 
-    def speed(self, _t: float) -> float:
-        return max(STANDING_KMH, self.sim.actual_kmh())
-
     def frames(self) -> Iterator[Frame]:
         last: Frame | None = None
-        for frame in stream_frames(self.speed, skeleton="optitrack", rate_hz=RATE):
+        speed = belt_follower(self.sim.actual_kmh)
+        for frame in stream_frames(speed, skeleton="optitrack", rate_hz=RATE):
             if self.frozen and last is not None:
                 yield dataclasses.replace(
                     last, frame_number=frame.frame_number, source_time=frame.source_time
@@ -136,7 +133,8 @@ async def run_session(
     emulator = NatNetEmulator(
         skeleton_template("optitrack"),
         walker.frames(),
-        rate_hz=RATE * K,
+        rate_hz=RATE,
+        time_scale=K,
         command_port=0,
         multicast_group=None,
     )

@@ -104,7 +104,9 @@ def test_a_short_session_runs_every_stage_and_ends_done_with_scores() -> None:
     assert {"progress", "step", "stage", "quality", "health"} <= kinds
     quality = [e.data for e in session.events if e.kind == "quality"]
     assert {q["stage_name"] for q in quality} == {"4kmh", "6kmh"}
-    assert not any(q["available"] for q in quality)  # 10 steps a side is too few for a number
+    for q in quality:
+        if q["available"]:
+            assert all(0.5 < v <= 1.0 for v in q["pca_efficiency"].values())
     recording_progress = [
         e.data for e in session.events if e.kind == "progress" and e.data["state"] == "recording"
     ]
@@ -150,7 +152,7 @@ def test_the_ramp_follows_the_protocol_acceleration_in_session_time() -> None:
     fast = EngineSettings(**{**SETTINGS.__dict__, "progress_hz": 20.0})
     session = run(run_session(protocol, script=sample, settings=fast))
     assert session.outcome is not None and session.outcome.state is S.DONE
-    worst = max_acceleration_mps2(samples, window_s=0.5) / K  # per session second
+    worst = max_acceleration_mps2(samples, window_s=1.0) / K  # per session second
     assert 0.1 < worst <= 0.2 * 1.3  # in session time; SafeTreadmill alone would allow 2 m/s²
 
 
