@@ -573,7 +573,6 @@ class SessionEngine:
         stage = self.protocol.stages[index]
         m = self.machine
         m.go(S.RAMPING, reason, index)
-        self._start_counting()
         status = await self.treadmill.status()
         if status.state is not BeltState.RUNNING:
             await self.treadmill.start()
@@ -581,6 +580,7 @@ class SessionEngine:
         self._target_kmh = target
         await self._ramp_to(target)
         m.go(S.SETTLING, f"belt commanded {target:.2f} km/h", index)
+        self._start_counting()
         await self._settle(stage, target)
         m.go(S.RECORDING, f"belt steady at {target:.2f} km/h", index)
         try:
@@ -590,9 +590,10 @@ class SessionEngine:
             self._counting = False
 
     def _start_counting(self) -> None:
-        """The step counter runs from the stage's ramp on, so it has its window and its
-        walking direction by the time recording starts; only steps that begin after the
-        recording start count."""
+        """The step counter runs from the end of the ramp on, so it has its window, walking
+        direction and step durations at this speed by the time recording starts (steps of a
+        ramp would make it reject the first steps at speed as duration outliers); only steps
+        that begin after the recording start count."""
         skeleton = self.source.skeleton
         rate = self.nominal_rate_hz
         if skeleton is None or rate is None:

@@ -58,9 +58,17 @@ async def belt_comes_to_rest(session: Session) -> None:
 # -- a whole session --------------------------------------------------------------------------
 
 
-def test_a_short_session_runs_every_stage_and_ends_done_with_scores() -> None:
-    protocol = load_protocol("short")
-    session = run(run_session(protocol))
+def test_a_short_session_runs_every_stage_at_the_protocol_ramp_and_ends_done_with_scores() -> None:
+    samples: list[tuple[float, float]] = []
+
+    def sample(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "progress":
+            samples.append((time.monotonic(), session.sim.actual_kmh()))
+
+    protocol = load_protocol("short")  # ramps at 0.2 m/s²
+    often = EngineSettings(**{**SETTINGS.__dict__, "progress_hz": 20.0})
+    session = run(run_session(protocol, script=sample, settings=often))
     outcome = session.outcome
     assert outcome is not None and outcome.state is S.DONE, outcome
     assert outcome.score is not None and outcome.score_error is None
@@ -117,6 +125,10 @@ def test_a_short_session_runs_every_stage_and_ends_done_with_scores() -> None:
     assert sum(session.tagged.values()) == session.engine.frames_received
     for result in outcome.stages:
         assert session.tagged[result.spec.name] >= result.last_frame - result.first_frame + 1 - 5
+    # the ramps follow the protocol's acceleration in session time (SafeTreadmill alone would
+    # allow 2 m/s² here); the bound leaves room for a loop stalled on a loaded machine
+    worst = max_acceleration_mps2(samples, window_s=1.0) / K
+    assert 0.1 < worst <= 0.2 * 1.3
     # the belt: started once after confirm, ramped down and stopped cleanly, never quick-stopped
     assert session.sim.starts == 1
     assert False not in session.sim.stops and session.sim.stops
@@ -138,22 +150,6 @@ def test_running_quality_is_published_every_few_steps_during_a_stage() -> None:
         assert all(v > 0 for v in q["entropy_bits"].values())
         assert all(n >= 12 for n in q["steps"].values())
     assert session.engine.progress()["quality"] == numbers[-1]
-
-
-def test_the_ramp_follows_the_protocol_acceleration_in_session_time() -> None:
-    samples: list[tuple[float, float]] = []
-
-    def sample(session: Session, event: SessionEvent) -> None:
-        confirm_when_ready(session, event)
-        if event.kind == "progress" and event.data["belt"]["actual_kmh"] is not None:
-            samples.append((time.monotonic(), session.sim.actual_kmh()))
-
-    protocol = load_protocol("short")  # 0.2 m/s²
-    fast = EngineSettings(**{**SETTINGS.__dict__, "progress_hz": 20.0})
-    session = run(run_session(protocol, script=sample, settings=fast))
-    assert session.outcome is not None and session.outcome.state is S.DONE
-    worst = max_acceleration_mps2(samples, window_s=1.0) / K  # per session second
-    assert 0.1 < worst <= 0.2 * 1.3  # in session time; SafeTreadmill alone would allow 2 m/s²
 
 
 # -- aborts -----------------------------------------------------------------------------------
