@@ -21,6 +21,7 @@ from mocapbench.adapters.treadmill.contract import TreadmillNoAnswer, TreadmillS
 from mocapbench.adapters.treadmill.safety import SafeTreadmill, SafetyLimits
 from mocapbench.adapters.treadmill.sim import SimTreadmill
 from mocapbench.motion import Frame
+from mocapbench.motion.degrade import DegradationProfile
 from mocapbench.motion.skeletons import skeleton_template
 from mocapbench.motion.walker import belt_follower, stream_frames
 from mocapbench.protocol.definition import MeasuringProtocol, RampLimits, SettleRule, StageSpec
@@ -28,17 +29,26 @@ from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionEve
 from mocapbench.protocol.states import SessionState
 
 K = 4.0  # time scale
-RATE = 60.0  # nominal frame rate of the emulated system
+RATE = 50.0  # nominal frame rate of the emulated system (x K: what a loaded machine keeps up)
 LIMITS = SafetyLimits(max_kmh=8.0, accel_mps2=8.0, ramp_tick_s=0.02, heartbeat_s=0.1)
+# The rate and drop checks get room for a machine loaded by other test runs (an emulator that
+# falls behind for a moment); the checks themselves are shown failing in test_engine.py.
 SETTINGS = EngineSettings(
-    time_scale=K, check_duration_s=1.0, stream_lost_s=1.0, quality_every_steps=10
+    time_scale=K,
+    check_duration_s=1.0,
+    stream_lost_s=1.0,
+    quality_every_steps=10,
+    rate_tolerance=0.25,
+    max_drop_fraction=0.05,
 )
 
-#: one stage, just enough steps to score (5 per side): the quick protocol of most tests
+#: one stage, just enough steps to score (5 per side): the quick protocol of most tests. The
+#: hold gives the walker's gait (and the step counter's duration median) time to follow the
+#: new belt speed, as the paper's 3 s do for a subject.
 ONE_STAGE = MeasuringProtocol(
     "one-stage",
     "12 steps at 4 km/h",
-    (StageSpec("4kmh", 4.0, 12, warmup_steps=2, settle=SettleRule(0.15, 1.0)),),
+    (StageSpec("4kmh", 4.0, 12, warmup_steps=3, settle=SettleRule(0.15, 2.5)),),
     RampLimits(1.0),
 )
 
@@ -70,14 +80,15 @@ class Walker:
     """The synthetic walker following the belt; ``frozen`` repeats the last pose (a subject
     whose steps the detector cannot see), with frame numbers and times going on."""
 
-    def __init__(self, sim: SimTreadmill) -> None:
+    def __init__(self, sim: SimTreadmill, profile: str | DegradationProfile = "ideal") -> None:
         self.sim = sim
+        self.profile = profile
         self.frozen = False
 
     def frames(self) -> Iterator[Frame]:
         last: Frame | None = None
         speed = belt_follower(self.sim.actual_kmh)
-        for frame in stream_frames(speed, skeleton="optitrack", rate_hz=RATE):
+        for frame in stream_frames(speed, skeleton="optitrack", rate_hz=RATE, profile=self.profile):
             if self.frozen and last is not None:
                 yield dataclasses.replace(
                     last, frame_number=frame.frame_number, source_time=frame.source_time
@@ -125,11 +136,12 @@ async def run_session(
     settings: EngineSettings = SETTINGS,
     before_run: Callable[[Session], None] | None = None,
     timeout_s: float = 120.0,
+    profile: str | DegradationProfile = "ideal",
 ) -> Session:
     """Run one session over loopback; ``script`` sees every event (and confirms on READY
     unless it returns without doing so: it is called after ``confirm_when_ready``)."""
     sim = RecordingSim(time_scale=K)
-    walker = Walker(sim)
+    walker = Walker(sim, profile)
     emulator = NatNetEmulator(
         skeleton_template("optitrack"),
         walker.frames(),

@@ -27,6 +27,7 @@ from mocapbench.adapters.treadmill.contract import BeltState
 from mocapbench.adapters.treadmill.safety import SafeTreadmill, SafetyLimits
 from mocapbench.adapters.treadmill.sim import SimTreadmill
 from mocapbench.motion import MocapbenchError
+from mocapbench.motion.degrade import DegradationProfile
 from mocapbench.protocol.definition import (
     MeasuringProtocol,
     ProtocolError,
@@ -85,7 +86,7 @@ def test_a_short_session_runs_every_stage_at_the_protocol_ramp_and_ends_done_wit
         "scoring",
         "done",
     ]
-    # every stage: 20 counted steps after 2 warm-up steps, both sides, the belt at its speed
+    # every stage: 20 counted steps after 3 warm-up steps, both sides, the belt at its speed
     assert [r.spec.name for r in outcome.stages] == ["4kmh", "6kmh"]
     for result, speed in zip(outcome.stages, (4.0, 6.0), strict=True):
         assert len(result.steps) == 20 and result.attempt == 1
@@ -136,7 +137,7 @@ def test_a_short_session_runs_every_stage_at_the_protocol_ramp_and_ends_done_wit
 
 
 def test_running_quality_is_published_every_few_steps_during_a_stage() -> None:
-    stage = StageSpec("4kmh", 4.0, 40, warmup_steps=2, settle=SettleRule(0.15, 1.0))
+    stage = StageSpec("4kmh", 4.0, 40, warmup_steps=3, settle=SettleRule(0.15, 2.5))
     protocol = MeasuringProtocol("long", "", (stage,), RampLimits(1.0))
     session = run(run_session(protocol))
     assert session.outcome is not None and session.outcome.state is S.DONE
@@ -270,7 +271,7 @@ def test_a_subject_whose_steps_cannot_be_detected_aborts_the_stage() -> None:
 
 
 def test_failed_checks_go_back_to_idle_with_every_reason_and_never_start_the_belt() -> None:
-    settings = EngineSettings(**{**SETTINGS.__dict__, "nominal_rate_hz": 100.0})
+    settings = EngineSettings(**{**SETTINGS.__dict__, "nominal_rate_hz": 100.0})  # stream: 50
 
     def before(session: Session) -> None:
         session.sim.belt.running = True  # someone left the belt running
@@ -283,9 +284,20 @@ def test_failed_checks_go_back_to_idle_with_every_reason_and_never_start_the_bel
     ]
     checks = session.engine.machine.journal[1].reason
     assert checks.startswith("checks failed: ")
-    assert re.search(r"frame rate (5[5-9]|6[0-5])\.\d Hz .* nominal 100 Hz", checks)
+    rate = r"frame rate (4[5-9]|5[0-5])\.\d Hz is not within 25% of the nominal 100 Hz"
+    assert re.search(rate, checks)
     assert "belt is running" in checks
     assert session.outcome is not None and session.outcome.reason == checks
+    assert session.sim.starts == 0
+
+
+def test_a_stream_that_drops_frames_fails_the_checks_at_the_default_limit() -> None:
+    lossy = DegradationProfile("lossy", 50.0, drop_rate=0.05)
+    settings = EngineSettings(**{**SETTINGS.__dict__, "max_drop_fraction": 0.01})
+    session = run(run_session(ONE_STAGE, settings=settings, profile=lossy))
+    assert session.transitions()[1] == ("checking", "idle")
+    reason = session.engine.machine.journal[1].reason
+    assert re.search(r"\d\.\d% of frames dropped \(limit 1%\)", reason), reason
     assert session.sim.starts == 0
 
 
