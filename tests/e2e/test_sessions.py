@@ -26,7 +26,7 @@ TIME_SCALE = 4.0
 STATIONS = [
     ("optitrack", "modbus-tcp", "sqlite", TIME_SCALE),
     ("art", "canopen", "sqlite", 2.0),
-    ("vicon", "trackmaster", "postgresql", TIME_SCALE),
+    ("vicon", "trackmaster", "postgresql", 2.5),
     ("captury", "modbus-tcp", "postgresql", TIME_SCALE),
     ("qualisys", "modbus-tcp", "sqlite", TIME_SCALE),
 ]
