@@ -156,4 +156,6 @@ def results(
         what = f" for system {system!r}" if system else ""
         console.print(f"no sessions{what} in {db.url}", highlight=False)
         return
-    console.print(results_table(entries))
+    # Piped or redirected: the table's natural width, not cut to 80 columns.
+    out = console if console.is_terminal else Console(width=max(console.width, 300))
+    out.print(results_table(entries))
