@@ -235,7 +235,9 @@ class Database:
 
     # -- schema ----------------------------------------------------------------------------------
 
-    def _alembic_config(self) -> Config:
+    def alembic_config(self) -> Config:
+        """Alembic's configuration for the shipped migrations (no alembic.ini); set
+        ``attributes["connection"]`` to run a command on this database."""
         from alembic.config import Config
 
         config = Config()
@@ -245,7 +247,7 @@ class Database:
     def _script(self) -> ScriptDirectory:
         from alembic.script import ScriptDirectory
 
-        return ScriptDirectory.from_config(self._alembic_config())
+        return ScriptDirectory.from_config(self.alembic_config())
 
     def head_revision(self) -> str:
         head = self._script().get_current_head()
@@ -275,7 +277,7 @@ class Database:
 
         current = self.current_revision()
         self._check_known(current)
-        config = self._alembic_config()
+        config = self.alembic_config()
         with self._guard("migrate"), self.engine.connect() as connection:
             if self.engine.dialect.name == "sqlite":
                 # Batch mode rebuilds tables; SQLite's FK enforcement would cascade the drop.

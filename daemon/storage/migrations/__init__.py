@@ -2,5 +2,5 @@
 
 ``Database.upgrade()`` runs them (no alembic.ini needed). To add one after changing the models::
 
-    python -m mocapbench.daemon.storage.revision "what changed"
+    python -m mocapbench.daemon.storage.revision "what changed"   # or --check
 """

@@ -59,7 +59,7 @@ def test_the_migration_downgrades_to_empty_and_up_again(db_url: str) -> None:
     db = Database.from_url(db_url)
     try:
         db.upgrade()
-        config = db._alembic_config()
+        config = db.alembic_config()
         with db.engine.connect() as connection:
             config.attributes["connection"] = connection
             command.downgrade(config, "base")
@@ -182,3 +182,11 @@ def test_an_empty_database_asks_for_an_upgrade(db_url: str) -> None:
         with pytest.raises(StorageError, match="mocapbench db upgrade"):
             db.ensure_station("lab-1")
         assert db.status()["counts"] == {}
+
+
+def test_the_revision_tool_finds_nothing_to_migrate(capsys: pytest.CaptureFixture[str]) -> None:
+    from mocapbench.daemon.storage.revision import main, next_revision_id
+
+    assert main(["--check"]) == 0
+    assert "match the models" in capsys.readouterr().out
+    assert next_revision_id() == "0002"
