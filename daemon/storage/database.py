@@ -191,6 +191,7 @@ class Database:
                 kwargs["poolclass"] = StaticPool  # one connection, or every one is a new db
             else:
                 path = Path(parsed.database).expanduser()
+                parsed = parsed.set(database=str(path))
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 except OSError as exc:
