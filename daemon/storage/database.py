@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import sys
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -241,7 +242,8 @@ class Database:
         ``attributes["connection"]`` to run a command on this database."""
         from alembic.config import Config
 
-        config = Config()
+        # Alembic's default stdout is bound when alembic is first imported; pass today's.
+        config = Config(stdout=sys.stdout)
         config.set_main_option("script_location", str(migrations_path()).replace("%", "%%"))
         return config
 
