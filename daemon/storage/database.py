@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import sys
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -191,6 +192,7 @@ class Database:
                 kwargs["poolclass"] = StaticPool  # one connection, or every one is a new db
             else:
                 path = Path(parsed.database).expanduser()
+                parsed = parsed.set(database=str(path))
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 except OSError as exc:
@@ -235,17 +237,20 @@ class Database:
 
     # -- schema ----------------------------------------------------------------------------------
 
-    def _alembic_config(self) -> Config:
+    def alembic_config(self) -> Config:
+        """Alembic's configuration for the shipped migrations (no alembic.ini); set
+        ``attributes["connection"]`` to run a command on this database."""
         from alembic.config import Config
 
-        config = Config()
+        # Alembic's default stdout is bound when alembic is first imported; pass today's.
+        config = Config(stdout=sys.stdout)
         config.set_main_option("script_location", str(migrations_path()).replace("%", "%%"))
         return config
 
     def _script(self) -> ScriptDirectory:
         from alembic.script import ScriptDirectory
 
-        return ScriptDirectory.from_config(self._alembic_config())
+        return ScriptDirectory.from_config(self.alembic_config())
 
     def head_revision(self) -> str:
         head = self._script().get_current_head()
@@ -275,7 +280,7 @@ class Database:
 
         current = self.current_revision()
         self._check_known(current)
-        config = self._alembic_config()
+        config = self.alembic_config()
         with self._guard("migrate"), self.engine.connect() as connection:
             if self.engine.dialect.name == "sqlite":
                 # Batch mode rebuilds tables; SQLite's FK enforcement would cascade the drop.
