@@ -11,6 +11,7 @@ exports would be.
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -117,6 +118,9 @@ def live_demo(out: Path, time_scale: float, protocol: str, seed: int) -> None:
     if time_scale <= 0:
         raise MocapbenchError("--time-scale must be positive")
     chosen = load_protocol(protocol)
+    if current_settings().log_level == "INFO":  # the board shows the states; INFO lines would
+        for name in ("mocapbench", "pymodbus"):  # scroll it away (--log-level DEBUG keeps all)
+            logging.getLogger(name).setLevel(logging.WARNING)
     out.mkdir(parents=True, exist_ok=True)
     settings = demo_settings(current_settings(), out.resolve(), time_scale, protocol)
     console.print(
