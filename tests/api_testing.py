@@ -111,7 +111,11 @@ def lab_profile(
         "[session]",
         'protocol = "short"',
         f"time_scale = {TIME_SCALE}",
-        "rate_tolerance = 0.25  # a loaded shared machine; the 5 % check is tested in protocol/",
+        # a loaded shared machine: a daemon, a station and the suite on 2 CPUs catch up in
+        # bursts; the 5 % rate check and the step gap are tested on their own in protocol/
+        "rate_tolerance = 0.5",
+        "check_duration_s = 3.0",
+        "max_step_gap_s = 6.0",
         extra_session,
     ]
     path = tmp_path / "lab.toml"
