@@ -298,6 +298,19 @@ def test_a_source_ended_event_from_the_publisher_ends_the_stream():
     assert len(run(scenario())) == 3
 
 
+async def bind_again(endpoint: str) -> FramePublisher:
+    """A new publisher on ``endpoint`` once the closed one's listener is gone (ZeroMQ closes
+    sockets in its I/O thread, a moment after ``close``)."""
+    deadline = time.monotonic() + 20.0
+    while True:
+        try:
+            return FramePublisher(endpoint)
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.05)
+
+
 def test_a_restarted_publisher_starts_a_new_sequence_without_false_drops():
     skeleton = toy_skeleton()
     frames = toy_frames()
@@ -313,7 +326,7 @@ def test_a_restarted_publisher_starts_a_new_sequence_without_false_drops():
                 await first.publish_frame("toy", next(frames))
             got = await next_frames(source, 50)
             first.close()
-            second = FramePublisher(endpoint)  # the same port; ZeroMQ reconnects by itself
+            second = await bind_again(endpoint)  # the same port; ZeroMQ reconnects by itself
             try:
                 await second.publish_skeleton("toy", skeleton)
                 task = asyncio.ensure_future(next_frames(source, 5))
