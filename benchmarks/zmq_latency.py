@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from benchmarks import best_of
 from mocapbench.daemon.bus import FramePublisher
 from mocapbench.motion import Frame, Skeleton
 
@@ -97,6 +98,37 @@ async def run_ours(seconds: float, endpoint_box: list[str], ready: Callable[[], 
         publisher.close()
 
 
+def raw_send(sock: zmq.Socket[bytes], name: str, seq: int, frame: Frame) -> None:
+    """The peer: the same header fields through ``json.dumps``, the same array bytes."""
+    header = {
+        "v": 1,
+        "kind": "frame",
+        "source": name,
+        "publisher": "peer",
+        "seq": seq,
+        "frame_number": frame.frame_number,
+        "source_time": frame.source_time,
+        "host_time_ns": frame.host_time_ns,
+        "publish_time_ns": time.time_ns(),
+        "age_ns": 0,
+        "skeleton": "peer",
+        "arrays": [
+            {"name": "position", "shape": [JOINTS, 3], "dtype": "<f8"},
+            {"name": "orientation", "shape": [JOINTS, 4], "dtype": "<f8"},
+            {"name": "valid", "shape": [JOINTS], "dtype": "|u1"},
+        ],
+    }
+    sock.send_multipart(
+        [
+            f"frames.{name}".encode(),
+            json.dumps(header).encode(),
+            frame.position.tobytes(),
+            frame.orientation.tobytes(),
+            frame.valid.astype(np.uint8).tobytes(),
+        ]
+    )
+
+
 async def run_peer(seconds: float, endpoint_box: list[str], ready: Callable[[], None]) -> int:
     sock = zmq.Context.instance().socket(zmq.PUB)
     sock.setsockopt(zmq.SNDHWM, 100_000)
@@ -107,34 +139,8 @@ async def run_peer(seconds: float, endpoint_box: list[str], ready: Callable[[], 
     sequence = dict.fromkeys(SOURCES, 0)
 
     def send(name: str, frame: Frame) -> None:
-        header = {
-            "v": 1,
-            "kind": "frame",
-            "source": name,
-            "publisher": "peer",
-            "seq": sequence[name],
-            "frame_number": frame.frame_number,
-            "source_time": frame.source_time,
-            "host_time_ns": frame.host_time_ns,
-            "publish_time_ns": time.time_ns(),
-            "age_ns": 0,
-            "skeleton": "peer",
-            "arrays": [
-                {"name": "position", "shape": [JOINTS, 3], "dtype": "<f8"},
-                {"name": "orientation", "shape": [JOINTS, 4], "dtype": "<f8"},
-                {"name": "valid", "shape": [JOINTS], "dtype": "|u1"},
-            ],
-        }
+        raw_send(sock, name, sequence[name], frame)
         sequence[name] += 1
-        sock.send_multipart(
-            [
-                f"frames.{name}".encode(),
-                json.dumps(header).encode(),
-                frame.position.tobytes(),
-                frame.orientation.tobytes(),
-                frame.valid.astype(np.uint8).tobytes(),
-            ]
-        )
 
     try:
         return await paced(seconds, send)
@@ -167,6 +173,40 @@ def one_round(kind: str, seconds: float) -> tuple[np.ndarray, int]:
     return counted[:, 2], expected - len(counted)
 
 
+def send_cost_us(n: int = 5000) -> tuple[float, float]:
+    """Microseconds per frame to hand one frame to ZeroMQ, unpaced, best of 5: ours, raw."""
+    rng = np.random.default_rng(0)
+    frame = Frame(
+        0,
+        0.0,
+        time.monotonic_ns(),
+        rng.normal(size=(JOINTS, 3)),
+        rng.normal(size=(JOINTS, 4)),
+        np.ones(JOINTS, bool),
+    )
+    publisher = FramePublisher("tcp://127.0.0.1:*")
+    asyncio.run(publisher.publish_skeleton("s0", chain(JOINTS)))
+
+    async def ours() -> None:
+        for _ in range(n):
+            await publisher.publish_frame("s0", frame)
+
+    raw = zmq.Context.instance().socket(zmq.PUB)
+    raw.bind("tcp://127.0.0.1:*")
+
+    def peer() -> None:
+        for k in range(n):
+            raw_send(raw, "s0", k, frame)
+
+    try:
+        mine = best_of(5, lambda: asyncio.run(ours())) / n * 1e6
+        theirs = best_of(5, peer) / n * 1e6
+    finally:
+        publisher.close()
+        raw.close(0)
+    return mine, theirs
+
+
 def main(argv: list[str]) -> None:
     options = dict(a.lstrip("-").split("=", 1) for a in argv if "=" in a)
     seconds = float(options.get("seconds", 5))
@@ -194,6 +234,11 @@ def main(argv: list[str]) -> None:
         print(f"| {names[kind]} | {n} | {p50:.0f} | {p99:.0f} | {worst:.0f} | {lost[kind]} |")
     ours, peer = stats["ours"], stats["peer"]
     print(f"\nratio FramePublisher / raw: p50 {ours[1] / peer[1]:.2f}, p99 {ours[2] / peer[2]:.2f}")
+    mine, theirs = send_cost_us()
+    print(
+        f"\nsend cost per frame, unpaced (no subscriber), best of 5 x 5000: FramePublisher "
+        f"{mine:.1f} µs, raw pyzmq {theirs:.1f} µs"
+    )
 
 
 if __name__ == "__main__":

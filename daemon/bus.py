@@ -26,6 +26,7 @@ import enum
 import hashlib
 import json
 import logging
+import math
 import os
 import re
 import time
@@ -51,6 +52,10 @@ STATUS_PREFIX = "status."
 EVENTS_TOPIC = b"events"
 SOURCE_ENDED = "source_ended"  # the event kind a publisher sends when its source stops
 DEFAULT_PORT = 5556
+SUBSCRIPTION_CHECK_S = 0.005  # a joining subscriber gets its skeleton within this (plus a frame)
+# plain ints: pyzmq's enum flags cost microseconds per message in `|`
+_NOBLOCK, _SNDMORE = int(zmq.NOBLOCK), int(zmq.SNDMORE)
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)
 _SOURCE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _ARRAYS = (("position", 3, "<f8"), ("orientation", 4, "<f8"), ("valid", None, "|u1"))
 
@@ -131,7 +136,30 @@ class _SourceState:
     skeleton_id: str
     message: list[bytes]  # the skeleton message, ready to send again
     sent_at: float  # monotonic seconds of the last send
+    frame_topic: bytes
+    header_tail: bytes  # the constant fields of a frame header, ending the JSON object
     next_sequence: int = 0
+
+
+def _frame_header_tail(source: str, publisher: str, ident: str, n_joints: int) -> bytes:
+    constant = {
+        "v": SCHEMA_VERSION,
+        "kind": "frame",
+        "source": source,
+        "publisher": publisher,
+        "skeleton": ident,
+        "arrays": [
+            {"name": "position", "shape": [n_joints, 3], "dtype": "<f8"},
+            {"name": "orientation", "shape": [n_joints, 4], "dtype": "<f8"},
+            {"name": "valid", "shape": [n_joints], "dtype": "|u1"},
+        ],
+    }
+    return b"," + _dumps(constant)[1:]
+
+
+def _json_number(value: float) -> bytes:
+    # repr is JSON for finite floats (shortest round-trip form); JSON has no NaN or infinity
+    return repr(value).encode() if math.isfinite(value) else b"null"
 
 
 class FramePublisher:
@@ -174,6 +202,7 @@ class FramePublisher:
         self.publisher_id = os.urandom(6).hex()  # tells a restarted publisher's sequence apart
         self.frames_sent: dict[str, int] = {}
         self._sources: dict[str, _SourceState] = {}
+        self._subscriptions_due = 0.0  # when to look for new subscribers next (monotonic s)
         self._closed = False
 
     # -- publishing ------------------------------------------------------------------------
@@ -201,13 +230,15 @@ class FramePublisher:
             **skeleton_document(skeleton),
         }
         message = [topic(SKELETON_PREFIX, source), _dumps(document)]
+        tail = _frame_header_tail(source, self.publisher_id, ident, skeleton.n_joints)
         if state is None:
-            state = _SourceState(skeleton, ident, message, 0.0)
+            state = _SourceState(skeleton, ident, message, 0.0, topic(FRAMES_PREFIX, source), tail)
             self._sources[source] = state
         else:
             if ident != state.skeleton_id:
                 logger.info("bus: skeleton of %s is now %s", source, ident)
             state.skeleton, state.skeleton_id, state.message = skeleton, ident, message
+            state.header_tail = tail
         self._send_skeleton(state)
 
     async def publish_frame(self, source: str, frame: Frame) -> None:
@@ -229,40 +260,34 @@ class FramePublisher:
                 f"skeleton: position {position.shape}, orientation {orientation.shape}, "
                 f"valid {valid.shape}"
             )
-        self._serve_new_subscribers()
-        if time.monotonic() - state.sent_at >= self.skeleton_every_s:
+        now = time.monotonic()
+        if now >= self._subscriptions_due:
+            self._serve_new_subscribers()
+        if now - state.sent_at >= self.skeleton_every_s:
             self._send_skeleton(state)
         sequence = state.next_sequence
         state.next_sequence += 1
         host_ns = int(frame.host_time_ns)
         now_ns = time.monotonic_ns()
-        header = {
-            "v": SCHEMA_VERSION,
-            "kind": "frame",
-            "source": source,
-            "publisher": self.publisher_id,
-            "seq": sequence,
-            "frame_number": int(frame.frame_number),
-            "source_time": float(frame.source_time),
-            "host_time_ns": host_ns,
-            "publish_time_ns": time.time_ns(),
-            # time from the frame's arrival at the publisher's host to its publication
-            "age_ns": now_ns - host_ns if 0 < host_ns <= now_ns else None,
-            "skeleton": state.skeleton_id,
-            "arrays": [
-                {"name": "position", "shape": [n_joints, 3], "dtype": "<f8"},
-                {"name": "orientation", "shape": [n_joints, 4], "dtype": "<f8"},
-                {"name": "valid", "shape": [n_joints], "dtype": "|u1"},
-            ],
-        }
-        parts = [
-            topic(FRAMES_PREFIX, source),
-            _dumps(header),
-            position.tobytes(),
-            orientation.tobytes(),
-            valid.tobytes(),
-        ]
-        self._send(parts)
+        # age: from the frame's arrival at this host to its publication (null when unknown)
+        age = b"%d" % (now_ns - host_ns) if 0 < host_ns <= now_ns else b"null"
+        # built by hand rather than json.dumps: the header is half the cost of a frame
+        header = b'{"seq":%d,"frame_number":%d,"source_time":%s,"host_time_ns":%d,' % (
+            sequence,
+            int(frame.frame_number),
+            _json_number(float(frame.source_time)),
+            host_ns,
+        )
+        header += b'"publish_time_ns":%d,"age_ns":%s' % (time.time_ns(), age) + state.header_tail
+        socket, more = self._socket, _NOBLOCK | _SNDMORE
+        try:
+            socket.send(state.frame_topic, more)
+            socket.send(header, more)
+            socket.send(position.tobytes(), more)
+            socket.send(orientation.tobytes(), more)
+            socket.send(valid.tobytes(), _NOBLOCK)
+        except zmq.ZMQError as exc:  # a PUB socket drops at its HWM rather than raise
+            raise BusError(f"cannot send on {self.endpoint}: {exc.strerror}") from None
         self.frames_sent[source] = self.frames_sent.get(source, 0) + 1
 
     async def publish_status(self, source: str, status: dict[str, Any]) -> None:
@@ -321,6 +346,9 @@ class FramePublisher:
 
     def _serve_new_subscribers(self) -> None:
         """Send the skeletons a subscriber that just joined asked for (XPUB sees ``\\x01topic``)."""
+        self._subscriptions_due = time.monotonic() + SUBSCRIPTION_CHECK_S
+        if self._closed or not int(self._socket.getsockopt(_EVENTS)) & _POLLIN:
+            return
         prefixes: list[bytes] = []
         while True:
             try:
