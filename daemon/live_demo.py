@@ -38,7 +38,7 @@ DEMO_SYSTEMS = ("art", "vicon", "optitrack", "captury")
 STATION_START_TIMEOUT_S = 30.0
 #: the session process decodes, counts steps and records every frame in Python: the demo keeps
 #: each system's frames per wall second under this, slowing a fast system's time scale
-DEMO_MAX_FRAMES_PER_S = 600.0
+DEMO_MAX_FRAMES_PER_S = 800.0
 
 
 def system_time_scale(key: str, time_scale: float) -> float:

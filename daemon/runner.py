@@ -8,10 +8,9 @@ demo all run sessions through it; what they add is only how the operator is aske
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import platform
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,7 +21,12 @@ from mocapbench.adapters.mocap.source import MocapSource
 from mocapbench.adapters.treadmill.safety import SafeTreadmill
 from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
 from mocapbench.protocol.definition import MeasuringProtocol, load_protocol
-from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionOutcome
+from mocapbench.protocol.engine import (
+    EngineSettings,
+    SessionEngine,
+    SessionOutcome,
+    StageResult,
+)
 from mocapbench.protocol.states import SessionState, Transition
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore
@@ -32,6 +36,7 @@ from .recording import RecordingSummary, SessionRecorder
 from .session_scores import (
     STAGE_END,
     STAGE_START,
+    RecordedStage,
     recorded_stages,
     score_recorded,
     session_score_rows,
@@ -123,6 +128,7 @@ class SessionRunner:
         self._stage_ids: dict[tuple[int, int], int] = {}
         self._attempts: dict[int, int] = {}
         self._recording: tuple[int, int] | None = None  # (stage index, attempt) recording now
+        self._scored: tuple[list[RecordedStage], dict[int, SystemScore | str]] | None = None
         self._recorder: SessionRecorder | None = None
 
     # -- set-up ----------------------------------------------------------------------------
@@ -196,6 +202,7 @@ class SessionRunner:
                     settings=engine_settings(self.settings, nominal),
                     system=self.request.system.name,
                     params=self.params,
+                    scorer=self._score_recording,
                 )
                 engine.machine.add_listener(self._on_transition)
                 engine.add_frame_listener(recorder.on_frame)
@@ -224,7 +231,7 @@ class SessionRunner:
             session_id, outcome.state.value, outcome.reason, folder, recordings=summaries
         )
         if outcome.state is SessionState.DONE:
-            await self._store_scores(session_id, recorder, outcome, report)
+            self._store_scores(session_id, outcome, report)
         return report
 
     # -- database bookkeeping --------------------------------------------------------------
@@ -322,27 +329,24 @@ class SessionRunner:
                     last_frame=stage.last_frame,
                 )
 
-    async def _store_scores(
-        self,
-        session_id: int,
-        recorder: SessionRecorder,
-        outcome: SessionOutcome,
-        report: SessionReport,
+    def _score_recording(self, _results: Sequence[StageResult]) -> SystemScore:
+        """The engine's SCORING step (in a worker thread): scores from the recording on disk —
+        the path ``rescore`` takes — pooled and per stage; the rows are stored by ``run``."""
+        assert self._recorder is not None
+        content = read_frame_file(self._recorder.frames_path)
+        stages = usable_stages(recorded_stages(content), include_cut=False)
+        pooled, per_stage = score_recorded(self.request.system.name, stages, self.params)
+        self._scored = (stages, per_stage)
+        return pooled
+
+    def _store_scores(
+        self, session_id: int, outcome: SessionOutcome, report: SessionReport
     ) -> None:
-        """Scores from the recording on disk (the path rescore takes), pooled and per stage."""
-        loop = asyncio.get_running_loop()
-        try:
-            content = await loop.run_in_executor(None, read_frame_file, recorder.frames_path)
-            stages = usable_stages(recorded_stages(content), include_cut=False)
-            pooled, per_stage = await loop.run_in_executor(
-                None, score_recorded, self.request.system.name, stages, self.params
-            )
-        except MocapbenchError as exc:
-            report.score_error = str(exc)
-            logger.warning("session %d: not scored: %s", session_id, exc)
+        if outcome.score is None or self._scored is None:
+            report.score_error = outcome.score_error or "not scored"
+            logger.warning("session %d: not scored: %s", session_id, report.score_error)
             return
-        rows = session_score_rows(pooled, per_stage, stages, self._stage_ids)
+        stages, per_stage = self._scored
+        rows = session_score_rows(outcome.score, per_stage, stages, self._stage_ids)
         self.db.add_scores(session_id, rows, origin="live")
-        report.score = pooled
-        if outcome.score_error:
-            report.score_error = outcome.score_error
+        report.score = outcome.score

@@ -220,6 +220,7 @@ class SessionEngine:
         settings: EngineSettings = EngineSettings(),
         system: str = "system",
         params: ScoringParameters | None = None,
+        scorer: Callable[[Sequence[StageResult]], SystemScore] | None = None,
     ) -> None:
         protocol.validate_for(treadmill.limits.max_kmh, treadmill.limits.accel_mps2)
         self.protocol = protocol
@@ -228,6 +229,10 @@ class SessionEngine:
         self.settings = settings
         self.system = system
         self.params = params or ScoringParameters()
+        #: scores the recorded stages in SCORING instead of the engine's own takes (the daemon
+        #: scores from its recording on disk, so a stored score can be reproduced from it);
+        #: runs in a worker thread
+        self.scorer = scorer
         self.machine = SessionStateMachine()
         self.machine.add_listener(self._on_transition)
         self.stages: list[StageResult] = []
@@ -818,6 +823,8 @@ class SessionEngine:
         recorded = [(result.spec, *self._stage_frames[result.index]) for result in self.stages]
 
         def work() -> SystemScore:
+            if self.scorer is not None:
+                return self.scorer(tuple(self.stages))
             takes = [(spec.name, self._take(frames, belt, spec)) for spec, frames, belt in recorded]
             return score_system(self.system, takes, self.params)
 

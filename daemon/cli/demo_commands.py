@@ -42,7 +42,7 @@ def demo(
     ] = False,
     time_scale: Annotated[
         float, typer.Option("--time-scale", help="How much faster than real time (live demo).")
-    ] = 5.0,
+    ] = 6.0,
     protocol: Annotated[
         str, typer.Option("--protocol", help="Measuring protocol (live demo).")
     ] = "paper",
