@@ -82,6 +82,15 @@ class SessionSettings(BaseModel):
     time_scale: float = Field(default=1.0, gt=0)
 
 
+class BusSettings(BaseModel):
+    """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md)."""
+
+    publish: str = "tcp://0.0.0.0:5556"
+    hwm: int = Field(default=1000, ge=1)
+    status_every_s: float = Field(default=1.0, gt=0)
+    silence_s: float = Field(default=2.0, gt=0)
+
+
 class Settings(BaseSettings):
     """Every setting of a station; see config/default.toml for the documented defaults."""
 
@@ -98,6 +107,9 @@ class Settings(BaseSettings):
     source: SourceSettings = Field(default_factory=SourceSettings)
     treadmill: TreadmillSettings = Field(default_factory=TreadmillSettings)
     session: SessionSettings = Field(default_factory=SessionSettings)
+    bus: BusSettings = Field(default_factory=BusSettings)
+    # options of each mocap source by registry name: [sources.dtrack] listen = "udp://..."
+    sources: dict[str, dict[str, Any]] = Field(default_factory=dict)
 
     @classmethod
     def settings_customise_sources(

@@ -203,5 +203,17 @@ def source_factory(name: str) -> Callable[..., MocapSource]:
 
 
 def open_source(name: str, **options: Any) -> MocapSource:
-    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``."""
+    """A source by registry name (``natnet``, ``dtrack``, ...), configured with ``options``.
+
+    ``name`` may also be a URL whose scheme names a source with a ``from_url`` constructor,
+    e.g. ``zmq://HOST:PORT/SOURCE`` (a source published on the ZeroMQ frame bus).
+    """
+    scheme, sep, _ = name.partition("://")
+    if sep:
+        factory = source_factory(scheme)
+        from_url = getattr(factory, "from_url", None)
+        if from_url is None:
+            raise SourceError(f"{name!r}: the {scheme!r} source cannot be given as a URL")
+        source: MocapSource = from_url(name, **options)
+        return source
     return source_factory(name)(**options)
