@@ -124,7 +124,9 @@ def step_durations(steps: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
         start, stop = step.get("start_s"), step.get("stop_s")
         if start is None or stop is None:
             continue
-        speed = float(step.get("speed_kmh") or 0.0)
+        if step.get("rejected"):
+            continue
+        speed = float(step.get("belt_kmh") or step.get("speed_kmh") or 0.0)
         groups.setdefault((speed, str(step.get("side"))), []).append(float(stop) - float(start))
     rows = []
     for (speed, side), values in sorted(groups.items()):
@@ -142,8 +144,11 @@ def step_durations(steps: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def health_rows(recordings: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Stream health stored with each recording."""
+def health_rows(
+    recordings: Iterable[Mapping[str, Any]], time_scale: float = 1.0
+) -> list[dict[str, Any]]:
+    """Stream health stored with each recording (its host rate in session time, as the
+    engine judges it: divided by the session's ``time_scale``)."""
     rows = []
     for rec in recordings:
         health = rec.get("health") or {}
@@ -162,7 +167,9 @@ def health_rows(recordings: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]
                 "duplicates": health.get("duplicates", "—"),
                 "out_of_order": health.get("out_of_order", "—"),
                 "malformed": health.get("malformed", "—"),
-                "rate_hz": fmt(health.get("rate_hz")),
+                "rate_hz": fmt(health["rate_hz"] / time_scale)
+                if isinstance(health.get("rate_hz"), int | float)
+                else "—",
                 "latency_ms": fmt(1000 * health["latency_s"])
                 if isinstance(health.get("latency_s"), int | float)
                 else "—",
@@ -192,6 +199,13 @@ def system_names(sessions: Iterable[Mapping[str, Any]]) -> list[str]:
 
 def subject_codes(sessions: Iterable[Mapping[str, Any]]) -> list[str]:
     return sorted({str(s["subject"]) for s in sessions if s.get("subject")})
+
+
+def time_scale_of(detail: Mapping[str, Any]) -> float:
+    """The ``session.time_scale`` the session ran with (1 on real hardware)."""
+    session = (detail.get("config") or {}).get("session") or {}
+    value = session.get("time_scale", 1.0)
+    return float(value) if isinstance(value, int | float) and value > 0 else 1.0
 
 
 def session_label(detail: Mapping[str, Any]) -> str:

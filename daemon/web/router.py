@@ -28,7 +28,7 @@ from fastapi.templating import Jinja2Templates
 from mocapbench.motion import SOFTWARE_VERSION
 
 from . import data
-from .preflight import Limits, all_green, preflight
+from .preflight import Limits, RateMeter, all_green, preflight
 
 logger = logging.getLogger(__name__)
 
@@ -133,6 +133,7 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
     templates.env.filters["fmt"] = data.fmt
     templates.env.globals["version"] = SOFTWARE_VERSION
     router = APIRouter(include_in_schema=False)
+    meter = RateMeter()
 
     def page_token(request: Request) -> str | None:
         client = request.client.host if request.client else None
@@ -193,7 +194,14 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         api = ApiClient(request)
         sources = await api.get_or("/sources", [])
         treadmill = await api.get_or("/treadmill", None)
-        items = preflight(sources, treadmill, _limits(request))
+        rate = None
+        health = (sources[0].get("health") if sources else None) or {}
+        if health:
+            settings = _settings(request)
+            scale = float(getattr(getattr(settings, "session", None), "time_scale", 1.0) or 1.0)
+            numbered = int(health.get("frames") or 0) + int(health.get("dropped") or 0)
+            rate = meter.observe(numbered, scale)
+        items = preflight(sources, treadmill, _limits(request), rate)
         return JSONResponse(
             {
                 "items": [item.as_dict() for item in items],
@@ -258,7 +266,8 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
             primary=primary,
             parameters=data.flatten(primary.get("parameters") if primary else {}),
             durations=data.step_durations(detail.get("steps") or []),
-            health=data.health_rows(detail.get("recordings") or []),
+            health=data.health_rows(detail.get("recordings") or [], data.time_scale_of(detail)),
+            finishing=bool(detail.get("active")),
             config=data.flatten(detail.get("config") or {}),
             system_info=data.flatten(detail.get("system_info") or {}),
             terminal=detail.get("state") in data.TERMINAL,

@@ -33,6 +33,7 @@
   let blocking = ["loading"];
   let skeleton = null;
   let drawPending = false;
+  let finished = false;
 
   // -- rendering ---------------------------------------------------------------------------------
 
@@ -201,7 +202,7 @@
   function onEvent(msg) {
     if (!msg || !msg.kind) return;
     if (msg.session !== undefined && msg.session !== null && msg.session !== sessionId) {
-      if (msg.kind !== "transition") return;
+      if (msg.kind !== "transition" && msg.kind !== "session") return;
       adopt(msg.session);  // a session started elsewhere (another tab, the API): follow it
     }
     const d = msg.data || {};
@@ -216,6 +217,14 @@
       case "quality": renderQuality(d); break;
       case "skeleton": onSkeleton(d); break;
       case "stage": text("stage-note", "stage " + (d.name || d.index) + " recorded"); break;
+      case "session":
+        if (d.event === "finished") {
+          finished = true;
+          if (d.state && d.state !== state) setState(d.state, d.reason);
+          text("results-link", d.scored ? "Results of this session" : "Results of this session (not scored" + (d.score_error ? ": " + d.score_error : "") + ")");
+          MB.announce("Session " + sessionId + " finished" + (d.scored ? ": scores stored." : "."));
+        }
+        break;
       default: break;
     }
   }
