@@ -201,6 +201,14 @@ const MB = (() => {
       }
     });
     if (!token() && document.body.dataset.page === "session.html") askToken();
+    // Leaving the page with no session running hands control back at once (a reload during
+    // a session keeps the lease: it is in sessionStorage, and the page takes it up again).
+    window.addEventListener("pagehide", () => {
+      if (!lease || (activeSession !== null && activeSession !== undefined && !TERMINAL.has(activeState))) return;
+      const t = token();
+      if (t) fetch(API + "/control", { method: "DELETE", keepalive: true, headers: { "Authorization": "Bearer " + t, "X-Control-Lease": lease } });
+      setLease(null);
+    });
     if (lease) renew();
     pollHealth();
     window.setInterval(pollHealth, 2000);

@@ -192,6 +192,7 @@
   function adopt(id) {
     if (id === sessionId) return;
     sessionId = id;
+    finished = false;
     text("live-id", id);
     $("journal").innerHTML = "";
     $("check-failures").hidden = true;
@@ -221,6 +222,7 @@
         if (d.event === "finished") {
           finished = true;
           if (d.state && d.state !== state) setState(d.state, d.reason);
+          updateStart();
           text("results-link", d.scored ? "Results of this session" : "Results of this session (not scored" + (d.score_error ? ": " + d.score_error : "") + ")");
           MB.announce("Session " + sessionId + " finished" + (d.scored ? ": scores stored." : "."));
         }
@@ -319,9 +321,13 @@
 
   function updateStart() {
     const running = sessionId !== null && !MB.TERMINAL.has(state);
+    const finishing = sessionId !== null && MB.TERMINAL.has(state) && !finished;
     const formOk = $("setup-form").checkValidity();
-    $("start").disabled = running || blocking.length > 0 || !formOk;
-    text("start-why", running ? "a session is running" : blocking.length ? "fix the red items first" : !formOk ? "fill in the subject and the operator" : "");
+    $("start").disabled = running || finishing || blocking.length > 0 || !formOk;
+    text("start-why", running ? "a session is running"
+      : finishing ? "session " + sessionId + " is finishing (recordings closed, scores stored)"
+      : blocking.length ? "fix the red items first"
+      : !formOk ? "fill in the subject and the operator" : "");
   }
 
   async function preflightOnce() {
@@ -370,9 +376,9 @@
       setState(created.state, "session created");
       await MB.act("/sessions/" + created.id + "/start");
     } catch (e) {
+      updateStart();
       MB.announce("Could not start: " + e.detail);
       text("start-why", "could not start: " + e.detail);
-      updateStart();
     }
   }
 
@@ -412,6 +418,13 @@
       if (initial.session.live) renderProgress(initial.session.live);
       refresh();
     }
+    MB.onHealth((health) => {
+      // the daemon holds no session any more: the last one has finished storing its results
+      if ((health.session === null || health.session === undefined) && sessionId !== null && MB.TERMINAL.has(state) && !finished) {
+        finished = true;
+        updateStart();
+      }
+    });
     if ($("setup").hidden === false) startPreflight();
     connect();
     poll();
