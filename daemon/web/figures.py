@@ -53,5 +53,5 @@ def comparison_figure(systems: Mapping[str, Mapping[str, Mapping[str, float | No
     for axis in (pca_axis, entropy_axis):
         axis.set_xticks(x, names, rotation=10)
         axis.grid(axis="y", alpha=0.3)
-        axis.legend(fontsize=8, loc="lower right")
+        axis.legend(fontsize=8, loc="best")
     return _svg(figure)

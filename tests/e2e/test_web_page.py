@@ -336,9 +336,12 @@ def test_results_and_comparison_pages_with_figures(
     expect(page.locator("#ranking-table")).to_contain_text("OptiTrack", timeout=120_000)
     expect(page.locator("#ranking-table")).to_contain_text("OptiTrack-B")
     expect(page.locator("#selectivity-table tbody tr")).not_to_have_count(0)
-    figure = page.locator('img[src^="/compare/figure.svg"]')
-    figure.scroll_into_view_if_needed()
-    wait_for(
-        lambda: figure.evaluate("i => i.complete && i.naturalWidth > 100"), 60, "the figure"
-    )
+    for figure in page.locator("figure img").all():  # ours, and Fig. 1 of each session
+        figure.scroll_into_view_if_needed()
+        wait_for(
+            lambda figure=figure: figure.evaluate("i => i.complete && i.naturalWidth > 100"),
+            120,
+            "a figure",
+        )
+    assert page.locator("figure img").count() == 3
     shot(page, "10-compare")
