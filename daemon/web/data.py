@@ -83,13 +83,13 @@ def measure_tables(score_set: Mapping[str, Any]) -> list[dict[str, Any]]:
     by_stage: dict[tuple[int, str], dict[str, dict[str, Any]]] = {}
     for score in score_set.get("scores") or []:
         index = score.get("stage_index")
-        key = (-1, "all stages (pooled)") if index is None else (int(index), str(score["stage"]))
-        by_stage.setdefault(key, {}).setdefault(str(score["measure"]), {})[
+        where = (-1, "all stages (pooled)") if index is None else (int(index), str(score["stage"]))
+        by_stage.setdefault(where, {}).setdefault(str(score["measure"]), {})[
             str(score.get("side") or "mean")
         ] = score.get("value")
     tables = []
     for (_, name), values in sorted(by_stage.items()):
-        rows = []
+        rows: list[dict[str, str]] = []
         for key, label, kind in MEASURES:
             if key not in values:
                 continue
@@ -100,7 +100,11 @@ def measure_tables(score_set: Mapping[str, Any]) -> list[dict[str, Any]]:
         if "rejected_steps" in values:
             rows.append(
                 {"measure": "rejected_steps", "label": "rejected steps"}
-                | {"left": "", "right": "", "mean": fmt(values["rejected_steps"].get("mean"), "int")}
+                | {
+                    "left": "",
+                    "right": "",
+                    "mean": fmt(values["rejected_steps"].get("mean"), "int"),
+                }
             )
         tables.append({"stage": name, "rows": rows})
     return tables

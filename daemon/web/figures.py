@@ -30,18 +30,18 @@ def comparison_figure(systems: Mapping[str, Mapping[str, Mapping[str, float | No
     for offset, side in ((-0.2, "left"), (0.2, "right")):
         pca = [100 * v for v in values("pca_efficiency", side)]
         pca_axis.bar(x + offset, pca, width=0.38, label=f"{side} stance")
-        entropy_axis.bar(x + offset, values("entropy_bits", side), width=0.38, label=f"{side} stance")
+        entropy_axis.bar(
+            x + offset, values("entropy_bits", side), width=0.38, label=f"{side} stance"
+        )
     pca_axis.set_ylabel("PCA efficiency (%)")
     pca_axis.set_title("explained variance of the first components")
     finite = [v for s in SIDES for v in values("pca_efficiency", s) if np.isfinite(v)]
     if finite:
         pca_axis.set_ylim(max(0.0, 100 * min(finite) - 2.0), 100.0)
-    bound = [
-        np.nanmean([v if v is not None else np.nan for v in systems[n].get("entropy_log2_n", {}).values()])
-        if systems[n].get("entropy_log2_n")
-        else np.nan
-        for n in names
-    ]
+    bound: list[float] = []
+    for n in names:
+        sides = [v for v in systems[n].get("entropy_log2_n", {}).values() if v is not None]
+        bound.append(float(np.mean(sides)) if sides else float("nan"))
     if any(np.isfinite(bound)):
         entropy_axis.scatter(x, bound, marker="_", s=400, color="black", label="log2 N (bound)")
     entropy_axis.set_ylabel("Shannon entropy (bits)")

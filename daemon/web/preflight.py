@@ -48,7 +48,10 @@ class RateMeter:
     window rate of the health snapshot on a loaded machine. ``time_scale`` as the engine's."""
 
     def __init__(
-        self, span_s: float = 4.0, min_span_s: float = 0.8, clock: Callable[[], float] = time.monotonic
+        self,
+        span_s: float = 4.0,
+        min_span_s: float = 0.8,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.span_s = span_s
         self.min_span_s = min_span_s
@@ -117,7 +120,9 @@ def source_items(
         rate = rate_hz
     silent = _num(health.get("silent_s"))
     connected = bool(source.get("connected"))
-    present = connected and frames > 0 and rate > 0 and (silent is None or silent < limits.stream_lost_s)
+    present = (
+        connected and frames > 0 and rate > 0 and (silent is None or silent < limits.stream_lost_s)
+    )
     if present:
         stream = CheckItem("stream", "Stream present", True, f"{name}: {frames} frames received")
     elif not connected:
@@ -164,7 +169,9 @@ def source_items(
                 ok,
                 f"{rate:.1f} Hz of nominal {nominal:g} Hz ({off:.0%} off, "
                 f"tolerance {limits.rate_tolerance:.0%})",
-                "" if ok else "the stream is slower or faster than the system's rate: check the "
+                ""
+                if ok
+                else "the stream is slower or faster than the system's rate: check the "
                 "frame rate set in the mocap software and the network load",
             )
         )
@@ -184,7 +191,9 @@ def source_items(
                 "Dropped frames",
                 ok,
                 f"{dropped} dropped ({fraction:.2%}, limit {limits.max_drop_fraction:.0%})",
-                "" if ok else "frames are lost on the way: use a wired link, a dedicated network "
+                ""
+                if ok
+                else "frames are lost on the way: use a wired link, a dedicated network "
                 "card, and check the mocap PC's load",
             )
         )

@@ -17,7 +17,7 @@ import logging
 import tomllib
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 from urllib.parse import urlencode
 
 import httpx
@@ -36,6 +36,7 @@ HERE = Path(__file__).resolve().parent
 STATIC_DIR = HERE / "static"
 API = "/api/v1"
 
+SessionIds = Annotated[list[int] | None, Query(max_length=20)]
 #: where the token comes from: a string, a function returning it, or None (the app's state)
 TokenSource = str | Callable[[], str | None] | None
 
@@ -275,9 +276,8 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         )
 
     @router.get("/compare", response_class=HTMLResponse)
-    async def compare_page(
-        request: Request, sessions: list[int] = Query(default_factory=list)
-    ) -> HTMLResponse:
+    async def compare_page(request: Request, sessions: SessionIds = None) -> HTMLResponse:
+        sessions = sessions or []
         api = ApiClient(request)
         if len(sessions) < 2:
             everything = await api.get_or("/sessions", [])
@@ -300,7 +300,10 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
                     "system": detail.get("system"),
                     "subject": detail.get("subject"),
                     "measures": {
-                        key: {side: data.fmt(pooled.get(key, {}).get(side), kind) for side in data.SIDES}
+                        key: {
+                            side: data.fmt(pooled.get(key, {}).get(side), kind)
+                            for side in data.SIDES
+                        }
                         for key, _, kind in data.MEASURES
                     },
                 }
@@ -318,9 +321,8 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         )
 
     @router.get("/compare/figure.svg")
-    async def compare_figure(
-        request: Request, sessions: list[int] = Query(default_factory=list)
-    ) -> Response:
+    async def compare_figure(request: Request, sessions: SessionIds = None) -> Response:
+        sessions = sessions or []
         api = ApiClient(request)
         systems: dict[str, Mapping[str, Mapping[str, float | None]]] = {}
         for sid in sessions:
