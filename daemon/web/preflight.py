@@ -20,6 +20,9 @@ import numpy as np
 from mocapbench.motion import MocapbenchError, Skeleton
 from mocapbench.scoring.joints import JointsNotFound, find_gait_joints
 
+#: a belt reading at most this fast stands still (the drive may report "stopped" while it coasts)
+STILL_KMH = 0.05
+
 
 @dataclass(frozen=True)
 class CheckItem:
@@ -283,7 +286,17 @@ def treadmill_items(treadmill: Mapping[str, Any] | None) -> list[CheckItem]:
         ]
     items = [CheckItem("treadmill", "Treadmill connected", True, f"{driver}: {state}")]
     speed = f", {actual:.2f} km/h" if actual is not None else ""
-    if state == "stopped":
+    if state == "stopped" and actual is not None and abs(actual) > STILL_KMH:
+        items.append(
+            CheckItem(
+                "belt",
+                "Belt stopped",
+                False,
+                f"stopped, but the belt still moves{speed}",
+                "wait until the belt stands still",
+            )
+        )
+    elif state == "stopped":
         items.append(CheckItem("belt", "Belt stopped", True, f"stopped{speed}"))
     elif state in ("fault", "estop"):
         items.append(

@@ -237,6 +237,10 @@ def test_stop_mid_stage_stops_the_belt_and_shows_aborted(
         30,
         "the belt to stop",
     )
+    # the page shows the belt as the daemon reads it back, down to standing still
+    expect(page.locator("#belt-state")).to_have_text("stopped", timeout=30_000)
+    expect(page.locator("#belt-actual")).to_have_text("0.00", timeout=60_000)
+    expect(page.locator('#checklist li[data-key="belt"]')).to_have_class("ok", timeout=60_000)
     sid = session_id(page)
     detail = httpx.get(f"{daemon.url}/api/v1/sessions/{sid}").json()
     assert detail["state"] == "aborted"

@@ -144,7 +144,8 @@ const MB = (() => {
     if (button) button.classList.add("pressed");
     announce("Stopping: the belt stops now.");
     try {
-      await act("/sessions/" + activeSession + "/abort", { reason: "operator: Stop on the web page" });
+      // the token suffices (no lease): any authorised client may stop the belt
+      await call("POST", "/sessions/" + activeSession + "/abort", { reason: "operator: Stop on the web page" }, true);
     } catch (e) {
       announce("Stop failed: " + e.detail + ". Use the treadmill's emergency stop.");
       window.alert("Stop failed: " + e.detail + "\nUse the treadmill's emergency stop.");

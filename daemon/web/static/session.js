@@ -316,6 +316,13 @@
       list.appendChild(li);
     }
     blocking = items.filter((i) => i.ok === false).map((i) => i.key);
+    const t = answer.treadmill;
+    if (t && (sessionId === null || MB.TERMINAL.has(state))) {
+      // no engine publishes the belt now: show it as the daemon reads it back
+      text("belt-actual", num(t.actual_kmh, 2));
+      text("belt-target", num(t.target_kmh === null || t.target_kmh === undefined ? 0 : t.target_kmh, 2));
+      text("belt-state", t.state || "—");
+    }
     updateStart();
   }
 

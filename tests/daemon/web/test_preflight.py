@@ -116,6 +116,7 @@ def test_skeleton_from_json_takes_names_or_joints() -> None:
         (TREADMILL | {"state": "running", "actual_kmh": 2.0}, True, False, "stop the belt"),
         (TREADMILL | {"state": "estop"}, True, False, "emergency stop"),
         (TREADMILL | {"state": "fault"}, True, False, "clear the fault"),
+        (TREADMILL | {"state": "stopped", "actual_kmh": 2.07}, True, False, "stands still"),
     ],
 )
 def test_treadmill_items(
