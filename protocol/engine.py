@@ -248,8 +248,10 @@ class SessionEngine:
         self._check: _CheckWindow | None = None
         self._recording: _StageRecording | None = None
         self._counter: LiveStepCounter | None = None
+        self._counting = False
         self._quality = RunningQuality(system, self.params)
         self._quality_task: asyncio.Future[Any] | None = None
+        self._quality_pending: _StageRecording | None = None
         self._latest_quality: dict[str, Any] | None = None
         self._stage_index: int | None = None
         self._attempt = 1
@@ -348,8 +350,9 @@ class SessionEngine:
             if self._abort_reason is None:
                 self._abort_reason = reason
                 logger.warning("session abort requested: %s", reason)
-            if self._plan_task is not None and not self._plan_task.done():
-                self._plan_task.cancel()
+            for task in (self._plan_task, self._stage_task):
+                if task is not None and not task.done():
+                    task.cancel()
 
         self._in_loop(request)
 
@@ -452,6 +455,10 @@ class SessionEngine:
                 raise asyncio.CancelledError
 
     async def _finish_aborted(self, reason: str) -> SessionOutcome:
+        stage_task = self._stage_task
+        if stage_task is not None and not stage_task.done():
+            stage_task.cancel()  # nothing may command the belt after the quick stop
+            await asyncio.gather(stage_task, return_exceptions=True)
         self._recording = None
         await self.treadmill.stop(success=False)  # never raises: the device watchdog is last
         with contextlib.suppress(TreadmillError):
@@ -497,8 +504,7 @@ class SessionEngine:
             self._attempt += 1
         self._stage_index = None
         m.go(S.RAMP_DOWN, f"all {len(self.stages)} stages recorded")
-        self._target_kmh = 0.0
-        await self.treadmill.stop(success=True)
+        await self._ramp_down_and_stop()
         m.go(S.SCORING, "belt stopped")
         score, error = await self._score()
         m.go(S.DONE, "scored" if error is None else f"recorded; scoring failed: {error}")
@@ -508,10 +514,9 @@ class SessionEngine:
         self._pause_requested = False
         self._recording = None
         self.machine.go(S.PAUSING, "operator pause: belt ramps down", index)
-        self._target_kmh = 0.0
-        await self.treadmill.stop(success=True)
+        await self._ramp_down_and_stop()
+        self._resumed.clear()  # before PAUSED: a listener may resume at once
         self.machine.go(S.PAUSED, "belt stopped; waiting for resume", index)
-        self._resumed.clear()
         await self._resumed.wait()
         return f"operator resumed: stage {self.protocol.stages[index].name} again from zero steps"
 
@@ -533,9 +538,7 @@ class SessionEngine:
             )
         else:
             nominal = (
-                self.settings.nominal_rate_hz
-                or getattr(self.source, "rate_hz", None)
-                or window.source_rate_hz()
+                self.settings.nominal_rate_hz or self.source.rate_hz or window.source_rate_hz()
             )
             measured = window.host_rate_hz / self.settings.time_scale
             if not nominal:
@@ -577,12 +580,28 @@ class SessionEngine:
         self._target_kmh = target
         await self._ramp_to(target)
         m.go(S.SETTLING, f"belt commanded {target:.2f} km/h", index)
+        self._start_counting()
         await self._settle(stage, target)
         m.go(S.RECORDING, f"belt steady at {target:.2f} km/h", index)
         try:
             return await self._record(index, stage)
         finally:
             self._recording = None
+            self._counting = False
+
+    def _start_counting(self) -> None:
+        """The step counter runs from the end of the ramp on, so it has its window, walking
+        direction and step durations at this speed by the time recording starts (steps of a
+        ramp would make it reject the first steps at speed as duration outliers); only steps
+        that begin after the recording start count."""
+        skeleton = self.source.skeleton
+        rate = self.nominal_rate_hz
+        if skeleton is None or rate is None:
+            raise _Abort("the source lost its skeleton description")
+        if self._counter is None:
+            self._counter = LiveStepCounter(skeleton, rate, self.params)
+        self._counter.reset()
+        self._counting = True
 
     async def _ramp_to(self, target: float) -> None:
         """Move the setpoint at the protocol's acceleration (session time); SafeTreadmill may
@@ -602,6 +621,14 @@ class SessionEngine:
             if math.isclose(step, target, abs_tol=1e-9):
                 return
             await asyncio.sleep(self.treadmill.limits.ramp_tick_s)
+
+    async def _ramp_down_and_stop(self) -> None:
+        """To zero at the protocol's acceleration, then a clean stop."""
+        self._target_kmh = 0.0
+        status = await self.treadmill.status()
+        if status.state is BeltState.RUNNING and not self.treadmill.latched:
+            await self._ramp_to(0.0)
+        await self.treadmill.stop(success=True)
 
     async def _settle(self, stage: StageSpec, target: float) -> None:
         detector = SteadyStateDetector(target, stage.settle.tolerance_kmh, stage.settle.hold_s)
@@ -626,9 +653,6 @@ class SessionEngine:
         rate = self.nominal_rate_hz
         if skeleton is None or rate is None:
             raise _Abort("the source lost its skeleton description")
-        if self._counter is None:
-            self._counter = LiveStepCounter(skeleton, rate, self.params)
-        self._counter.reset()
         rec = _StageRecording(index, stage, self._attempt, asyncio.Event())
         self._recording = rec
         await rec.done.wait()
@@ -673,24 +697,38 @@ class SessionEngine:
                     except Exception:
                         self.listener_errors += 1
                         logger.exception("frame listener %r failed", listener)
+                counter = self._counter
+                steps = counter.push(frame) if self._counting and counter is not None else []
                 if rec is not None:
-                    self._on_recording_frame(rec, frame)
+                    self._on_recording_frame(rec, frame, steps)
                 if self.frames_received % 32 == 0:
                     await asyncio.sleep(0)  # a backlog must not starve the other tasks
         except asyncio.CancelledError:
             raise
         except Exception as exc:
-            self.abort(f"stream failed: {exc}")
+            if self._stream_matters():
+                self.abort(f"stream failed: {exc}")
             return
-        self.abort("stream ended")
+        if self._stream_matters():
+            self.abort("stream ended")
 
-    def _on_recording_frame(self, rec: _StageRecording, frame: Frame) -> None:
-        assert self._counter is not None and self.nominal_rate_hz is not None
+    def _stream_matters(self) -> bool:
+        """Once everything is recorded (scoring), the stream may go."""
+        state = self.machine.state
+        return not (state is S.SCORING or state.is_terminal)
+
+    def _on_recording_frame(
+        self, rec: _StageRecording, frame: Frame, new_steps: list[LiveStep]
+    ) -> None:
+        assert self.nominal_rate_hz is not None
         rec.frames.append(frame)
         rec.belt_kmh.append(self._belt_kmh if self._belt_kmh is not None else float("nan"))
         if rec.last_step_frame is None:
             rec.last_step_frame = frame.frame_number
-        for step in self._counter.push(frame):
+        first = rec.frames[0].frame_number
+        for step in new_steps:
+            if step.start_frame < first:
+                continue  # began while settling
             rec.last_step_frame = max(rec.last_step_frame, step.stop_frame)
             warmup = len(rec.warmup) < rec.spec.warmup_steps
             (rec.warmup if warmup else rec.steps).append(step)
@@ -737,37 +775,42 @@ class SessionEngine:
         return Take.from_frames(self.source.skeleton, frames, meta)
 
     def _start_quality(self, rec: _StageRecording) -> None:
+        """Evaluate the stage so far in a worker thread; while one evaluation runs, the next
+        request waits and then evaluates the newest frames."""
         if self._quality_task is not None and not self._quality_task.done():
-            return  # the previous evaluation is still running: skip this one
+            self._quality_pending = rec
+            return
+        self._quality_pending = None
         frames, belt, counted = list(rec.frames), list(rec.belt_kmh), len(rec.steps)
 
         def evaluate() -> QualitySnapshot | None:
             return self._quality.evaluate(self._take(frames, belt, rec.spec))
 
-        loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(None, evaluate)
+        future = asyncio.get_running_loop().run_in_executor(None, evaluate)
         self._quality_task = future
 
         def done(fut: asyncio.Future[QualitySnapshot | None]) -> None:
             if fut.cancelled():
                 return
             exc = fut.exception()
+            snapshot = fut.result() if exc is None else None
             if exc is not None:
                 logger.warning("running quality failed: %s", exc)
-                return
-            snapshot = fut.result()
-            if snapshot is None:
-                return
-            data = {
+            data: dict[str, Any] = {
                 "stage": rec.index,
                 "stage_name": rec.spec.name,
                 "counted": counted,
-                "steps": dict(snapshot.steps),
-                "pca_efficiency": dict(snapshot.pca_efficiency),
-                "entropy_bits": dict(snapshot.entropy_bits),
+                "available": snapshot is not None,
+                "steps": dict(snapshot.steps) if snapshot else None,
+                "pca_efficiency": dict(snapshot.pca_efficiency) if snapshot else None,
+                "entropy_bits": dict(snapshot.entropy_bits) if snapshot else None,
             }
-            self._latest_quality = data
+            if snapshot is not None:
+                self._latest_quality = data
             self._publish("quality", data)
+            pending = self._quality_pending
+            if pending is not None and not self.machine.state.is_terminal:
+                self._start_quality(pending)
 
         future.add_done_callback(done)
 
@@ -807,7 +850,9 @@ class SessionEngine:
                 if silent > self.settings.stream_lost_s:
                     self.abort(f"stream lost: no frame for {silent:.2f} s")
                     return
-            if now - last_poll >= self.settings.belt_poll_s and state is not S.CHECKING:
+            # while checking, the check reads the belt; while scoring, it is stopped and done with
+            belt_watched = state not in (S.CHECKING, S.SCORING)
+            if belt_watched and now - last_poll >= self.settings.belt_poll_s:
                 last_poll = now
                 try:
                     status = await self.treadmill.status()
