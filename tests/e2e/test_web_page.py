@@ -42,7 +42,7 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-GAP_SETTINGS = "max_step_gap_s = 12.0\nstream_lost_s = 3.0"
+GAP_SETTINGS = "stream_lost_s = 3.0"
 SESSION_TIMEOUT_MS = 240_000  # a whole short session at 4x on a loaded machine, generously
 STATE_TIMEOUT_MS = 90_000
 
@@ -67,9 +67,9 @@ def _need_browser() -> Any:
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Station, DaemonProcess]]:
     tmp = tmp_path_factory.mktemp("web")
     with emulated_station("optitrack", "modbus-tcp") as station:
-        # Chromium shares the two cores with the station and the daemon: a gap of 3 s of
-        # session time (0.75 s wall at 4x) without a step would abort a session here while
-        # the browser renders, so this lab allows longer gaps and a quieter stream.
+        # Chromium shares the two cores with the station and the daemon: on top of the room
+        # the shared lab profile gives a loaded machine (step gaps, rate), the stream may
+        # stall a little longer while the browser renders.
         lab = lab_profile(tmp, station, extra_session=GAP_SETTINGS)
         with daemon_process(lab, tmp) as daemon:
             yield station, daemon
