@@ -16,8 +16,10 @@ from mocapbench.adapters.capture.framefile import read_frame_file
 from mocapbench.adapters.capture.pcap import read_udp
 from mocapbench.daemon.live_demo import demo_settings, run_system
 from mocapbench.daemon.recording import file_sha256
+from mocapbench.daemon.salvage import rescore_session
 from mocapbench.daemon.settings import Settings, StorageSettings
 from mocapbench.daemon.storage import Database
+from mocapbench.scoring.params import ScoringParameters
 
 TIME_SCALE = 4.0
 
@@ -51,8 +53,16 @@ def test_a_whole_session_reaches_done_with_scores(
         report = asyncio.run(run_system(system, settings, db, belt_kind=belt))
         assert report.state == "done", report.reason
         assert report.score is not None
+        # rescoring from the recording with the same parameters reproduces the live scores
+        set_id, rescored = rescore_session(db, report.session_id, ScoringParameters())
         detail = db.session_detail(report.session_id)
         db.close()
+    live_set, again = detail["score_sets"]
+    assert (live_set["origin"], again["origin"], again["id"]) == ("live", "rescore", set_id)
+    assert [(r["measure"], r["side"], r["stage_id"], r["value"]) for r in live_set["scores"]] == [
+        (r["measure"], r["side"], r["stage_id"], r["value"]) for r in again["scores"]
+    ]
+    assert rescored.side_measures() == report.score.side_measures()
     assert detail["state"] == "done"
     journal = [(j["source"], j["target"]) for j in detail["journal"]]
     assert journal[0] == ("idle", "checking")
@@ -66,7 +76,7 @@ def test_a_whole_session_reaches_done_with_scores(
     sides = [s["side"] for s in detail["steps"] if s["rejected"] is None]
     assert sides.count("left") >= 18 and sides.count("right") >= 18
     # scores: pooled (stage None) and per stage, PCA efficiency a fraction
-    scores = detail["score_sets"][-1]["scores"]
+    scores = live_set["scores"]
     pooled = {(s["measure"], s["side"]): s["value"] for s in scores if s["stage_id"] is None}
     assert 0.3 < pooled[("pca_efficiency", "mean")] <= 1.0
     assert {s["stage_index"] for s in scores if s["stage_id"] is not None} == {0, 1}
