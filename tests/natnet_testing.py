@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import socket
+import threading
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -25,6 +29,7 @@ from mocapbench.adapters.mocap.natnet.codec import (
     SkeletonData,
     SkeletonDescription,
 )
+from mocapbench.adapters.mocap.natnet.emulator import NatNetEmulator
 from mocapbench.motion import Frame, Skeleton
 
 
@@ -145,3 +150,53 @@ def model_definitions() -> ModelDefinitions:
             ),
         )
     )
+
+
+class EmulatorThread:
+    """The emulator on its own event loop in a thread, for the oracles' blocking clients."""
+
+    def __init__(self, **options) -> None:
+        self.sent: dict[int, Frame] = {}
+        self.options = options
+        self.ready = threading.Event()
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _frames(self):
+        for frame in toy_frames():
+            self.sent[frame.frame_number] = frame
+            yield frame
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        self.emulator = NatNetEmulator(toy_skeleton(), self._frames(), **self.options)
+        self.loop.run_until_complete(self.emulator.start())
+        self.ready.set()
+        self.loop.run_forever()
+        self.loop.run_until_complete(self.emulator.stop())
+
+    def __enter__(self) -> NatNetEmulator:
+        self.thread.start()
+        assert self.ready.wait(5)
+        return self.emulator
+
+    def __exit__(self, *exc) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(5)
+
+
+def wait_for(condition, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def stop_optitrack_sample(client) -> None:
+    """The sample's data thread blocks in recvfrom (no timeout; unicast data come on the
+    command socket), and closing a socket does not wake it on Linux: wake it with a datagram."""
+    client.stop_threads = True
+    port = client.data_socket.getsockname()[1]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as waker:
+        waker.sendto(b"\0\0\0\0", ("127.0.0.1", port))
+    client.data_thread.join(5)
+    client.shutdown()

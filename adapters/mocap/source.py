@@ -13,7 +13,7 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from types import TracebackType
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Protocol, Self, runtime_checkable
 
 from mocapbench.motion import Frame, MocapbenchError, Skeleton
 
@@ -26,6 +26,27 @@ DatagramTap = Callable[[bytes, Address, Address, int], None]
 
 class SourceError(MocapbenchError):
     """A stream that cannot be opened or that stopped delivering."""
+
+
+class TakeControlError(SourceError):
+    """The vendor's software refused (or did not answer) a take command."""
+
+
+@runtime_checkable
+class TakeControl(Protocol):
+    """The vendor's own recording of a stage, named, started and stopped by mocapbench.
+
+    ``start_take(name)`` names the vendor's next recording ``name`` and starts it;
+    ``stop_take()`` stops (and where the protocol asks for it, saves) the running one. Both
+    raise :class:`TakeControlError` when the vendor refuses or does not answer. ``commands``
+    describes what is sent, for the operator ("NatNet SetRecordTakeName/StartRecording").
+    """
+
+    commands: str
+
+    async def start_take(self, name: str) -> None: ...
+
+    async def stop_take(self) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -122,11 +143,19 @@ class MocapSource(abc.ABC):
     name: ClassVar[str] = "abstract"
     rate_hz: float | None = None
     datagram_tap: DatagramTap | None = None
+    #: why a source without take control has none (shown to the operator)
+    no_take_control: ClassVar[str] = "this source offers no control of the vendor's recording"
 
     def __init__(self) -> None:
         self.skeleton: Skeleton | None = None
         self.health = StreamHealth()
         self.tap_errors = 0
+
+    @property
+    def take_control(self) -> TakeControl | None:
+        """Control of the vendor's own recording, where the protocol offers it (else None,
+        and :attr:`no_take_control` says why)."""
+        return None
 
     def tap_datagram(self, data: bytes, source: tuple[Any, ...], local: tuple[Any, ...]) -> None:
         """Hand one received data datagram to :attr:`datagram_tap` (if set), never raising."""

@@ -15,6 +15,7 @@ timestamp (CapturyLive stamps poses with their capture time) in ``health``.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import socket
@@ -22,7 +23,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from mocapbench.adapters.mocap.source import MocapSource, SourceError
+from mocapbench.adapters.mocap.source import MocapSource, SourceError, TakeControlError
 from mocapbench.adapters.net import RECEIVE_BUFFER_BYTES
 from mocapbench.motion import Frame
 
@@ -36,6 +37,7 @@ from .codec import (
     PacketType,
     Pose,
     Request,
+    SetShot,
     StreamFlags,
     StreamRequest,
     Time,
@@ -51,6 +53,47 @@ BACKOFF_MAX_S = 5.0
 FRAMERATE_WAIT_S = 1.0
 CLOCK_SAMPLES = 20  # time-sync round trips kept (RemoteCaptury keeps 50)
 RESTART_TOLERANCE_S = 0.5  # server time this far behind host time after a reconnect: restarted
+
+
+RECORDING_ACKS = (
+    PacketType.SET_SHOT_ACK,
+    PacketType.START_RECORDING_ACK,
+    PacketType.STOP_RECORDING_ACK,
+)
+MAX_SHOT_NAME_BYTES = 99  # RemoteCaptury's Captury_setShotName refuses longer names
+
+
+class CapturyTakeControl:
+    """CapturyLive's own recording through RemoteCaptury's control packets, as
+    ``Captury_setShotName`` / ``Captury_startRecording`` / ``Captury_stopRecording`` send them
+    on the control connection: ``capturySetShot`` (ack ``capturySetShotAck``),
+    ``capturyStartRecording2`` (ack ``capturyStartRecordingAck2`` with the server time the
+    recording started, 0 when it did not), ``capturyStopRecording`` (ack
+    ``capturyStopRecordingAck``)."""
+
+    commands = "RemoteCaptury setShot <name> / startRecording / stopRecording"
+
+    def __init__(self, source: CapturySource) -> None:
+        self.source = source
+
+    async def start_take(self, name: str) -> None:
+        if not name or len(name.encode("utf-8")) > MAX_SHOT_NAME_BYTES:
+            raise TakeControlError(
+                f"shot name {name!r}: CapturyLive takes 1 to {MAX_SHOT_NAME_BYTES} bytes"
+            )
+        await self.source.request_ack(SetShot(name), PacketType.SET_SHOT_ACK)
+        started = await self.source.request_ack(
+            Request(PacketType.START_RECORDING2),
+            PacketType.START_RECORDING_ACK2,
+            PacketType.START_RECORDING_ACK,
+        )
+        if started == 0:
+            raise TakeControlError(f"CapturyLive did not start recording shot {name!r}")
+
+    async def stop_take(self) -> None:
+        await self.source.request_ack(
+            Request(PacketType.STOP_RECORDING), PacketType.STOP_RECORDING_ACK
+        )
 
 
 class _PoseDatagrams(asyncio.DatagramProtocol):
@@ -132,10 +175,48 @@ class CapturySource(MocapSource):
         self._rebase_pending = False  # set on reconnect: the server's clock may have restarted
         self._warned: set[str] = set()
         self._pending = b""  # control bytes read during the handshake, not yet handled
+        # recording-control acks awaited, by the ack's packet type, oldest first
+        self._acks: dict[int, collections.deque[asyncio.Future[int | None]]] = {}
 
     @property
     def actor(self) -> Actor | None:
         return None if self.actor_id is None else self.actors.get(self.actor_id)
+
+    @property
+    def take_control(self) -> CapturyTakeControl:
+        """CapturyLive's recording, named and started per stage (see
+        :class:`CapturyTakeControl`)."""
+        return CapturyTakeControl(self)
+
+    async def request_ack(
+        self, message: codec.Message, *acks: PacketType, timeout_s: float | None = None
+    ) -> int | None:
+        """Send ``message`` on the control connection and wait for the first of ``acks``;
+        returns the ack's timestamp (``capturyStartRecordingAck2``) or None."""
+        if self._writer is None:
+            raise TakeControlError("Captury: not connected (the control connection is closed)")
+        future: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+        for ack in acks:
+            self._acks.setdefault(int(ack), collections.deque()).append(future)
+        try:
+            self._write(message)
+            return await asyncio.wait_for(future, timeout_s or self.connect_timeout_s)
+        except TimeoutError:
+            names = " or ".join(a.name for a in acks)
+            raise TakeControlError(f"Captury: no {names} from {self.host}:{self.port}") from None
+        finally:
+            for ack in acks:
+                waiting = self._acks.get(int(ack))
+                if waiting is not None and future in waiting:
+                    waiting.remove(future)
+
+    def _on_ack(self, kind: int, timestamp: int | None) -> None:
+        waiting = self._acks.get(kind)
+        while waiting:
+            future = waiting.popleft()
+            if not future.done():
+                future.set_result(timestamp)
+                return
 
     # ------------------------------------------------------------------ connection
 
@@ -367,6 +448,10 @@ class CapturySource(MocapSource):
             self._on_actor_continued(message)
         elif isinstance(message, Time) and message.type == PacketType.TIME2:
             self._on_time(message, host_time_ns)
+        elif isinstance(message, Time) and message.type == PacketType.START_RECORDING_ACK2:
+            self._on_ack(message.type, message.timestamp_us)
+        elif isinstance(message, Request) and message.type in RECORDING_ACKS:
+            self._on_ack(message.type, None)
         elif isinstance(message, Framerate) and message.denominator > 0:
             self.rate_hz = message.hz
             logger.info("Captury: frame rate %d/%d", message.numerator, message.denominator)

@@ -43,6 +43,13 @@ class PacketType(enum.IntEnum):
     STREAM = 5
     STREAM_ACK = 6
     POSE = 7
+    DAY_SESSION_SHOT = 8
+    SET_SHOT = 9
+    SET_SHOT_ACK = 10
+    START_RECORDING = 11
+    START_RECORDING_ACK = 12
+    STOP_RECORDING = 13
+    STOP_RECORDING_ACK = 14
     GET_TIME = 16
     TIME = 17
     ACTOR_CONTINUED = 24
@@ -56,6 +63,8 @@ class PacketType(enum.IntEnum):
     ACTOR_CONTINUED3 = 64
     GET_TIME2 = 68
     TIME2 = 69
+    START_RECORDING2 = 71
+    START_RECORDING_ACK2 = 72
     HELLO = 73
     GET_FRAMERATE = 78
     FRAMERATE = 79
@@ -104,6 +113,7 @@ _POSE2 = struct.Struct("<iiiQBBBBi")
 _TIME = struct.Struct("<iiQ")
 _TIME2 = struct.Struct("<iiQi")
 _FRAMERATE = struct.Struct("<iiii")
+_SET_SHOT = struct.Struct("<ii100s")  # CapturySetShotPacket
 
 
 @dataclass(frozen=True, slots=True)
@@ -221,6 +231,13 @@ class Time:
 
 
 @dataclass(frozen=True, slots=True)
+class SetShot:
+    """``capturySetShot``: the name of CapturyLive's next recording (at most 99 bytes)."""
+
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
 class Framerate:
     numerator: int
     denominator: int
@@ -248,6 +265,7 @@ Message = (
     | CompressedPose
     | Time
     | Framerate
+    | SetShot
     | UnknownPacket
 )
 
@@ -415,6 +433,12 @@ def _decode_time(kind: int, data: bytes) -> Time:
     return Time(stamp, None, kind)
 
 
+def _decode_set_shot(kind: int, data: bytes) -> SetShot:
+    if len(data) != _SET_SHOT.size:
+        raise CapturyDecodeError(f"set-shot packet of {len(data)} bytes, expected {_SET_SHOT.size}")
+    return SetShot(_text(_SET_SHOT.unpack(data)[2], "shot name"))
+
+
 def _decode_framerate(kind: int, data: bytes) -> Framerate:
     _, _, numerator, denominator = _FRAMERATE.unpack(data)
     return Framerate(numerator, denominator)
@@ -427,6 +451,14 @@ _DECODERS = {
     PacketType.HELLO: _decode_request,
     PacketType.GET_FRAMERATE: _decode_request,
     PacketType.ERROR: _decode_request,
+    PacketType.SET_SHOT_ACK: _decode_request,
+    PacketType.START_RECORDING: _decode_request,
+    PacketType.START_RECORDING_ACK: _decode_request,
+    PacketType.STOP_RECORDING: _decode_request,
+    PacketType.STOP_RECORDING_ACK: _decode_request,
+    PacketType.START_RECORDING2: _decode_request,
+    PacketType.START_RECORDING_ACK2: _decode_time,
+    PacketType.SET_SHOT: _decode_set_shot,
     PacketType.ACTOR: _decode_actor,
     PacketType.ACTOR2: _decode_actor,
     PacketType.ACTOR3: _decode_actor,
@@ -499,6 +531,8 @@ def encode(message: Message) -> bytes:
         return _packet(
             PacketType.FRAMERATE, struct.pack("<ii", message.numerator, message.denominator)
         )
+    if isinstance(message, SetShot):
+        return _packet(PacketType.SET_SHOT, _name_field(message.name, 100))
     return _packet(message.type, message.payload)
 
 

@@ -9,7 +9,15 @@ datagrams from that address only — or over the TCP connection when the request
 ``CAPTURY_STREAM_TCP``.
 
 Poses are ``capturyPose2``, or ``capturyCompressedPose2`` for a client that asks for
-``CAPTURY_STREAM_COMPRESSED``. Emulator choices the protocol leaves open: the timestamp is
+``CAPTURY_STREAM_COMPRESSED``.
+
+Recording control: ``capturySetShot`` names the next recording (``capturySetShotAck``),
+``capturyStartRecording2`` starts it (``capturyStartRecordingAck2`` with the server time it
+started, 0 when no shot is named), ``capturyStartRecording`` likewise with the plain ack,
+``capturyStopRecording`` stops it (``capturyStopRecordingAck``). Every control request is kept
+in ``requests`` (type names) and every recording in ``recordings``.
+
+Emulator choices the protocol leaves open: the timestamp is
 microseconds since the emulator started, counted in whole frame periods (so
 ``timestamp * rate`` is the frame index), tracking quality 100, and one actor with id
 :data:`DEFAULT_ACTOR_ID`.
@@ -39,6 +47,7 @@ from .codec import (
     PacketType,
     Pose,
     Request,
+    SetShot,
     StreamFlags,
     StreamRequest,
     Time,
@@ -65,6 +74,15 @@ class _Client:
     @property
     def streaming(self) -> bool:
         return bool(self.what & StreamFlags.POSES)
+
+
+@dataclass
+class EmulatedRecording:
+    """One recording of the emulated CapturyLive: its shot name and the poses it spans."""
+
+    shot: str
+    first_frame: int
+    last_frame: int | None = None  # None: still recording
 
 
 class _UdpIgnore(asyncio.DatagramProtocol):
@@ -110,6 +128,9 @@ class CapturyEmulator:
         self._server: asyncio.Server | None = None
         self._udp: asyncio.DatagramTransport | None = None
         self._started_ns = time.monotonic_ns()
+        self.shot = ""
+        self.requests: list[str] = []
+        self.recordings: list[EmulatedRecording] = []
 
     @property
     def address(self) -> Address:
@@ -189,7 +210,36 @@ class CapturyEmulator:
         if reply is not None:
             client.writer.write(reply)
 
+    def _recording_reply(self, message: codec.Message) -> bytes | None:
+        """Answers to the recording-control requests (None: not one of them)."""
+        kind = getattr(message, "type", None)
+        if isinstance(message, SetShot):
+            self.requests.append(f"setShot {message.name}")
+            self.shot = message.name
+            return codec.encode(Request(PacketType.SET_SHOT_ACK))
+        if not isinstance(message, Request) or kind not in (
+            PacketType.START_RECORDING,
+            PacketType.START_RECORDING2,
+            PacketType.STOP_RECORDING,
+        ):
+            return None
+        self.requests.append(PacketType(kind).name.lower())
+        if kind == PacketType.STOP_RECORDING:
+            if self.recordings and self.recordings[-1].last_frame is None:
+                self.recordings[-1].last_frame = self.frame_index
+            return codec.encode(Request(PacketType.STOP_RECORDING_ACK))
+        started = 0
+        if self.shot and (not self.recordings or self.recordings[-1].last_frame is not None):
+            self.recordings.append(EmulatedRecording(self.shot, self.frame_index))
+            started = max(1, self.server_time_us())
+        if kind == PacketType.START_RECORDING:
+            return codec.encode(Request(PacketType.START_RECORDING_ACK))
+        return codec.encode(Time(started, None, PacketType.START_RECORDING_ACK2))
+
     def _reply(self, client: _Client, message: codec.Message) -> bytes | None:
+        recording = self._recording_reply(message)
+        if recording is not None:
+            return recording
         if isinstance(message, StreamRequest):
             self._subscribe(client, message)
             return codec.encode(Request(PacketType.STREAM_ACK))

@@ -53,6 +53,10 @@ class DTrackSource(UdpMocapSource):
     """
 
     name = "dtrack"
+    no_take_control = (
+        "the DTrack output stream is output only and DTrack documents no recording command: "
+        "record and name each stage in DTrack yourself (<session>_<stage>)"
+    )
     label = "DTrack"
 
     def __init__(

@@ -28,6 +28,7 @@ from mocapbench.adapters.mocap.source import (
     MocapSource,
     SourceError,
     StreamHealth,
+    TakeControlError,
     register_source,
 )
 from mocapbench.motion import Frame, Skeleton
@@ -340,6 +341,11 @@ class NatNetSource(MocapSource):
     async def frame_rate(self) -> float:
         return (await self.send_command("FrameRate")).as_float()
 
+    @property
+    def take_control(self) -> NatNetTakeControl:
+        """Motive's take recording over NatNet commands (see :class:`NatNetTakeControl`)."""
+        return NatNetTakeControl(self)
+
     async def request_model_definitions(self) -> ModelDefinitions:
         if self._models_future is None or self._models_future.done():
             self._models_future = asyncio.get_running_loop().create_future()
@@ -534,6 +540,36 @@ class NatNetSource(MocapSource):
         if frame.transmit_timestamp is None:
             return None
         return (frame.transmit_timestamp - frame.camera_mid_exposure) / freq
+
+
+class NatNetTakeControl:
+    """Motive's own recording through NatNet remote commands on the command channel:
+    ``SetRecordTakeName,<name>`` then ``StartRecording``; ``StopRecording``. Motive answers
+    each with an int32 return code, 0 meaning done; anything else is a refusal."""
+
+    commands = "NatNet SetRecordTakeName,<name> / StartRecording / StopRecording"
+
+    def __init__(self, source: NatNetSource) -> None:
+        self.source = source
+
+    async def _run(self, command: str) -> None:
+        if self.source._command is None:
+            raise TakeControlError("Motive: not connected (the NatNet source is closed)")
+        try:
+            reply = await self.source.send_command(command)
+        except SourceError as exc:
+            raise TakeControlError(f"Motive: {exc}") from None
+        if reply.is_number and reply.as_int() != 0:
+            raise TakeControlError(f"Motive refused {command!r} (return code {reply.as_int()})")
+
+    async def start_take(self, name: str) -> None:
+        if not name or "," in name:
+            raise TakeControlError(f"take name {name!r}: give a name without commas")
+        await self._run(f"SetRecordTakeName,{name}")
+        await self._run("StartRecording")
+
+    async def stop_take(self) -> None:
+        await self._run("StopRecording")
 
 
 class _Discovery(asyncio.DatagramProtocol):

@@ -2,8 +2,9 @@
 
 Command channel (default port 1510) answers NAT_CONNECT / NAT_DISCOVERY with server info,
 NAT_REQUEST_MODELDEF with the skeleton and marker set, NAT_REQUEST commands (``FrameRate``,
-``Bitstream[,X.Y]``, ``TimelinePlay``/``TimelineStop``, ``StartRecording``/``StopRecording``,
-``SetPlaybackCurrentFrame,N``, ``AnalogSamplesPerMocapFrame``), keep-alives and clock-sync
+``Bitstream[,X.Y]``, ``TimelinePlay``/``TimelineStop``, ``SetRecordTakeName,<name>``,
+``StartRecording``/``StopRecording``, ``SetPlaybackCurrentFrame,N``,
+``AnalogSamplesPerMocapFrame``), keep-alives and clock-sync
 echoes. Frames go to the multicast group on the data port, or in unicast to every client that
 connected (from the command port, to the address the client's command came from) until it has
 been silent for :data:`UNICAST_CLIENT_TIMEOUT_S`.
@@ -12,8 +13,10 @@ Each frame carries the skeleton (bone ids ``skeleton_id << 16 | bone_id``) and o
 marker at every joint centre (model id = skeleton id), converted from the canonical Z-up frame
 to Motive's Y-up axes (see :mod:`.axes`). Emulator choices not fixed by the protocol: unknown
 command strings get an int32 ``-1`` response, unknown message ids NAT_UNRECOGNIZED_REQUEST, the
-high-resolution clock runs at 10 MHz, and the camera timestamps are set a fixed pipeline delay
-before transmit (:data:`EMULATED_EXPOSURE_TO_TRANSMIT_S`, :data:`EMULATED_RECEIVE_TO_TRANSMIT_S`).
+high-resolution clock runs at 10 MHz, every command string received is kept in ``commands`` and
+every recording in ``takes`` (name, first and last frame sent while recording), and the camera
+timestamps are set a fixed pipeline delay before transmit
+(:data:`EMULATED_EXPOSURE_TO_TRANSMIT_S`, :data:`EMULATED_RECEIVE_TO_TRANSMIT_S`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import logging
 import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
 
@@ -133,6 +137,9 @@ class NatNetEmulator:
         self.send_errors = 0
         self.playing = True
         self.recording = False
+        self.record_take_name = "Take"
+        self.commands: list[str] = []
+        self.takes: list[EmulatedTake] = []
         self.unicast_clients: dict[Address, float] = {}
         self._frames: Iterator[Frame] = iter(frames)
         self._models_changed_frames = 0
@@ -382,7 +389,18 @@ class NatNetEmulator:
                 return None
         return Bare(MessageId.UNRECOGNIZED_REQUEST)
 
+    def _start_recording(self) -> None:
+        if not self.recording:
+            self.recording = True
+            self.takes.append(EmulatedTake(self.record_take_name, self.frames_sent))
+
+    def _stop_recording(self) -> None:
+        if self.recording:
+            self.recording = False
+            self.takes[-1].last_frame = self.frames_sent
+
     def _run_command(self, command: str, addr: Address) -> Response:
+        self.commands.append(command)
         name, _, argument = command.partition(",")
         if name == "FrameRate":
             return Response.of_float(self.rate_hz)
@@ -398,11 +416,16 @@ class NatNetEmulator:
                 return Response.of_int(-1)
             self.bitstream = version
             return Response.of_int(0)
+        if name == "SetRecordTakeName":
+            if not argument.strip():
+                return Response.of_int(-1)
+            self.record_take_name = argument.strip()
+            return Response.of_int(0)
         simple: dict[str, Callable[[], Any]] = {
             "TimelinePlay": lambda: setattr(self, "playing", True),
             "TimelineStop": lambda: setattr(self, "playing", False),
-            "StartRecording": lambda: setattr(self, "recording", True),
-            "StopRecording": lambda: setattr(self, "recording", False),
+            "StartRecording": self._start_recording,
+            "StopRecording": self._stop_recording,
             "SetPlaybackCurrentFrame": lambda: None,
         }
         if name in simple:
@@ -411,6 +434,15 @@ class NatNetEmulator:
         if name == "AnalogSamplesPerMocapFrame":
             return Response.of_int(0)  # no analog devices
         return Response.of_int(-1)
+
+
+@dataclass
+class EmulatedTake:
+    """One recording the emulated Motive made: its name and the frames sent meanwhile."""
+
+    name: str
+    first_frame: int
+    last_frame: int | None = None  # None: still recording
 
 
 def _free_udp_port(host: str) -> int:

@@ -37,6 +37,7 @@ from .codec import (
     decode_text,
     encode_text,
 )
+from .control import QtmTakeControl
 from .frames import SegmentIndex, segments_to_frame, six_d_poses
 from .parameters import QtmParameters, parse_parameters
 
@@ -91,7 +92,8 @@ class QualisysSource(MocapSource):
     over UDP to that local port (0: any free port) instead of the TCP connection;
     ``rigid_bodies`` also streams ``6DRes`` and keeps the latest poses in ``bodies``.
     ``reconnect`` False ends the stream when the connection drops. ``rate_hz`` is QTM's
-    capture frequency from the General parameters (None if QTM does not say).
+    capture frequency from the General parameters (None if QTM does not say). ``password`` is
+    QTM's real-time client control password, for :attr:`take_control`.
     """
 
     name = "qualisys"
@@ -109,8 +111,11 @@ class QualisysSource(MocapSource):
         reconnect: bool = True,
         backoff_s: tuple[float, float] = (0.2, 5.0),
         queue_size: int = 4096,
+        password: str = "",
     ) -> None:
         super().__init__()
+        self.password = password
+        self._take_control: QtmTakeControl | None = None
         self.host = host
         self.port = port
         self.skeleton_name = skeleton
@@ -154,6 +159,15 @@ class QualisysSource(MocapSource):
         host, port = self._udp.get_extra_info("sockname")[:2]
         return host, port
 
+    @property
+    def take_control(self) -> QtmTakeControl:
+        """QTM's captures, named and saved per stage (a control connection of its own)."""
+        if self._take_control is None:
+            self._take_control = QtmTakeControl(
+                self.host, self.port, self.password, timeout_s=self.timeout_s
+            )
+        return self._take_control
+
     # -- MocapSource ------------------------------------------------------------------------
 
     async def _connect(self) -> None:
@@ -167,6 +181,8 @@ class QualisysSource(MocapSource):
                 await self._task
             self._task = None
         await self._drop_connection()
+        if self._take_control is not None:
+            await self._take_control.close()
         self._finish()
 
     async def _next_frame(self) -> Frame | None:

@@ -4,9 +4,16 @@ streaming one skeleton (and each of its segments as a 6DOF body) from any stream
 Commands served (case-insensitive, as QTM parses them): ``Version``, ``QTMVersion``,
 ``ByteOrder``, ``GetState``, ``GetParameters``, ``GetCurrentFrame``, ``StreamFrames``
 (``AllFrames``, ``Frequency:n``, ``FrequencyDivisor:n``; over TCP or ``UDP[:address]:port``;
-``Stop``), ``TakeControl``, ``ReleaseControl``. Components: ``6D``, ``6DRes``, ``Skeleton``,
-``Skeleton:global``. Anything else gets an error packet, as QTM answers a command it cannot
-serve.
+``Stop``), ``TakeControl [password]``, ``ReleaseControl``, and for the master client the
+capture commands ``New``, ``Start``, ``Stop`` and ``Save <name> [overwrite]`` (with the events
+QTM sends every client: CaptureStarted, CaptureStopped, CaptureSaved, Connected). Components:
+``6D``, ``6DRes``, ``Skeleton``, ``Skeleton:global``. Anything else gets an error packet, as QTM
+answers a command it cannot serve.
+
+Every command text received is kept in ``commands``, every capture in ``captures`` (the name
+it was saved as, the frame numbers it spans). Emulator choices: the RT stream goes on while a
+capture is stopped and unsaved (QTM would show the capture file instead), and an error's text
+is ours where QTM's documentation gives none.
 
 One measurement is shared by every client, as in QTM: frames are paced against the monotonic
 clock and sent to each streaming client with the components it asked for. A client whose
@@ -54,11 +61,21 @@ QTM_VERSION_TEXT = "QTM Version is 2024.2 (mocapbench emulator)"
 RESIDUAL_MM = 0.5  # what the emulator reports for every tracked 6DOF body
 MAX_CLIENT_BUFFER = 1 << 20  # bytes queued for one client before frames are skipped for it
 COMPONENTS = {"6d": "6d", "6dres": "6dres", "skeleton": "skeleton", "skeleton:global": "global"}
+CAPTURE_COMMANDS = {"new", "start", "stop", "save"}
 PARAMETER_SECTIONS = {"all", "general", "6d", "skeleton", "skeleton:global"}
 
 
 class CommandRefused(Exception):
     """A command the emulator answers with an error packet (the text is sent)."""
+
+
+@dataclass
+class EmulatedCapture:
+    """One capture of the emulated QTM: frame numbers it spans, the name it was saved as."""
+
+    first_frame: int
+    last_frame: int | None = None  # None: still capturing
+    saved_as: str | None = None
 
 
 @dataclass
@@ -179,6 +196,7 @@ class QtmEmulator:
         skeleton_name: str = "walker",
         first_frame_number: int = 1,
         time_scale: float = 1.0,
+        password: str = "",
     ) -> None:
         if rate_hz <= 0:
             raise ValueError("rate_hz must be positive")
@@ -199,6 +217,11 @@ class QtmEmulator:
         self._pacer: asyncio.Task[None] | None = None
         self._cache: dict[str, Component] = {}
         self._limit: int | None = None
+        self.password = password
+        self.commands: list[str] = []
+        self.captures: list[EmulatedCapture] = []
+        self.measurement = "preview"  # preview -> capturing -> stopped -> (new) preview
+        self._master: _Client | None = None
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -346,10 +369,14 @@ class QtmEmulator:
             client.transport.write(reply)
 
     def _answer(self, client: _Client, text: str) -> bytes | None:
-        words = text.strip().lower().split()
+        self.commands.append(text)
+        original = text.strip().split()
+        words = [word.lower() for word in original]
         if not words:
             raise CommandRefused("Parse error")
         command, arguments = words[0], words[1:]
+        if command in CAPTURE_COMMANDS:
+            return self._capture_command(client, command, original[1:])
         if command == "version":
             if not arguments:
                 return encode_text(PacketType.COMMAND, "Version is {}.{}".format(*client.version))
@@ -365,8 +392,17 @@ class QtmEmulator:
         if command == "getstate":
             return encode_event(QtmEvent.CONNECTED)
         if command == "takecontrol":
+            given = original[1] if len(original) > 1 else ""
+            if self.password and given != self.password:
+                raise CommandRefused("Wrong or missing password")
+            master = self._master
+            if master is not None and master is not client and master in self._clients:
+                raise CommandRefused("Another client is already master")
+            self._master = client
             return encode_text(PacketType.COMMAND, "You are now master")
         if command == "releasecontrol":
+            if self._master is client:
+                self._master = None
             return encode_text(PacketType.COMMAND, "You are now a regular client")
         if command == "getparameters":
             return encode_text(PacketType.XML, self._parameters(arguments or ["all"]))
@@ -380,6 +416,54 @@ class QtmEmulator:
             client.stream = parse_stream_request(arguments, client.peer[0])
             return None
         raise CommandRefused("Parse error")
+
+    def _event(self, event: QtmEvent) -> None:
+        packet = encode_event(event)
+        for other in self._clients:
+            other.transport.write(packet)
+
+    def _capture_command(self, client: _Client, command: str, arguments: list[str]) -> bytes:
+        if self._master is not client:
+            raise CommandRefused("You must be master to issue this command")
+        if command == "new":
+            if self.measurement == "preview":
+                return encode_text(PacketType.COMMAND, "Already connected")
+            if self.measurement == "capturing":
+                raise CommandRefused("Measurement is already running")
+            self.measurement = "preview"
+            self._event(QtmEvent.CONNECTED)
+            return encode_text(PacketType.COMMAND, "Creating new connection")
+        if command == "start":
+            if self.measurement != "preview":
+                raise CommandRefused(
+                    "Measurement is already running"
+                    if self.measurement == "capturing"
+                    else "Not connected: send New first"
+                )
+            self.measurement = "capturing"
+            self.captures.append(EmulatedCapture(self.frame_number))
+            self._event(QtmEvent.CAPTURE_STARTED)
+            return encode_text(PacketType.COMMAND, "Starting measurement")
+        if command == "stop":
+            if self.measurement != "capturing":
+                raise CommandRefused("No measurement is running")
+            self.measurement = "stopped"
+            self.captures[-1].last_frame = self.frame_number
+            self._event(QtmEvent.CAPTURE_STOPPED)
+            return encode_text(PacketType.COMMAND, "Stopping measurement")
+        # save <name> [overwrite]
+        if not arguments:
+            raise CommandRefused("Save needs a file name")
+        if self.measurement != "stopped" or not self.captures:
+            raise CommandRefused("No measurement to save")
+        overwrite = len(arguments) > 1 and arguments[-1].lower() == "overwrite"
+        name = " ".join(arguments[:-1] if overwrite else arguments)
+        saved = {c.saved_as for c in self.captures}
+        if name in saved and not overwrite:
+            raise CommandRefused(f"Measurement {name} already exists")
+        self.captures[-1].saved_as = name
+        self._event(QtmEvent.CAPTURE_SAVED)
+        return encode_text(PacketType.COMMAND, "Measurement saved")
 
     def _parameters(self, sections: list[str]) -> str:
         unknown = [s for s in sections if s not in PARAMETER_SECTIONS]

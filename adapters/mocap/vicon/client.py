@@ -94,6 +94,10 @@ class ViconSource(MocapSource):
     """
 
     name = "vicon"
+    no_take_control = (
+        "Vicon DataStream carries no recording commands: start and name the recording of each "
+        "stage in Nexus/Shogun yourself (<session>_<stage>)"
+    )
 
     def __init__(
         self,

@@ -34,6 +34,10 @@ class ViconTrackerSource(UdpMocapSource):
     """``async with ViconTrackerSource("udp://0.0.0.0:51001", skeleton="vicon") as src: ...``"""
 
     name = "vicon-tracker"
+    no_take_control = (
+        "the Vicon Tracker UDP object stream is output only: start and name the recording of "
+        "each stage in Tracker yourself (<session>_<stage>)"
+    )
     label = "Vicon Tracker"
     rate_hz: float  # the option: the stream does not carry it
 

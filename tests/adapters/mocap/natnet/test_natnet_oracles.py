@@ -9,14 +9,16 @@
 
 from __future__ import annotations
 
-import asyncio
-import socket
-import threading
-import time
-
 import numpy as np
 import pytest
-from natnet_testing import full_frame, model_definitions, toy_frames, toy_skeleton
+from natnet_testing import (
+    EmulatorThread,
+    full_frame,
+    model_definitions,
+    stop_optitrack_sample,
+    toy_skeleton,
+    wait_for,
+)
 
 from mocapbench.adapters.mocap.natnet import codec
 from mocapbench.adapters.mocap.natnet.axes import points_z_up_to_y_up, quats_z_up_to_y_up
@@ -87,56 +89,6 @@ def test_natnet_0_3_reads_our_model_definitions():
             p + 1 for p in skeleton.parents
         ]
         assert descs.marker_sets[0].marker_names[0] == "Walker_Hip"
-
-
-class EmulatorThread:
-    """The emulator on its own event loop in a thread, for the oracles' blocking clients."""
-
-    def __init__(self, **options) -> None:
-        self.sent: dict[int, Frame] = {}
-        self.options = options
-        self.ready = threading.Event()
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _frames(self):
-        for frame in toy_frames():
-            self.sent[frame.frame_number] = frame
-            yield frame
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        self.emulator = NatNetEmulator(toy_skeleton(), self._frames(), **self.options)
-        self.loop.run_until_complete(self.emulator.start())
-        self.ready.set()
-        self.loop.run_forever()
-        self.loop.run_until_complete(self.emulator.stop())
-
-    def __enter__(self) -> NatNetEmulator:
-        self.thread.start()
-        assert self.ready.wait(5)
-        return self.emulator
-
-    def __exit__(self, *exc) -> None:
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(5)
-
-
-def wait_for(condition, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.01)
-
-
-def stop_optitrack_sample(client) -> None:
-    """The sample's data thread blocks in recvfrom (no timeout; unicast data come on the
-    command socket), and closing a socket does not wake it on Linux: wake it with a datagram."""
-    client.stop_threads = True
-    port = client.data_socket.getsockname()[1]
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as waker:
-        waker.sendto(b"\0\0\0\0", ("127.0.0.1", port))
-    client.data_thread.join(5)
-    client.shutdown()
 
 
 def expected_bones(frame: Frame):
