@@ -9,16 +9,18 @@ demo all run sessions through it; what they add is only how the operator is aske
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import platform
-from collections.abc import Callable
+import re
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from mocapbench.adapters.capture.framefile import read_frame_file
-from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.mocap.source import MocapSource, TakeControl
 from mocapbench.adapters.treadmill.safety import SafeTreadmill
 from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
 from mocapbench.protocol.definition import MeasuringProtocol, load_protocol
@@ -43,6 +45,32 @@ from .storage import Database, MocapSystemInfo, StepRow
 logger = logging.getLogger(__name__)
 
 ENDED = (SessionState.DONE, SessionState.ABORTED)
+#: how long the end of a session waits for the vendor to confirm a take command
+TAKE_COMMAND_WAIT_S = 15.0
+
+
+def take_name(session_id: int, stage: str, attempt: int = 1) -> str:
+    """The vendor recording of a stage: ``<session>_<stage>`` (``_<attempt>`` from the second
+    attempt on), e.g. ``000012_4kmh``; characters other than letters, digits, ``.-`` become
+    ``-`` so every vendor accepts it as a file name."""
+    slug = re.sub(r"[^A-Za-z0-9.-]+", "-", stage).strip("-") or "stage"
+    name = f"{session_id:06d}_{slug}"
+    return name if attempt <= 1 else f"{name}_{attempt}"
+
+
+def take_prompt(source: MocapSource, enabled: bool = True) -> str:
+    """What the operator is told about the vendor's own recording of each stage."""
+    control = source.take_control
+    if not enabled:
+        return "vendor takes: off (session.vendor_takes); record each stage yourself"
+    if control is None:
+        return f"vendor takes: {source.no_take_control}"
+    return (
+        f"vendor takes: mocapbench names, starts and stops the vendor's recording of each "
+        f"stage (<session>_<stage>) with {control.commands}"
+    )
+
+
 #: leaving RECORDING for one of these means the stage's recording is complete
 STAGE_COMPLETED_BY = (SessionState.RAMPING, SessionState.RAMP_DOWN)
 
@@ -66,6 +94,8 @@ class SessionReport:
     score: SystemScore | None = None
     score_error: str | None = None
     recordings: list[RecordingSummary] = field(default_factory=list)
+    vendor_takes: list[str] = field(default_factory=list)  # the takes the vendor recorded
+    take_errors: list[str] = field(default_factory=list)
 
 
 def system_info(system: SystemSettings) -> MocapSystemInfo:
@@ -124,6 +154,13 @@ class SessionRunner:
         self._attempts: dict[int, int] = {}
         self._recording: tuple[int, int] | None = None  # (stage index, attempt) recording now
         self._recorder: SessionRecorder | None = None
+        self._take_control: TakeControl | None = None
+        self._take_lock: asyncio.Lock | None = None
+        self._take_commands: list[concurrent.futures.Future[None]] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.vendor_takes: list[str] = []
+        self.take_errors: list[str] = []
+        self.take_prompt = ""
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -178,6 +215,12 @@ class SessionRunner:
         logger.info("session %d: recording to %s", session_id, folder)
         outcome: SessionOutcome | None = None
         failure: str | None = None
+        self._loop = asyncio.get_running_loop()
+        self._take_lock = asyncio.Lock()
+        enabled = self.settings.session.vendor_takes
+        self._take_control = source.take_control if enabled else None
+        self.take_prompt = take_prompt(source, enabled)
+        logger.info("session %d: %s", session_id, self.take_prompt)
         try:
             async with treadmill, source:
                 nominal = getattr(source, "rate_hz", None) or self.request.system.frame_rate_hz
@@ -193,7 +236,10 @@ class SessionRunner:
                 engine.add_frame_listener(recorder.on_frame)
                 if on_engine is not None:
                     on_engine(engine)
-                outcome = await engine.run()
+                try:
+                    outcome = await engine.run()
+                finally:
+                    await self._finish_take_commands()  # while the source is still open
         except MocapbenchError as exc:  # the hardware could not be opened or closed cleanly
             failure = str(exc)
             logger.error("session %d: %s", session_id, exc)
@@ -210,10 +256,24 @@ class SessionRunner:
                 reason=failure or "hardware failure",
                 stage=None,
             )
-            return SessionReport(session_id, "aborted", failure or "", folder, recordings=summaries)
+            return SessionReport(
+                session_id,
+                "aborted",
+                failure or "",
+                folder,
+                recordings=summaries,
+                vendor_takes=list(self.vendor_takes),
+                take_errors=list(self.take_errors),
+            )
         self._store_steps(session_id, outcome)
         report = SessionReport(
-            session_id, outcome.state.value, outcome.reason, folder, recordings=summaries
+            session_id,
+            outcome.state.value,
+            outcome.reason,
+            folder,
+            recordings=summaries,
+            vendor_takes=list(self.vendor_takes),
+            take_errors=list(self.take_errors),
         )
         if outcome.state is SessionState.DONE:
             await self._store_scores(session_id, recorder, outcome, report)
@@ -254,6 +314,7 @@ class SessionRunner:
                 ended_at=transition.at,
                 state="completed" if completed else "interrupted",
             )
+            self._take_command(self._stop_take, transition.target.value)
         if transition.stage is None or not 0 <= transition.stage < len(self.protocol.stages):
             return
         index = transition.stage
@@ -272,6 +333,68 @@ class SessionRunner:
             self.db.update_stage(
                 self._stage_ids[(index, attempt)], started_at=transition.at, state="recording"
             )
+            name = take_name(self.session_id, spec.name, attempt)
+            stage_id = self._stage_ids[(index, attempt)]
+            self._take_command(lambda: self._start_take(name, stage_id), "recording")
+
+    # -- the vendor's own recording (take control) -----------------------------------------
+
+    def _take_command(self, command: Callable[[], Coroutine[Any, Any, None]], state: str) -> None:
+        """Run a take command on the loop, in order (the transition listener is synchronous
+        and may be called from another thread); a failure is logged and journaled, never
+        more: the vendor's recording is a convenience, the session goes on without it."""
+        if self._take_control is None or self._loop is None or self._take_lock is None:
+            return
+        lock = self._take_lock
+
+        async def run() -> None:
+            async with lock:
+                try:
+                    await command()
+                except MocapbenchError as exc:
+                    self._take_failed(str(exc), state)
+                except Exception as exc:  # a vendor bug must not take the session down
+                    logger.exception("session %s: take command failed", self.session_id)
+                    self._take_failed(f"{type(exc).__name__}: {exc}", state)
+
+        self._take_commands.append(asyncio.run_coroutine_threadsafe(run(), self._loop))
+
+    def _take_failed(self, message: str, state: str) -> None:
+        assert self.session_id is not None
+        logger.warning("session %d: vendor take: %s", self.session_id, message)
+        self.take_errors.append(message)
+        self.db.add_journal(
+            self.session_id,
+            at=datetime.now(UTC),
+            source=state,
+            target=state,
+            reason=f"vendor take: {message}",
+            stage=None,
+        )
+
+    async def _start_take(self, name: str, stage_id: int) -> None:
+        assert self._take_control is not None
+        await self._take_control.start_take(name)
+        self.vendor_takes.append(name)
+        self.db.update_stage(stage_id, vendor_take=name)
+        logger.info("session %s: vendor take %s started", self.session_id, name)
+
+    async def _stop_take(self) -> None:
+        assert self._take_control is not None
+        await self._take_control.stop_take()
+        logger.info("session %s: vendor take stopped", self.session_id)
+
+    async def _finish_take_commands(self) -> None:
+        pending, self._take_commands = self._take_commands, []
+        if not pending:
+            return
+        waiting = [asyncio.wrap_future(f) for f in pending]
+        _, late = await asyncio.wait(waiting, timeout=TAKE_COMMAND_WAIT_S)
+        for future in late:
+            future.cancel()
+        if late:
+            state = self.engine.machine.state.value if self.engine is not None else "idle"
+            self._take_failed(f"{len(late)} take command(s) unanswered at the end", state)
 
     def _store_recordings(
         self,

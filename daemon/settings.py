@@ -80,6 +80,8 @@ class SessionSettings(BaseModel):
     quality_every_steps: int = Field(default=20, ge=1)
     #: > 1 only with emulated hardware (demo, tests): everything runs that much faster
     time_scale: float = Field(default=1.0, gt=0)
+    #: name, start and stop the vendor's own recording of each stage where the source can
+    vendor_takes: bool = True
 
 
 class Settings(BaseSettings):

@@ -103,12 +103,14 @@ class TerminalSession:
     def __init__(self, *, auto_confirm: bool = False) -> None:
         self.auto_confirm = auto_confirm
         self.engine: SessionEngine | None = None
+        self.runner: Any = None
         self._asked = False
 
     def attach(self, engine: SessionEngine) -> None:
         self.engine = engine
 
     async def run(self, runner: Any) -> SessionReport:
+        self.runner = runner
         loop = asyncio.get_running_loop()
         task = asyncio.ensure_future(runner.run(on_engine=self.attach))
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -138,6 +140,9 @@ class TerminalSession:
 
     async def _confirm(self) -> None:
         assert self.engine is not None
+        prompt = getattr(self.runner, "take_prompt", "")
+        if prompt:
+            err_console.print(prompt, highlight=False)
         if self.auto_confirm:
             err_console.print("subject on the belt and secured: confirmed by --yes")
             self.engine.confirm()
@@ -231,6 +236,10 @@ def _print_report(report: SessionReport) -> None:
         print_table({report.score.system: report.score}, None)
     if report.score_error:
         err_console.print(f"not scored: {report.score_error}")
+    if report.vendor_takes:
+        console.print(f"vendor takes: {', '.join(report.vendor_takes)}")
+    for error in report.take_errors:
+        err_console.print(f"vendor take: {error}", highlight=False)
 
 
 @app.command()

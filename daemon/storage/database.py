@@ -37,6 +37,7 @@ from mocapbench.motion.errors import MocapbenchError
 
 from .models import (
     RECORDING_FORMATS,
+    RECORDING_ORIGINS,
     TABLES,
     JournalEntry,
     MocapSystem,
@@ -72,6 +73,7 @@ STAGE_FIELDS = frozenset(
         "belt_kmh_mean",
         "first_frame",
         "last_frame",
+        "vendor_take",
     }
 )
 # Headline measures of a SystemScore that become score rows (see rows_from_score).
@@ -491,7 +493,7 @@ class Database:
 
     def update_stage(self, stage_id: int, **fields: Any) -> None:
         """Set some of: started_at, ended_at, steps_recorded, state, belt_kmh_mean,
-        first_frame, last_frame."""
+        first_frame, last_frame, vendor_take."""
         unknown = set(fields) - STAGE_FIELDS
         if unknown:
             raise StorageError(
@@ -508,17 +510,36 @@ class Database:
                 setattr(row, key, value)
 
     def add_recording(
-        self, session_id: int, *, path: str, format: str, stage_id: int | None = None
+        self,
+        session_id: int,
+        *,
+        path: str,
+        format: str,
+        stage_id: int | None = None,
+        origin: str = "live",
+        post_processing: Mapping[str, Any] | None = None,
     ) -> int:
-        """A recording file as it is opened (finished later with its hash and size)."""
+        """A recording file as it is opened (finished later with its hash and size).
+        ``origin`` post-processed: a vendor export, with its ``post_processing`` record."""
         if format not in RECORDING_FORMATS:
             raise StorageError(
                 f"recording format {format!r}: expected one of {', '.join(RECORDING_FORMATS)}"
             )
+        if origin not in RECORDING_ORIGINS:
+            raise StorageError(
+                f"recording origin {origin!r}: expected one of {', '.join(RECORDING_ORIGINS)}"
+            )
         with self._write("add the recording") as session:
             self._session_row(session, session_id)
             self._check_stage(session, session_id, stage_id)
-            row = Recording(session_id=session_id, stage_id=stage_id, path=path, format=format)
+            row = Recording(
+                session_id=session_id,
+                stage_id=stage_id,
+                path=path,
+                format=format,
+                origin=origin,
+                post_processing=dict(post_processing) if post_processing is not None else None,
+            )
             session.add(row)
             session.flush()
             return row.id

@@ -38,7 +38,9 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-RECORDING_FORMATS = ("pcapng", "mcf")
+RECORDING_FORMATS = ("pcapng", "mcf", "bvh", "c3d")
+#: where a recording comes from: the live stream, or a vendor export imported afterwards
+RECORDING_ORIGINS = ("live", "post-processed")
 
 
 def utc_now() -> datetime:
@@ -156,10 +158,13 @@ class Stage(Base):
     belt_kmh_mean: Mapped[float | None] = mapped_column(Float)
     first_frame: Mapped[int | None] = mapped_column(Integer)
     last_frame: Mapped[int | None] = mapped_column(Integer)
+    #: the name of the vendor's own recording of this stage (None: no take control)
+    vendor_take: Mapped[str | None] = mapped_column(String(120))
 
 
 class Recording(Base):
-    """A raw recording file: pcapng of the datagrams or a frames file (.mcf)."""
+    """A recording file: pcapng of the datagrams or a frames file (.mcf) of the live stream, or
+    a vendor export (BVH, C3D) imported as ``post-processed`` with its post-processing actions."""
 
     __tablename__ = "recording"
     __table_args__ = (
@@ -179,6 +184,8 @@ class Recording(Base):
     health: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utc_now)
     finished_at: Mapped[datetime | None] = mapped_column()
+    origin: Mapped[str] = mapped_column(String(32), default="live", server_default="live")
+    post_processing: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Step(Base):

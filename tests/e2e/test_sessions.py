@@ -120,3 +120,64 @@ def test_a_stream_that_goes_silent_mid_stage_aborts_with_the_belt_stopped(tmp_pa
     mcf = next(r for r in detail["recordings"] if r["format"] == "mcf")
     assert file_sha256(Path(mcf["path"])) == mcf["sha256"]
     assert not read_frame_file(Path(mcf["path"])).truncated
+
+
+# -- vendor take control during a real session ----------------------------------------------
+
+
+def _takes_of(vendor: str, emulator) -> list[tuple[str, bool]]:
+    """(name, finished) of every recording the emulated vendor software made."""
+    if vendor == "natnet":
+        return [(t.name, t.last_frame is not None) for t in emulator.takes]
+    if vendor == "qualisys":
+        return [(str(c.saved_as), c.last_frame is not None) for c in emulator.captures]
+    return [(r.shot, r.last_frame is not None) for r in emulator.recordings]
+
+
+@pytest.mark.parametrize(
+    ("system", "vendor", "suffix"),
+    [("optitrack", "natnet", ""), ("qualisys", "qualisys", ".qtm"), ("captury", "captury", "")],
+)
+def test_the_session_names_starts_and_stops_the_vendor_take_of_each_stage(
+    system: str, vendor: str, suffix: str, tmp_path: Path
+) -> None:
+    settings = _settings(tmp_path, f"sqlite:///{tmp_path / 'takes.db'}")
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+    station: dict = {}
+    report = asyncio.run(
+        run_system(
+            system,
+            settings,
+            db,
+            on_station=lambda belt, mocap: station.update(emulator=mocap.emulator),
+        )
+    )
+    detail = db.session_detail(report.session_id)
+    db.close()
+    assert report.state == "done", report.reason
+    assert report.take_errors == []
+    expected = [f"{report.session_id:06d}_4kmh", f"{report.session_id:06d}_6kmh"]
+    assert report.vendor_takes == expected
+    assert _takes_of(vendor, station["emulator"]) == [(n + suffix, True) for n in expected]
+    stages = sorted(detail["stages"], key=lambda s: s["index"])
+    assert [s["vendor_take"] for s in stages] == expected
+    assert not any("vendor take" in j["reason"] for j in detail["journal"])
+
+
+def test_a_vendor_refusing_take_commands_does_not_stop_the_session(tmp_path: Path) -> None:
+    settings = _settings(tmp_path, f"sqlite:///{tmp_path / 'refused.db'}")
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+
+    def refuse(belt, mocap) -> None:
+        mocap.emulator.password = "not-given"  # QTM refuses control without the password
+
+    report = asyncio.run(run_system("qualisys", settings, db, on_station=refuse))
+    detail = db.session_detail(report.session_id)
+    db.close()
+    assert report.state == "done", report.reason
+    assert report.vendor_takes == [] and report.take_errors
+    assert all("Wrong or missing password" in e for e in report.take_errors)
+    journaled = [j["reason"] for j in detail["journal"] if j["reason"].startswith("vendor take")]
+    assert journaled and all(s["vendor_take"] is None for s in detail["stages"])

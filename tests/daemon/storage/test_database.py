@@ -203,8 +203,25 @@ def test_recordings_are_opened_then_finished(db: Database) -> None:
     assert done["health"] == health and done["finished_at"] is not None
     assert done["stage_id"] is None and open_["stage_id"] == stage_id
     assert open_["sha256"] is None and open_["finished_at"] is None and open_["health"] == {}
-    with pytest.raises(StorageError, match="format 'c3d'"):
-        db.add_recording(session_id, path="x.c3d", format="c3d")
+    with pytest.raises(StorageError, match="format 'trc'"):
+        db.add_recording(session_id, path="x.trc", format="trc")
+    with pytest.raises(StorageError, match="origin 'guess'"):
+        db.add_recording(session_id, path="x.bvh", format="bvh", origin="guess")
+    steps = {"actions": [{"step": 1, "action": "gap fill"}], "software": "Motive 3.1"}
+    bvh = db.add_recording(
+        session_id,
+        path="exports/000001_4kmh.bvh",
+        format="bvh",
+        stage_id=stage_id,
+        origin="post-processed",
+        post_processing=steps,
+    )
+    db.update_stage(stage_id, vendor_take="000001_4kmh")
+    detail = db.session_detail(session_id)
+    imported = {r["id"]: r for r in detail["recordings"]}[bvh]
+    assert imported["origin"] == "post-processed" and imported["post_processing"] == steps
+    assert {r["id"]: r for r in detail["recordings"]}[pcap]["origin"] == "live"
+    assert detail["stages"][0]["vendor_take"] == "000001_4kmh"
     with pytest.raises(StorageError, match="sha256"):
         db.finish_recording(mcf, sha256="xyz", bytes=1, frames=1, health={})
     other = new_session(db, subject="S02")
