@@ -156,6 +156,7 @@ class SessionRunner:
         self._recorder: SessionRecorder | None = None
         self._take_control: TakeControl | None = None
         self._take_lock: asyncio.Lock | None = None
+        self._take_running = False
         self._take_commands: list[concurrent.futures.Future[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self.vendor_takes: list[str] = []
@@ -375,12 +376,16 @@ class SessionRunner:
     async def _start_take(self, name: str, stage_id: int) -> None:
         assert self._take_control is not None
         await self._take_control.start_take(name)
+        self._take_running = True
         self.vendor_takes.append(name)
         self.db.update_stage(stage_id, vendor_take=name)
         logger.info("session %s: vendor take %s started", self.session_id, name)
 
     async def _stop_take(self) -> None:
         assert self._take_control is not None
+        if not self._take_running:  # its start failed (journaled then): nothing to stop
+            return
+        self._take_running = False
         await self._take_control.stop_take()
         logger.info("session %s: vendor take stopped", self.session_id)
 

@@ -178,6 +178,8 @@ def test_a_vendor_refusing_take_commands_does_not_stop_the_session(tmp_path: Pat
     db.close()
     assert report.state == "done", report.reason
     assert report.vendor_takes == [] and report.take_errors
+    # one refusal per stage start; nothing is stopped that never started
+    assert len(report.take_errors) == 2
     assert all("Wrong or missing password" in e for e in report.take_errors)
     journaled = [j["reason"] for j in detail["journal"] if j["reason"].startswith("vendor take")]
     assert journaled and all(s["vendor_take"] is None for s in detail["stages"])
