@@ -86,6 +86,10 @@ def _table(header: list[str], rows: list[list[Any]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+def _number(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
+
+
 def _fmt(value: Any) -> str:
     if isinstance(value, float):
         return "—" if not np.isfinite(value) else f"{value:.4f}"
@@ -124,9 +128,11 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
                     m["ldlj"],
                 ]
             )
+    origin = document.get("origin", "")
+    data = f" Data: {html.escape(origin)}." if origin else ""
     parts = [
         f"<h1>mocapbench report</h1><p class='note'>mocapbench {document['software']['version']}"
-        f" — Manns, Otto &amp; Mauer (2016) measures; {len(systems)} system(s).</p>",
+        f" — Manns, Otto &amp; Mauer (2016) measures; {len(systems)} system(s).{data}</p>",
         "<h2>Measures</h2>",
         _table(
             [
@@ -171,6 +177,24 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
             _table(
                 ["measure", "system", "next", "distance", "left/right diff.", "ratio", "selective"],
                 rows,
+            )
+        )
+    for label, rows in (document.get("live_vs_post_processed") or {}).items():
+        parts.append(f"<h2>Live and post-processed: {html.escape(label)}</h2>")
+        parts.append(
+            _table(
+                ["stage", "side", "measure", "live", "post-processed", "difference"],
+                [
+                    [
+                        r["stage"],
+                        r["side"] or "—",
+                        r["measure"],
+                        _number(r["live"]),
+                        _number(r["post_processed"]),
+                        _number(r["difference"]),
+                    ]
+                    for r in rows
+                ],
             )
         )
     parts += [

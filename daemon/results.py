@@ -94,3 +94,59 @@ def score_document(
         document["ranking"] = comparison.ranking
         document["selectivity"] = comparison.selectivity
     return dict(_clean(document))
+
+
+#: score-set origins that come from the live stream (its recording), newest wins
+LIVE_ORIGINS = ("live", "rescore", "salvage")
+POST_PROCESSED = "post-processed"
+COMPARED_MEASURES = ("pca_efficiency", "entropy_bits", "sparc", "ldlj", "steps")
+
+
+def _values(score_set: dict[str, Any]) -> dict[tuple[int, str, str | None, str], float | None]:
+    out: dict[tuple[int, str, str | None, str], float | None] = {}
+    for score in score_set["scores"]:
+        index = -1 if score["stage_index"] is None else int(score["stage_index"])
+        out[(index, score["stage"] or "session", score["side"], score["measure"])] = score["value"]
+    return out
+
+
+def live_and_post_processed(
+    score_sets: Sequence[dict[str, Any]],
+) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """The newest score set of the live stream and the newest post-processed one."""
+    live = [s for s in score_sets if s["origin"] in LIVE_ORIGINS]
+    post = [s for s in score_sets if s["origin"] == POST_PROCESSED]
+    newest = max(live, key=lambda s: s["id"]) if live else None
+    return newest, (max(post, key=lambda s: s["id"]) if post else None)
+
+
+def side_by_side(score_sets: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Live and post-processed measures of one session, per stage (and the whole session) and
+    side, with the difference post-processed minus live; [] unless both were scored."""
+    live, post = live_and_post_processed(score_sets)
+    if live is None or post is None:
+        return []
+    a, b = _values(live), _values(post)
+    rows = []
+    order = {"left": 0, "right": 1, "mean": 2}
+    for key in sorted(
+        set(a) & set(b), key=lambda k: (k[0], order.get(str(k[2]), 3), str(k[2]), k[3])
+    ):
+        index, stage, side, measure = key
+        if measure not in COMPARED_MEASURES:
+            continue
+        x, y = a[key], b[key]
+        rows.append(
+            {
+                "stage_index": None if index < 0 else index,
+                "stage": stage,
+                "side": side,
+                "measure": measure,
+                "live": x,
+                "post_processed": y,
+                "difference": None if x is None or y is None else y - x,
+                "live_set": live["id"],
+                "post_processed_set": post["id"],
+            }
+        )
+    return rows

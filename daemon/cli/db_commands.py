@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mocapbench.daemon.cli import app, current_settings
+from mocapbench.motion import MocapbenchError
 
 if TYPE_CHECKING:
     from mocapbench.daemon.storage import Database
@@ -137,18 +138,59 @@ def results_table(entries: list[dict[str, Any]]) -> Table:
     return table
 
 
+def side_by_side_table(entry: dict[str, Any], rows: list[dict[str, Any]]) -> Table:
+    """Live and post-processed measures of one session per stage and side, and the difference."""
+    table = Table(
+        title=f"session {entry['id']} ({entry['system']}): live and post-processed "
+        f"(sets {rows[0]['live_set']} and {rows[0]['post_processed_set']})"
+    )
+    for heading in ("stage", "side", "measure", "live", "post-processed", "difference"):
+        table.add_column(heading, justify="right" if heading in ("live", "difference") else "left")
+    for row in rows:
+        table.add_row(
+            row["stage"],
+            row["side"] or "—",
+            row["measure"],
+            _fmt(row["live"]),
+            _fmt(row["post_processed"]),
+            "—" if row["difference"] is None else f"{row['difference']:+.4g}",
+        )
+    return table
+
+
+ORIGIN_CHOICES = ("live", "post-processed")
+
+
 @app.command("results")
 def results(
     session: Annotated[int | None, typer.Option("--session", help="One session by id.")] = None,
     system: Annotated[
         str | None, typer.Option("--system", help="Every session of this mocap system.")
     ] = None,
+    origin: Annotated[
+        str | None,
+        typer.Option(
+            "--origin",
+            help="Only the scores of the live stream (live, rescore, salvage) or of the "
+            "imported post-processed exports.",
+        ),
+    ] = None,
     as_json: JsonFlag = False,
     url: UrlOption = None,
 ) -> None:
-    """Scores from the database: per session, per stage and side, the latest set per origin."""
+    """Scores from the database: per session, per stage and side, the latest set per origin;
+    live and post-processed side by side, with the difference, where both were scored."""
+    from mocapbench.daemon.results import LIVE_ORIGINS, side_by_side
+
+    if origin is not None and origin not in ORIGIN_CHOICES:
+        raise MocapbenchError(f"--origin must be live or post-processed, not {origin!r}")
     with open_database(url) as db:
         entries = db.results(session_id=session, system=system)
+    for entry in entries:
+        entry["live_vs_post_processed"] = side_by_side(entry["score_sets"])
+        if origin is not None:
+            keep = LIVE_ORIGINS if origin == "live" else (origin,)
+            entry["score_sets"] = [s for s in entry["score_sets"] if s["origin"] in keep]
     if as_json:
         _dump({"sessions": entries})
         return
@@ -157,3 +199,6 @@ def results(
         console.print(f"no sessions{what} in {db.url}", highlight=False)
         return
     console.print(results_table(entries))
+    for entry in entries:
+        if entry["live_vs_post_processed"] and origin is None:
+            console.print(side_by_side_table(entry, entry["live_vs_post_processed"]))

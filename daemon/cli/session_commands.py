@@ -289,25 +289,44 @@ def report_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="HTML file to write.")] = Path(
         "report.html"
     ),
+    origin: Annotated[
+        str,
+        typer.Option(
+            "--origin",
+            help="Score (and compare) the live recording or the imported post-processed "
+            "exports: live or post-processed.",
+        ),
+    ] = "live",
     url: UrlOpt = None,
 ) -> None:
-    """An HTML report (figures like the paper's) of a session, or a comparison of sessions."""
+    """An HTML report (figures like the paper's) of a session, or a comparison of sessions;
+    live and post-processed measures side by side where exports were imported."""
+    from mocapbench.daemon.post_processed import score_post_processed
     from mocapbench.daemon.report import render_report
-    from mocapbench.daemon.results import score_document
+    from mocapbench.daemon.results import score_document, side_by_side
     from mocapbench.daemon.salvage import latest_parameters, score_session
     from mocapbench.scoring.pipeline import SystemScore, compare_systems
 
+    if origin not in ("live", "post-processed"):
+        raise MocapbenchError(f"--origin must be live or post-processed, not {origin!r}")
+    scorer = score_session if origin == "live" else score_post_processed
     db = open_database(current_settings(), url)
     systems: dict[str, SystemScore] = {}
+    pairs: dict[str, list[dict[str, Any]]] = {}
     for session_id in [session, *(compare or [])]:
         params = latest_parameters(db.session_detail(session_id))
-        detail, _, pooled, _ = score_session(db, session_id, params)
+        detail, _, pooled, _ = scorer(db, session_id, params)
         label = str(detail["system"])
         if label in systems:  # two sessions of one system: both shown, told apart
             label = f"{label} (session {session_id})"
         systems[label] = pooled
+        rows = side_by_side(detail["score_sets"])
+        if rows:
+            pairs[f"{label}, session {session_id}"] = rows
     comparison = compare_systems(systems) if len(systems) > 1 else None
     document = score_document(systems, comparison)
+    document["origin"] = origin
+    document["live_vs_post_processed"] = pairs
     output.write_text(render_report(document, systems), encoding="utf-8")
     if comparison is not None:
         print_table(systems, comparison)
