@@ -88,10 +88,10 @@ def test_upgrade_then_status_on_a_sqlite_file(tmp_path: Path) -> None:
     assert status["current_revision"] is None and status["up_to_date"] is False
     assert "out of date: run `mocapbench db upgrade`" in invoke("db", "status", "--url", url)
     upgraded = invoke("db", "upgrade", "--url", url)
-    assert "migrated from an empty database to revision 0001" in upgraded
-    assert "already at revision 0001" in invoke("db", "upgrade", "--url", url)
+    assert "migrated from an empty database to revision 0002" in upgraded
+    assert "already at revision 0002" in invoke("db", "upgrade", "--url", url)
     shown = invoke("db", "status", "--url", url)
-    assert "revision  0001; this software: 0001" in shown
+    assert "revision  0002; this software: 0002" in shown
     assert "mocap_system" in shown and "journal" in shown and "out of date" not in shown
 
 
