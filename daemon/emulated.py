@@ -11,6 +11,7 @@ what they get back are ordinary source and treadmill settings, opened by registr
 from __future__ import annotations
 
 import contextlib
+import importlib
 import itertools
 import os
 import socket
@@ -311,40 +312,41 @@ async def _dtrack(
             await sender
 
 
-@asynccontextmanager
-async def _vicon(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
-) -> AsyncIterator[EmulatedMocap]:
-    from mocapbench.adapters.mocap.vicon.emulator import ViconEmulator
+@dataclass(frozen=True)
+class _TcpServer:
+    """A vendor emulator that serves TCP clients on a port of its own."""
 
-    emulator = ViconEmulator(skeleton, frames, port=0, rate_hz=rate_hz, time_scale=time_scale)
-    async with _serving(emulator, streams_itself=False):
-        options = {"host": "127.0.0.1", "port": emulator.address[1]}
-        yield EmulatedMocap(SourceSettings(name="vicon", options=options), emulator)
+    module: str
+    cls: str
+    streams_itself: bool  # start() paces frames itself (else run() is the streaming task)
+    rate_option: bool = False  # the client takes the rate as an option (not announced)
 
 
-@asynccontextmanager
-async def _captury(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
-) -> AsyncIterator[EmulatedMocap]:
-    from mocapbench.adapters.mocap.captury.emulator import CapturyEmulator
-
-    emulator = CapturyEmulator(skeleton, frames, port=0, rate_hz=rate_hz, time_scale=time_scale)
-    async with _serving(emulator, streams_itself=False):
-        options = {"host": "127.0.0.1", "port": emulator.address[1], "rate_hz": rate_hz}
-        yield EmulatedMocap(SourceSettings(name="captury", options=options), emulator)
+_TCP_SERVERS = {
+    "vicon": _TcpServer("mocapbench.adapters.mocap.vicon.emulator", "ViconEmulator", False),
+    "captury": _TcpServer(
+        "mocapbench.adapters.mocap.captury.emulator", "CapturyEmulator", False, True
+    ),
+    "qualisys": _TcpServer("mocapbench.adapters.mocap.qualisys.emulator", "QtmEmulator", True),
+}
 
 
-@asynccontextmanager
-async def _qualisys(
-    skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
-) -> AsyncIterator[EmulatedMocap]:
-    from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
+def _tcp_opener(vendor: str) -> Any:
+    spec = _TCP_SERVERS[vendor]
 
-    emulator = QtmEmulator(skeleton, frames, port=0, rate_hz=rate_hz, time_scale=time_scale)
-    async with _serving(emulator, streams_itself=True):
-        options = {"host": "127.0.0.1", "port": emulator.address[1]}
-        yield EmulatedMocap(SourceSettings(name="qualisys", options=options), emulator)
+    @asynccontextmanager
+    async def opener(
+        skeleton: Skeleton, frames: Iterator[Frame], rate_hz: float, time_scale: float
+    ) -> AsyncIterator[EmulatedMocap]:
+        emulator_class = getattr(importlib.import_module(spec.module), spec.cls)
+        emulator = emulator_class(skeleton, frames, port=0, rate_hz=rate_hz, time_scale=time_scale)
+        async with _serving(emulator, streams_itself=spec.streams_itself):
+            options: dict[str, Any] = {"host": "127.0.0.1", "port": emulator.address[1]}
+            if spec.rate_option:
+                options["rate_hz"] = rate_hz
+            yield EmulatedMocap(SourceSettings(name=vendor, options=options), emulator)
+
+    return opener
 
 
 @asynccontextmanager
@@ -367,7 +369,5 @@ async def _serving(emulator: Any, *, streams_itself: bool) -> AsyncIterator[None
 _MOCAP = {
     "natnet": _natnet,
     "dtrack": _dtrack,
-    "vicon": _vicon,
-    "captury": _captury,
-    "qualisys": _qualisys,
+    **{vendor: _tcp_opener(vendor) for vendor in _TCP_SERVERS},
 }
