@@ -25,6 +25,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
+from mocapbench.daemon.results import side_by_side
 from mocapbench.motion import SOFTWARE_VERSION
 
 from . import data
@@ -265,6 +266,8 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
                 {"set": score_set, "tables": data.measure_tables(score_set)} for score_set in sets
             ],
             primary=primary,
+            # live stream against the vendor's post-processed export (mocapbench import)
+            post_processed=side_by_side(detail.get("score_sets") or []),
             parameters=data.flatten(primary.get("parameters") if primary else {}),
             durations=data.step_durations(detail.get("steps") or []),
             health=data.health_rows(detail.get("recordings") or [], data.time_scale_of(detail)),

@@ -191,6 +191,24 @@ def test_results_page_shows_measures_durations_health_and_journal(
     assert "checks passed" in page and "entropy_reading" in page and "cameras" in page
 
 
+def test_results_page_sets_live_and_post_processed_side_by_side(
+    app: FastAPI, daemon: Daemon
+) -> None:
+    session = stored_session(daemon.db, "Vicon", "S01", (0.90, 0.88))
+    post = [
+        ScoreRow("pca_efficiency", "left", 0.95, None, PARAMS, "0.1.0"),
+        ScoreRow("pca_efficiency", "right", 0.94, None, PARAMS, "0.1.0"),
+    ]
+    daemon.db.add_scores(session, post, origin="post-processed", parameters=PARAMS)
+    page = client(app).get(f"/sessions/{session}").text
+    table = page.split('<table class="data side-by-side">')[1].split("</table>")[0]
+    row = table.split('data-measure="pca_efficiency" data-side="left"')[1].split("</tr>")[0]
+    assert "<td>0.9000</td>" in row and "<td>0.9500</td>" in row and "<td>+0.0500</td>" in row
+    # a session with live scores only has no such table
+    alone = stored_session(daemon.db, "Vicon", "S02", (0.90, 0.88))
+    assert "side-by-side" not in client(app).get(f"/sessions/{alone}").text
+
+
 def test_results_of_an_unknown_session_is_a_404_page(app: FastAPI) -> None:
     response = client(app).get("/sessions/999")
     assert response.status_code == 404
