@@ -205,7 +205,9 @@ def test_an_abort_before_the_session_starts_ends_it_from_idle() -> None:
 
 
 def test_a_source_that_goes_silent_mid_stage_aborts_within_stream_lost_s() -> None:
-    settings = EngineSettings(**{**SETTINGS.__dict__, "stream_lost_s": 0.5})
+    # a loaded machine can delay frames into a step gap before the silence: this test is about
+    # the silence, so the step-gap limit stays out of its way
+    settings = EngineSettings(**{**SETTINGS.__dict__, "stream_lost_s": 0.5, "max_step_gap_s": 8.0})
 
     def script(session: Session, event: SessionEvent) -> None:
         confirm_when_ready(session, event)
