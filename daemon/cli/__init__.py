@@ -31,6 +31,16 @@ app = typer.Typer(
 )
 err_console = Console(stderr=True, soft_wrap=True)  # one error, one line
 
+#: ``--time-scale K`` of every ``emulate`` command (one wording for all vendors)
+TimeScaleOption = Annotated[
+    float,
+    typer.Option(
+        "--time-scale",
+        metavar="K",
+        help="Send K times faster than real time; frames keep the nominal rate and times.",
+    ),
+]
+
 # Command groups that several modules add to (one module per vendor or concern).
 emulate_app = typer.Typer(help="Run an emulated vendor server speaking the real protocol.")
 app.add_typer(emulate_app, name="emulate")

@@ -9,7 +9,7 @@ import typer
 
 from mocapbench.motion import MocapbenchError
 
-from . import emulate_app, err_console
+from . import TimeScaleOption, emulate_app, err_console
 
 if TYPE_CHECKING:
     from mocapbench.adapters.mocap.captury import CapturyEmulator
@@ -26,14 +26,7 @@ def emulate_captury(
     profile: Annotated[str, typer.Option(help="Walker degradation profile.")] = "captury",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
     joint_layout: Annotated[
         int, typer.Option(help="Actor packet layout: 1 (actor), 2 (actor2) or 3 (actor3).")
     ] = 3,

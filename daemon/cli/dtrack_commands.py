@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from mocapbench.adapters.net import parse_udp_url
-from mocapbench.daemon.cli import emulate_app, err_console
+from mocapbench.daemon.cli import TimeScaleOption, emulate_app, err_console
 from mocapbench.motion import MocapbenchError
 
 
@@ -26,14 +26,7 @@ def emulate_dtrack(
     ] = "ideal",
     speed: Annotated[float, typer.Option("--speed", help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option("--seed", help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
     interface: Annotated[
         str | None, typer.Option("--interface", help="Local address for multicast sending.")
     ] = None,

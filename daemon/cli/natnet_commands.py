@@ -18,7 +18,7 @@ from mocapbench.motion import MocapbenchError
 from mocapbench.motion.degrade import profile_names
 from mocapbench.motion.skeletons import skeleton_names
 
-from . import emulate_app, err_console
+from . import TimeScaleOption, emulate_app, err_console
 
 BITSTREAM_CHOICES = ", ".join(str(v) for v in SUPPORTED_BITSTREAMS)
 
@@ -46,14 +46,7 @@ def emulate_natnet(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
 ) -> None:
     """Emulated Motive: NatNet command and data ports, the synthetic walker as a skeleton
     plus labeled markers, until Ctrl-C."""

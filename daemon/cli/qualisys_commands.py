@@ -9,7 +9,7 @@ import typer
 
 from mocapbench.motion import MocapbenchError
 
-from . import emulate_app, err_console
+from . import TimeScaleOption, emulate_app, err_console
 
 if TYPE_CHECKING:
     from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
@@ -28,14 +28,7 @@ def emulate_qualisys(
     profile: Annotated[str, typer.Option(help="Walker degradation profile.")] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
     count: Annotated[int | None, typer.Option(help="Stop after N frames.")] = None,
 ) -> None:
     """Emulated QTM: RT protocol 1.25 on TCP (frames over TCP or UDP), the synthetic walker

@@ -11,7 +11,7 @@ from mocapbench.motion import MocapbenchError
 from mocapbench.motion.degrade import profile_names
 from mocapbench.motion.skeletons import skeleton_names
 
-from . import emulate_app, err_console
+from . import TimeScaleOption, emulate_app, err_console
 
 if TYPE_CHECKING:
     from mocapbench.adapters.mocap.vicon import ViconEmulator
@@ -32,14 +32,7 @@ def emulate_vicon(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
     subject: Annotated[str, typer.Option(help="Subject name the server reports.")] = "Walker",
 ) -> None:
     """Emulated Nexus/Tracker/Shōgun: DataStream (server push and client pull) of the
@@ -95,14 +88,7 @@ def emulate_vicon_tracker(
     ] = "ideal",
     speed: Annotated[float, typer.Option(help="Walking speed in km/h.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Walker random seed.")] = 0,
-    time_scale: Annotated[
-        float,
-        typer.Option(
-            "--time-scale",
-            metavar="K",
-            help="Send K times faster than real time; frames keep the nominal rate and times.",
-        ),
-    ] = 1.0,
+    time_scale: TimeScaleOption = 1.0,
     interface: Annotated[
         str | None, typer.Option(help="Local address for multicast sending.")
     ] = None,
