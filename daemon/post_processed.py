@@ -45,6 +45,8 @@ POST_PROCESSED = "post-processed"
 EXPORT_FORMATS = {".bvh": "bvh", ".c3d": "c3d"}
 #: content alignment: frames compared at this rate (Hz)
 ALIGN_RATE_HZ = 25.0
+#: coarse minima refined (the gait repeats every stride: the best coarse one may be a repeat)
+ALIGN_CANDIDATES = 6
 #: a time match needs the aligned file within this RMS distance of the live poses (m) ...
 ALIGN_MAX_RMS_M = 0.02
 #: ... and this much closer than a typical wrong offset (the gait repeats every stride)
@@ -248,7 +250,7 @@ def align(live: Take, export: Take) -> tuple[float, float, float]:
     """Where ``export`` lies in ``live`` by content: (session time of its first frame, RMS
     joint distance there (m), that over the median RMS of all offsets: small when the match
     stands out from the repeats of the gait). A coarse search at :data:`ALIGN_RATE_HZ` over
-    every offset, refined to a millisecond around the best."""
+    every offset, refined to a millisecond around the best few minima."""
     from scipy.signal import fftconvolve
 
     names = live.skeleton.names
@@ -267,21 +269,48 @@ def align(live: Take, export: Take) -> tuple[float, float, float]:
     cross = sum(fftconvolve(a[:, c], b[::-1, c], mode="valid") for c in range(a.shape[1]))
     ssd = np.maximum(window - 2 * np.asarray(cross) + float((b * b).sum()), 0.0)
     coarse = np.sqrt(ssd / (n * joints))
-    best = int(np.argmin(coarse))
-    fine_best, fine_rms = float(grid[best]), float("inf")
-    for offset in grid[best] + np.arange(-step, step, 0.001):
-        at = export_t + offset
-        inside = (at >= live_t[0]) & (at <= live_t[-1])
-        if inside.sum() < 2:
-            continue
-        diff = _resample(live_t, live_x, at[inside]) - export_x[inside]
-        rms = float(np.sqrt((diff**2).sum() / (inside.sum() * joints)))
+    # the coarse grid can miss the true offset by half a grid step, enough for a repeat of the
+    # gait one stride away to look better there: refine the best few minima, not just the best
+    fine_best, fine_rms = float(grid[int(np.argmin(coarse))]), float("inf")
+    for start in grid[_lowest_minima(coarse, ALIGN_CANDIDATES)]:
+        offset, rms = _refine(live_t, live_x, export_t, export_x, float(start), step, joints)
         if rms < fine_rms:
-            fine_best, fine_rms = float(offset), rms
+            fine_best, fine_rms = offset, rms
     if len(coarse) < 2 * ALIGN_RATE_HZ:  # (nearly) as long as the recording: no repeats
         return fine_best, fine_rms, 0.0
     median = float(np.median(coarse))
     return fine_best, fine_rms, fine_rms / median if median else 0.0
+
+
+def _lowest_minima(values: np.ndarray, keep: int) -> np.ndarray:
+    """Indices of the ``keep`` lowest local minima of ``values`` (ends included)."""
+    padded = np.concatenate(([np.inf], values, [np.inf]))
+    minima = np.flatnonzero((values <= padded[:-2]) & (values <= padded[2:]))
+    return minima[np.argsort(values[minima], kind="stable")[:keep]]
+
+
+def _refine(
+    live_t: np.ndarray,
+    live_x: np.ndarray,
+    export_t: np.ndarray,
+    export_x: np.ndarray,
+    start: float,
+    step: float,
+    joints: int,
+) -> tuple[float, float]:
+    """The offset within ``step`` of ``start`` with the lowest RMS: 5 ms, then 1 ms steps."""
+
+    def rms_at(offset: float) -> float:
+        at = export_t + offset
+        inside = (at >= live_t[0]) & (at <= live_t[-1])
+        if inside.sum() < 2:
+            return float("inf")
+        diff = _resample(live_t, live_x, at[inside]) - export_x[inside]
+        return float(np.sqrt((diff**2).sum() / (inside.sum() * joints)))
+
+    coarse_best = min(start + np.arange(-step, step + 1e-9, 0.005), key=rms_at)
+    best = float(min(coarse_best + np.arange(-0.005, 0.0055, 0.001), key=rms_at))
+    return best, rms_at(best)
 
 
 def _stage_span(stage: RecordedStage) -> tuple[float, float]:

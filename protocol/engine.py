@@ -200,6 +200,7 @@ class _StageRecording:
     warmup: list[LiveStep] = field(default_factory=list)
     steps: list[LiveStep] = field(default_factory=list)
     last_step_frame: int | None = None
+    step_gap_reported: bool = False
 
     def side_counts(self) -> dict[str, int]:
         counts = {"left": 0, "right": 0}
@@ -245,6 +246,7 @@ class SessionEngine:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._plan_task: asyncio.Task[SessionOutcome] | None = None
         self._stage_task: asyncio.Task[StageResult] | None = None
+        self._side_tasks: set[asyncio.Task[None]] = set()  # kept referenced until done
         self._abort_reason: str | None = None
         self._pause_requested = False
         self._confirmed = asyncio.Event()
@@ -453,6 +455,7 @@ class SessionEngine:
             self._abort_reason = reason
             return await asyncio.shield(self._finish_aborted(reason))
         finally:
+            helpers += self._side_tasks
             for task in helpers:
                 task.cancel()
             await asyncio.gather(*helpers, return_exceptions=True)
@@ -758,10 +761,23 @@ class SessionEngine:
                 rec.done.set()
                 return
         gap_s = (frame.frame_number - rec.last_step_frame) / self.nominal_rate_hz
-        if gap_s > self.settings.max_step_gap_s:
-            self.abort(
-                f"step detection failing: no step for {gap_s:.1f} s in stage {rec.spec.name}"
-            )
+        if gap_s > self.settings.max_step_gap_s and not rec.step_gap_reported:
+            rec.step_gap_reported = True
+            reason = f"step detection failing: no step for {gap_s:.1f} s in stage {rec.spec.name}"
+            task = asyncio.create_task(self._abort_for_step_gap(reason), name="session-step-gap")
+            self._side_tasks.add(task)
+            task.add_done_callback(self._side_tasks.discard)
+
+    async def _abort_for_step_gap(self, reason: str) -> None:
+        """A belt that stopped (fault, e-stop) stops the steps too: read it before blaming the
+        step detection, so the journal names the cause even when frames arrived in a burst."""
+        try:
+            await self.treadmill.status()
+        except TreadmillError as exc:
+            self.abort(f"treadmill: {exc}")
+            return
+        latched = self.treadmill.latched
+        self.abort(f"treadmill: {latched}" if latched else reason)
 
     # -- quality and scoring ------------------------------------------------------------------
 

@@ -197,6 +197,24 @@ def test_an_unnamed_export_is_matched_by_time(session: dict, tmp_path: Path) -> 
     db.close()
 
 
+def test_time_matching_finds_the_true_stride_whatever_the_cut() -> None:
+    """The gait repeats every stride; where the cut falls against the coarse search grid must
+    not make a neighbouring stride win (it did for every third cut before candidates were
+    refined: 0.95 s off at 6 km/h)."""
+    from mocapbench.daemon.post_processed import align
+    from mocapbench.motion.walker import BeltSchedule, synthesize
+
+    take = synthesize(BeltSchedule.of((6.0, 40)), rate_hz=120.0, profile="optitrack", seed=3)
+    quarter = take.n_frames // 4
+    errors = []
+    for shift in range(0, 24, 2):  # 0.2 s of cuts: every phase of the 25 Hz grid, twice
+        middle = take.slice(quarter + shift, 3 * quarter + shift)
+        offset, rms, _ = align(take, post_process(middle))
+        errors.append(offset - float(middle.time[0]))
+        assert rms < 0.01
+    assert max(abs(e) for e in errors) < 0.01, errors
+
+
 def test_wrong_skeleton_is_refused(session: dict, tmp_path: Path) -> None:
     from mocapbench.motion.walker import skeleton_template, stream_frames
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import pytest
@@ -240,6 +241,25 @@ def test_a_belt_fault_or_emergency_stop_aborts(estop: bool) -> None:
     reason = session.outcome.reason if session.outcome else ""
     assert reason.startswith("treadmill:") and ("estop" if estop else "fault") in reason
     assert session.belt.latched is not None  # held until an operator reset
+
+
+def test_steps_stopped_by_a_tripped_belt_are_blamed_on_the_belt() -> None:
+    """Frames that arrive in a burst (a loaded host catching up) can show a step gap before the
+    watchdog's next belt read: the engine reads the belt before blaming the step detection."""
+
+    def script(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "step" and event.data["counted"] == 2 and "tripped" not in session.notes:
+            session.notes["tripped"] = True
+            # the watchdog's next belt read never comes; only the step gap can end the stage
+            engine = session.engine
+            engine.settings = replace(engine.settings, belt_poll_s=1e6, max_step_gap_s=1.0)
+            session.sim.belt.trip(time.monotonic(), estop=True)
+
+    session = run(run_session(ONE_STAGE, script=script))
+    assert_safely_stopped(session)
+    reason = session.outcome.reason if session.outcome else ""
+    assert reason.startswith("treadmill:") and "estop" in reason, reason
 
 
 def test_lost_contact_with_the_treadmill_aborts() -> None:
