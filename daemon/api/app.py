@@ -37,7 +37,7 @@ from mocapbench.motion import MocapbenchError
 
 from .events import KINDS, jsonable
 from .security import LeaseConflict, token_matches
-from .state import ActiveSession, ApiError, Daemon, NotFound
+from .state import ApiError, NotFound, SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
 
@@ -148,8 +148,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 bearer = HTTPBearer(auto_error=False, description="The token in <data_dir>/api-token")
 
 
-async def daemon_of(request: Request) -> Daemon:
-    daemon: Daemon = request.app.state.daemon
+async def daemon_of(request: Request) -> StationView:
+    daemon: StationView = request.app.state.daemon
     return daemon
 
 
@@ -176,19 +176,20 @@ async def require_lease(request: Request, lease: LeaseHeader = None) -> str:
 
 
 Authorized = Depends(require_token)
-DaemonDep = Annotated[Daemon, Depends(daemon_of)]
+DaemonDep = Annotated[StationView, Depends(daemon_of)]
 Controller = Annotated[str, Depends(require_lease)]
 
 
-def _state(active: ActiveSession) -> SessionStateOut:
-    return SessionStateOut(id=active.id, state=active.state)
+def _state(session: SessionHandle) -> SessionStateOut:
+    return SessionStateOut(id=session.id, state=session.state)
 
 
 # -- the app ---------------------------------------------------------------------------------
 
 
-def create_app(daemon: Daemon, *, manage: bool = True) -> FastAPI:
-    """The API over ``daemon``; with ``manage`` the app's lifespan starts and stops it."""
+def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
+    """The API over ``daemon`` (a Daemon, or the RemoteStation of ``serve``'s HTTP process);
+    with ``manage`` the app's lifespan starts and stops it."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -259,12 +260,13 @@ def api_router() -> APIRouter:
 
     @router.get("/health", response_model=HealthOut, tags=["status"])
     async def health(daemon: DaemonDep) -> HealthOut:
-        """The daemon is up; the active session's id, if any."""
-        active = daemon.active
+        """The daemon is up (503 when its station process does not answer); the active
+        session's id, if any."""
+        daemon.ensure_alive()
         return HealthOut(
             status="ok",
             version=daemon.version,
-            session=active.id if active is not None and not active.finished else None,
+            session=daemon.active_id(),
             station=daemon.settings.station.name,
         )
 
@@ -352,10 +354,12 @@ def api_router() -> APIRouter:
         """A new session (state idle) for the configured system (``system`` renames it) and
         protocol; 409 while another session is active."""
         try:
-            active = daemon.create_session(body.subject, body.operator, body.system, body.protocol)
+            created = await daemon.create_session(
+                body.subject, body.operator, body.system, body.protocol
+            )
         except NotFound as exc:
             raise ApiError(str(exc), 422) from None
-        return _state(active)
+        return _state(created)
 
     @router.get("/sessions", tags=["sessions"])
     def list_sessions(
@@ -389,9 +393,8 @@ def api_router() -> APIRouter:
         it runs. The stored part is read at most every DETAIL_TTL_S per session, however many
         clients poll (a session's own timing comes first); ``live`` is always current."""
         stored = await _stored_json(request, daemon, session_id)
-        active = daemon.active
-        mine = active is not None and active.id == session_id and not active.finished
-        live = active.engine.progress() if mine and active and active.engine else None
+        mine = daemon.active_id() == session_id
+        live = daemon.live_progress(session_id) if mine else None
         tail = json.dumps({"active": mine, "live": jsonable(live)}, allow_nan=False)
         body = stored[:-1] + b"," + tail[1:].encode() if stored != b"{}" else tail.encode()
         return Response(body, media_type="application/json")
@@ -420,20 +423,20 @@ def api_router() -> APIRouter:
     ) -> SessionStateOut:
         """The subject is on the belt and secured: the stages begin (the belt starts)."""
         logger.info("session %d: confirmed by %r", session_id, controller)
-        return _state(daemon.confirm_session(session_id))
+        return _state(await daemon.confirm_session(session_id))
 
     @router.post("/sessions/{session_id}/pause", response_model=SessionStateOut, **action)
     async def pause_session(
         daemon: DaemonDep, session_id: SessionId, controller: Controller
     ) -> SessionStateOut:
         """Ramp the belt down and wait; the interrupted stage is repeated on resume."""
-        return _state(daemon.pause_session(session_id))
+        return _state(await daemon.pause_session(session_id))
 
     @router.post("/sessions/{session_id}/resume", response_model=SessionStateOut, **action)
     async def resume_session(
         daemon: DaemonDep, session_id: SessionId, controller: Controller
     ) -> SessionStateOut:
-        return _state(daemon.resume_session(session_id))
+        return _state(await daemon.resume_session(session_id))
 
     @router.post("/sessions/{session_id}/abort", response_model=SessionStateOut, **action)
     async def abort_session(
@@ -447,7 +450,7 @@ def api_router() -> APIRouter:
         who = daemon.control.holder if lease is not None else None
         reason = (body.reason if body is not None else None) or "no reason given"
         text = f"operator abort ({who or 'API'}): {reason}"
-        return _state(daemon.abort_session(session_id, text))
+        return _state(await daemon.abort_session(session_id, text))
 
     # -- results ---------------------------------------------------------------------------
 
@@ -529,7 +532,7 @@ def api_router() -> APIRouter:
     @router.websocket("/events")
     async def events(websocket: WebSocket, kinds: str | None = None) -> None:
         """Live events as JSON text messages (``kinds``: a comma-separated filter)."""
-        daemon: Daemon = websocket.app.state.daemon
+        daemon: StationView = websocket.app.state.daemon
         await websocket.accept()
         subscription = daemon.bus.subscribe(_kinds(kinds))
 
@@ -592,7 +595,7 @@ def api_router() -> APIRouter:
     return router
 
 
-async def _stored_json(request: Request, daemon: Daemon, session_id: int) -> bytes:
+async def _stored_json(request: Request, daemon: StationView, session_id: int) -> bytes:
     """The stored detail as JSON bytes, cached DETAIL_TTL_S unless the daemon changed it since
     (a transition, a stage, a session event); one read per session at a time."""
     cache: dict[int, tuple[float, int, bytes]] = request.app.state.details
@@ -625,7 +628,7 @@ async def _stored_json(request: Request, daemon: Daemon, session_id: int) -> byt
         return body
 
 
-async def _detail(daemon: Daemon, session_id: int) -> dict[str, Any]:
+async def _detail(daemon: StationView, session_id: int) -> dict[str, Any]:
     """The stored detail read in a worker thread (the loop runs the session), then the live
     part on the loop."""
     detail = await run_in_threadpool(daemon.stored_detail, session_id)
@@ -656,7 +659,7 @@ def _document(systems: dict[str, Any], compare: bool) -> dict[str, Any]:
     return score_document(systems, comparison)
 
 
-async def _systems(request: Request, daemon: Daemon, session_ids: list[int]) -> dict[str, Any]:
+async def _systems(request: Request, daemon: StationView, session_ids: list[int]) -> dict[str, Any]:
     """The sessions' pooled scores from their recordings, by system label (cached while the
     session's score sets do not change)."""
     systems: dict[str, Any] = {}
@@ -671,7 +674,9 @@ async def _systems(request: Request, daemon: Daemon, session_ids: list[int]) -> 
     return systems
 
 
-async def _pooled(request: Request, daemon: Daemon, session_id: int, detail: dict[str, Any]) -> Any:
+async def _pooled(
+    request: Request, daemon: StationView, session_id: int, detail: dict[str, Any]
+) -> Any:
     cache: dict[int, tuple[Any, Any]] = request.app.state.scores
     key = (detail["state"], len(detail["score_sets"]))
     hit = cache.get(session_id)

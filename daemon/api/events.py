@@ -16,7 +16,7 @@ import asyncio
 import contextlib
 import logging
 import math
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from datetime import UTC, date, datetime
 from enum import Enum
@@ -83,6 +83,8 @@ class EventBus:
     #: counts the events that change what is stored (transitions, stages, sessions)
     revision: int = 0
     _subscriptions: set[Subscription] = field(default_factory=set)
+    #: called with every message published (the relay to the HTTP process of ``serve``)
+    _relays: list[Callable[[dict[str, Any]], None]] = field(default_factory=list)
     _closed: bool = False
 
     @property
@@ -91,7 +93,13 @@ class EventBus:
 
     def wants(self, kind: str) -> bool:
         """Whether any client listens to ``kind`` (the skeleton is only built then)."""
+        if self._relays:
+            return True  # the other side of a relay decides
         return any(not s.kinds or kind in s.kinds for s in self._subscriptions)
+
+    def add_relay(self, relay: Callable[[dict[str, Any]], None]) -> None:
+        """``relay(message)`` for every message from now on (it must not block)."""
+        self._relays.append(relay)
 
     def subscribe(self, kinds: Collection[str] = ()) -> Subscription:
         subscription = Subscription(asyncio.Queue(maxsize=self.queue_size), frozenset(kinds))
@@ -105,9 +113,9 @@ class EventBus:
         self._subscriptions.discard(subscription)
 
     def publish(self, kind: str, data: Any, session: int | None = None) -> None:
-        if kind in STORED_KINDS:
-            self.revision += 1
         if self._closed:
+            if kind in STORED_KINDS:
+                self.revision += 1
             return
         message = {
             "kind": kind,
@@ -115,6 +123,17 @@ class EventBus:
             "at": datetime.now(UTC).isoformat(),
             "data": jsonable(data),
         }
+        for relay in self._relays:
+            relay(message)
+        self.deliver(message)
+
+    def deliver(self, message: dict[str, Any]) -> None:
+        """Fan out a message already made (by :meth:`publish`, here or in another process)."""
+        kind = message["kind"]
+        if kind in STORED_KINDS:
+            self.revision += 1
+        if self._closed:
+            return
         self.published += 1
         for subscription in list(self._subscriptions):
             if subscription.kinds and kind not in subscription.kinds:

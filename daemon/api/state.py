@@ -1,6 +1,10 @@
 """The long-running daemon: settings, database, the source hub, the treadmill, at most one
-active session, the event bus and the control lease. The HTTP app (app.py) is a thin layer
-over this object; everything here runs on the one asyncio loop of ``mocapbench serve``.
+active session, the event bus and the control lease.
+
+The HTTP app (app.py) is a thin layer over a :class:`StationView`: the :class:`Daemon` itself
+(one process, as tests and embedders use it), or, under ``mocapbench serve``, a
+:class:`~mocapbench.daemon.api.station_link.RemoteStation` in the HTTP process that relays to
+the Daemon in the station process (station_link.py), so HTTP load never delays a session.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from ..hardware import _profile_name, open_mocap_source, safety_limits
 from ..runner import SessionReport, SessionRequest, SessionRunner
 from ..settings import Settings
 from ..storage import Database, StorageError
-from .events import EventBus
+from .events import EventBus, jsonable
 from .hub import SourceHub
 from .security import ControlLease
 
@@ -58,6 +62,104 @@ class Conflict(ApiError):
 
 class Unavailable(ApiError):
     status = 503
+
+
+@dataclass(frozen=True)
+class SessionHandle:
+    """A session and its state, as an action answers."""
+
+    id: int
+    state: str
+
+
+class StationView:
+    """What the HTTP app reads and asks of a station; the stored part (database, protocols)
+    is read here, the live part comes from :meth:`active_id`, :meth:`live_progress`,
+    :meth:`sources` and :meth:`treadmill_status` of the implementation."""
+
+    settings: Settings
+    db: Database
+    token: str | None
+    version: str
+    control: ControlLease
+    bus: EventBus
+
+    # -- live (the implementation's) ------------------------------------------------------
+
+    def active_id(self) -> int | None:
+        """The session being prepared or run, if any."""
+        raise NotImplementedError
+
+    def live_progress(self, session_id: int) -> dict[str, Any] | None:
+        """The engine's progress while ``session_id`` runs, else None."""
+        raise NotImplementedError
+
+    def sources(self) -> list[dict[str, Any]]:
+        raise NotImplementedError
+
+    def treadmill_status(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def ensure_alive(self) -> None:
+        """Raise :class:`Unavailable` when the station cannot answer."""
+
+    async def start(self) -> None:
+        raise NotImplementedError
+
+    async def stop(self, reason: str = "daemon shutting down") -> None:
+        raise NotImplementedError
+
+    async def create_session(
+        self, subject: str, operator: str, system: str | None, protocol: str | None
+    ) -> SessionHandle:
+        raise NotImplementedError
+
+    async def start_session(self, session_id: int) -> SessionHandle:
+        raise NotImplementedError
+
+    async def confirm_session(self, session_id: int) -> SessionHandle:
+        raise NotImplementedError
+
+    async def pause_session(self, session_id: int) -> SessionHandle:
+        raise NotImplementedError
+
+    async def resume_session(self, session_id: int) -> SessionHandle:
+        raise NotImplementedError
+
+    async def abort_session(self, session_id: int, reason: str) -> SessionHandle:
+        raise NotImplementedError
+
+    # -- stored (shared) ------------------------------------------------------------------
+
+    def protocol_names(self) -> list[str]:
+        names = protocol_names()
+        configured = self.settings.session.protocol
+        return names if configured in names else [*names, configured]
+
+    def protocol(self, name: str) -> MeasuringProtocol:
+        if name not in self.protocol_names():
+            raise NotFound(f"no protocol {name!r} (known: {', '.join(self.protocol_names())})")
+        try:
+            return load_protocol(name)
+        except MocapbenchError as exc:
+            raise ApiError(str(exc), 422) from None
+
+    def stored_detail(self, session_id: int) -> dict[str, Any]:
+        """The session as stored (storage.session_detail); reads the database only, so it may
+        run in a worker thread."""
+        try:
+            return self.db.session_detail(session_id)
+        except StorageError as exc:
+            if str(exc) == f"no session {session_id}":
+                raise NotFound(str(exc)) from None
+            raise Unavailable(f"database: {exc}") from None
+
+    def with_live(self, detail: dict[str, Any]) -> dict[str, Any]:
+        """``active`` and ``live`` (the engine's progress while it runs)."""
+        mine = self.active_id() == detail["id"]
+        detail["active"] = mine
+        detail["live"] = self.live_progress(detail["id"]) if mine else None
+        return detail
 
 
 class HeldTreadmill(SafeTreadmill):
@@ -121,7 +223,7 @@ class ActiveSession:
         return "idle"
 
 
-class Daemon:
+class Daemon(StationView):
     """``async with Daemon(settings, db, token=...) as daemon: ...`` (or ``start``/``stop``)."""
 
     def __init__(
@@ -294,43 +396,7 @@ class Daemon:
                 None,
             )
 
-    # -- protocols ------------------------------------------------------------------------
-
-    def protocol_names(self) -> list[str]:
-        names = protocol_names()
-        configured = self.settings.session.protocol
-        return names if configured in names else [*names, configured]
-
-    def protocol(self, name: str) -> MeasuringProtocol:
-        if name not in self.protocol_names():
-            raise NotFound(f"no protocol {name!r} (known: {', '.join(self.protocol_names())})")
-        try:
-            return load_protocol(name)
-        except MocapbenchError as exc:
-            raise ApiError(str(exc), 422) from None
-
     # -- sessions -------------------------------------------------------------------------
-
-    def stored_detail(self, session_id: int) -> dict[str, Any]:
-        """The session as stored (storage.session_detail); reads the database only, so it may
-        run in a worker thread."""
-        try:
-            return self.db.session_detail(session_id)
-        except StorageError as exc:
-            if str(exc) == f"no session {session_id}":
-                raise NotFound(str(exc)) from None
-            raise Unavailable(f"database: {exc}") from None
-
-    def with_live(self, detail: dict[str, Any]) -> dict[str, Any]:
-        """``active`` and ``live`` (the engine's progress while it runs); on the loop."""
-        active = self.active
-        mine = active is not None and active.id == detail["id"] and not active.finished
-        live = None
-        if mine and active is not None and active.engine is not None:
-            live = active.engine.progress()
-        detail["active"] = mine
-        detail["live"] = live
-        return detail
 
     def session_detail(self, session_id: int) -> dict[str, Any]:
         return self.with_live(self.stored_detail(session_id))
@@ -342,9 +408,9 @@ class Daemon:
             raise Conflict(f"session {session_id} is not active (state {detail['state']})")
         return active
 
-    def create_session(
+    async def create_session(
         self, subject: str, operator: str, system: str | None, protocol: str | None
-    ) -> ActiveSession:
+    ) -> SessionHandle:
         if self.shutting_down:
             raise Unavailable(f"the daemon is stopping ({self.shutting_down})")
         active = self.active
@@ -371,9 +437,9 @@ class Daemon:
         self.bus.publish("session", {"id": session_id, "state": "idle", "event": "created"},
                          session_id)  # fmt: skip
         logger.info("session %d created (%s, subject %s)", session_id, request.system.name, subject)
-        return self.active
+        return _ref(self.active)
 
-    async def start_session(self, session_id: int) -> ActiveSession:
+    async def start_session(self, session_id: int) -> SessionHandle:
         active = self._require_active(session_id)
         if active.started:
             raise Conflict(f"session {session_id} is already started ({active.state})")
@@ -387,7 +453,7 @@ class Daemon:
         await asyncio.sleep(0)  # the runner opens its recording and enters CHECKING
         self.bus.publish("session", {"id": session_id, "state": active.state, "event": "started"},
                          session_id)  # fmt: skip
-        return active
+        return _ref(active)
 
     async def _run(self, active: ActiveSession) -> None:
         assert active.runner is not None
@@ -465,13 +531,13 @@ class Daemon:
         if active.engine is not None:
             active.engine.abort(reason)
 
-    def abort_session(self, session_id: int, reason: str) -> ActiveSession:
+    async def abort_session(self, session_id: int, reason: str) -> SessionHandle:
         active = self._require_active(session_id)
         if active.started:
             self._abort_running(active, reason)
         else:
             self._abort_pending(active, reason)
-        return active
+        return _ref(active)
 
     def _engine(self, session_id: int) -> SessionEngine:
         active = self._require_active(session_id)
@@ -479,20 +545,51 @@ class Daemon:
             raise Conflict(f"session {session_id} is {active.state}: not started yet")
         return active.engine
 
-    def confirm_session(self, session_id: int) -> ActiveSession:
+    async def confirm_session(self, session_id: int) -> SessionHandle:
         return self._act(session_id, lambda e: e.confirm())
 
-    def pause_session(self, session_id: int) -> ActiveSession:
+    async def pause_session(self, session_id: int) -> SessionHandle:
         return self._act(session_id, lambda e: e.pause())
 
-    def resume_session(self, session_id: int) -> ActiveSession:
+    async def resume_session(self, session_id: int) -> SessionHandle:
         return self._act(session_id, lambda e: e.resume())
 
-    def _act(self, session_id: int, action: Callable[[SessionEngine], None]) -> ActiveSession:
+    def _act(self, session_id: int, action: Callable[[SessionEngine], None]) -> SessionHandle:
         engine = self._engine(session_id)
         try:
             action(engine)
         except TransitionRefused as exc:
             raise Conflict(str(exc)) from None
         assert self.active is not None
-        return self.active
+        return _ref(self.active)
+
+    # -- the live view ----------------------------------------------------------------------
+
+    def active_id(self) -> int | None:
+        return self._session_id()
+
+    def live_progress(self, session_id: int) -> dict[str, Any] | None:
+        active = self.active
+        if active is None or active.id != session_id or active.finished or not active.engine:
+            return None
+        return active.engine.progress()
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live view in one plain-JSON document (what the HTTP process of ``serve`` reads)."""
+        active = self.active
+        current = None if active is None or active.finished else active
+        return dict(
+            jsonable(
+                {
+                    "active": None if current is None else _ref(current).__dict__,
+                    "live": None if current is None else self.live_progress(current.id),
+                    "sources": self.sources(),
+                    "treadmill": self.treadmill_status(),
+                    "shutting_down": self.shutting_down,
+                }
+            )
+        )
+
+
+def _ref(active: ActiveSession) -> SessionHandle:
+    return SessionHandle(active.id, active.state)

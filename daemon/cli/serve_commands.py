@@ -1,19 +1,25 @@
 """``mocapbench serve``: the long-running daemon (the station, its sessions and the HTTP API).
 
-One asyncio process: uvicorn serving the FastAPI app of daemon/api/, the configured source
-kept open, the treadmill connected (never started on connect). SIGTERM or Ctrl-C aborts an
-active session (belt ``stop(success=False)``), waits until its recordings are closed and its
-state is in the database, then exits.
+Two processes. This one, the station, keeps the configured source open and the treadmill
+connected (never started on connect), and runs the sessions; its child serves the FastAPI app
+of daemon/api/ with uvicorn (daemon/api/worker.py), linked to it over loopback ZeroMQ
+(daemon/api/station_link.py), so HTTP load cannot slow a session down. SIGTERM or Ctrl-C
+aborts an active session at once (belt ``stop(success=False)``), stops the HTTP process, waits
+until the session's recordings are closed and its state is in the database, then exits 0.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import logging
+import os
+import secrets
 import signal
+import sys
 from pathlib import Path
-from types import FrameType
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import typer
 
@@ -21,12 +27,11 @@ from mocapbench.daemon.cli import app, err_console
 from mocapbench.daemon.cli.session_commands import ConfigOpt, _settings, open_database
 from mocapbench.motion import MocapbenchError
 
-if TYPE_CHECKING:
-    from mocapbench.daemon.api import Daemon
-
 logger = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8765
+#: the HTTP process yields the CPU to the station process (the session's timing comes first)
+API_NICE = 5
 
 
 @app.command()
@@ -93,58 +98,116 @@ def _announce(path: Path, token: str) -> None:
 
 
 async def _serve(settings: Any, db: Any, token: str, host: str, port: int, lease_s: float) -> None:
-    import uvicorn
+    from mocapbench.daemon.api import Daemon
+    from mocapbench.daemon.api.station_link import StationServer
 
-    from mocapbench.daemon.api import Daemon, create_app
-
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
     daemon = Daemon(settings, db, token=token, lease_s=lease_s)
-    config = uvicorn.Config(
-        create_app(daemon),
-        host=host,
-        port=port,
-        log_level=settings.log_level.lower(),
-        timeout_graceful_shutdown=3,
-        ws="websockets",
-        lifespan="on",
-    )
-    server = DaemonServer(config, daemon, asyncio.get_running_loop())
-    await server.serve()
-    if server.lifespan_failed:
-        raise MocapbenchError("the daemon did not start (see the log above)")
+
+    def on_signal(sig: signal.Signals) -> None:
+        if stop.is_set() and sig == signal.SIGINT:
+            logger.warning("second Ctrl-C: exiting now (the belt was stopped already)")
+            raise SystemExit(1)
+        stop.set()
+        daemon.begin_shutdown(f"daemon stopped ({sig.name})")  # the belt stops at once
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError):  # Windows: Ctrl-C as KeyboardInterrupt
+            loop.add_signal_handler(sig, on_signal, sig)
+    await daemon.start()
+    link = StationServer(daemon, secrets.token_urlsafe(32))
+    await link.start()
+    api = ApiProcess(settings, token, host, port, lease_s, link)
+    try:
+        await api.run_until(stop)
+    finally:
+        daemon.begin_shutdown()
+        await api.stop()
+        await daemon.stop()  # waits for the session's recordings and database rows
+        await link.stop()
 
 
-class DaemonServer:
-    """uvicorn's server, whose exit signal first aborts the active session.
+class ApiProcess:
+    """The HTTP process (daemon/api/worker.py), restarted when it dies while the station runs.
 
-    The first SIGTERM/SIGINT aborts the session at once (the belt stops), closes the event
-    streams, then lets uvicorn shut down (the app's lifespan waits for the session's
-    recordings and database rows). The process exits 0 after a clean shutdown.
+    A session does not depend on it: the station process aborts nothing when the API goes away
+    (the operator's Stop is back within a second, the device watchdog and e-stop stay armed).
     """
 
-    def __init__(self, config: Any, daemon: Daemon, loop: asyncio.AbstractEventLoop) -> None:
-        import uvicorn
+    RESTART_S = 1.0
 
-        outer = self
+    def __init__(
+        self, settings: Any, token: str, host: str, port: int, lease_s: float, link: Any
+    ) -> None:
+        self.config = {
+            "settings": settings.model_dump(mode="json"),
+            "token": token,
+            "host": host,
+            "port": port,
+            "lease_s": lease_s,
+            "commands": link.commands_endpoint,
+            "events": link.events_endpoint,
+            "secret": link.secret,
+            "parent": os.getpid(),
+            "log_level": settings.log_level,
+            "nice": API_NICE,
+        }
+        self.url = f"http://{host}:{port}"
+        self.ready = asyncio.Event()
+        link.on_ready = lambda _args: self.ready.set()
+        self.process: asyncio.subprocess.Process | None = None
 
-        class _Server(uvicorn.Server):
-            def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-                outer.on_signal(sig)
-                if self.should_exit and sig == signal.SIGINT:
-                    self.force_exit = True
-                else:
-                    self.should_exit = True
+    async def _spawn(self) -> asyncio.subprocess.Process:
+        self.ready.clear()
+        process = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "mocapbench.daemon.api.worker", stdin=asyncio.subprocess.PIPE
+        )
+        assert process.stdin is not None
+        process.stdin.write(json.dumps(self.config).encode())
+        await process.stdin.drain()
+        process.stdin.close()
+        self.process = process
+        return process
 
-        self.daemon = daemon
-        self.loop = loop
-        self.server = _Server(config)
+    async def run_until(self, stop: asyncio.Event) -> None:
+        """Serve until ``stop``; an API that never started ends ``serve`` with an error."""
+        started_once = False
+        while not stop.is_set():
+            process = await self._spawn()
+            exited = asyncio.ensure_future(process.wait())
+            ready = asyncio.ensure_future(self.ready.wait())
+            stopping = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({exited, ready, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            if ready.done():
+                if not started_once:
+                    logger.info("mocapbench serve: the API answers at %s", self.url)
+                started_once = True
+                await asyncio.wait({exited, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            for waiter in (ready, stopping):
+                waiter.cancel()
+            if stop.is_set():
+                exited.cancel()
+                return
+            if not started_once:
+                raise MocapbenchError(
+                    f"the HTTP API did not start on {self.url} (see the log above)"
+                )
+            logger.error(
+                "the HTTP API process ended (exit %s) while the station runs: restarting it",
+                process.returncode,
+            )
+            await asyncio.sleep(self.RESTART_S)
 
-    @property
-    def lifespan_failed(self) -> bool:
-        return bool(self.server.started is False and not self.server.should_exit)
-
-    def on_signal(self, sig: int) -> None:
-        name = signal.Signals(sig).name
-        self.loop.call_soon_threadsafe(self.daemon.begin_shutdown, f"daemon stopped ({name})")
-
-    async def serve(self) -> None:
-        await self.server.serve()
+    async def stop(self) -> None:
+        process = self.process
+        if process is None or process.returncode is not None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            process.terminate()
+        try:
+            await asyncio.wait_for(process.wait(), 8.0)
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                process.kill()
+            await process.wait()
