@@ -71,14 +71,16 @@ def _lab(tmp: Path, source: Any, treadmill: Any, system: dict[str, Any]) -> Path
 
 
 @contextlib.asynccontextmanager
-async def _daemon(lab: Path, tmp: Path) -> AsyncIterator[tuple[str, dict[str, str]]]:
+async def _daemon(
+    lab: Path, tmp: Path, *serve_args: str
+) -> AsyncIterator[tuple[str, dict[str, str]]]:
     import httpx
 
     from mocapbench.daemon.emulated import free_port
 
     port = free_port()
     proc = await asyncio.create_subprocess_exec(
-        *CLI, "--config", str(lab), "serve", "--port", str(port),
+        *CLI, "--config", str(lab), "serve", "--port", str(port), *serve_args,
         stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
     )  # fmt: skip
     url = f"http://127.0.0.1:{port}"
@@ -166,7 +168,20 @@ async def _readers(
     return latencies, time.perf_counter() - started
 
 
-async def run(clients: int, period_s: float, idle_s: float) -> dict[str, Any]:
+#: how ``serve`` runs: its default (the API in a process of its own) and the one-process peer
+MODES = {"two processes (default)": (), "one process (--single-process)": ("--single-process",)}
+
+
+async def run(clients: int, period_s: float, idle_s: float) -> dict[str, dict[str, Any]]:
+    return {
+        mode: await run_mode(clients, period_s, idle_s, serve_args)
+        for mode, serve_args in MODES.items()
+    }
+
+
+async def run_mode(
+    clients: int, period_s: float, idle_s: float, serve_args: tuple[str, ...]
+) -> dict[str, Any]:
     from mocapbench.daemon.emulated import PAPER_SYSTEMS
     from mocapbench.daemon.live_demo import station_process
 
@@ -180,7 +195,7 @@ async def run(clients: int, period_s: float, idle_s: float) -> dict[str, Any]:
         ):
             system = PAPER_SYSTEMS["optitrack"].system.model_dump(mode="json")
             lab = _lab(tmp, source, treadmill, system)
-            async with _daemon(lab, tmp) as (url, auth):
+            async with _daemon(lab, tmp, *serve_args) as (url, auth):
                 first, baseline, state = await _session(url, auth)
                 out["baseline"] = (baseline, state)
                 stop = asyncio.Event()
@@ -211,30 +226,32 @@ def main(argv: list[str]) -> None:
         "--period-s", type=float, default=0.5, help="each reader's poll period (0: no pause)"
     )
     args = parser.parse_args(argv)
-    result = asyncio.run(run(args.clients, args.period_s, args.idle_s))
+    results = asyncio.run(run(args.clients, args.period_s, args.idle_s))
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}\n")
     every = f"every {args.period_s:g} s" if args.period_s > 0 else "back to back"
     print(f"| GET /api/v1/sessions/{{id}}, {args.clients} readers {every} | requests | req/s "
           "| p50 (ms) | p99 (ms) |")  # fmt: skip
     print("|---|---|---|---|---|")
-    rows = {}
-    for label, key in (("no session running", "idle"), ("a session running", "busy")):
-        latencies, seconds = result[key]
-        rows[key] = (_pct(latencies, 0.5), _pct(latencies, 0.99))
-        print(
-            f"| {label} | {len(latencies)} | {len(latencies) / seconds:.0f} "
-            f"| {rows[key][0]:.1f} | {rows[key][1]:.1f} |"
-        )
-    idle, busy = rows["idle"], rows["busy"]
-    print(f"| ratio (session / none) | | | {busy[0] / idle[0]:.2f} | {busy[1] / idle[1]:.2f} |")
+    for mode, result in results.items():
+        for label, key in (("no session running", "idle"), ("a session running", "busy")):
+            latencies, seconds = result[key]
+            print(
+                f"| {mode}, {label} | {len(latencies)} | {len(latencies) / seconds:.0f} "
+                f"| {_pct(latencies, 0.5):.1f} | {_pct(latencies, 0.99):.1f} |"
+            )
     print("\n| session | end state | steps | extra step delay p50 / p95 / max (ms wall) |")
     print("|---|---|---|---|")
-    for label, key in (("no API load", "baseline"), (f"{args.clients} readers", "loaded")):
-        delays, state = result[key]
-        print(
-            f"| {label} | {state} | {len(delays)} | {_pct(delays, 0.5):.1f} / "
-            f"{_pct(delays, 0.95):.1f} / {max(delays) if delays else float('nan'):.1f} |"
-        )
+    worst: dict[str, float] = {}
+    for mode, result in results.items():
+        for label, key in (("no API load", "baseline"), (f"{args.clients} readers", "loaded")):
+            delays, state = result[key]
+            print(
+                f"| {mode}, {label} | {state} | {len(delays)} | {_pct(delays, 0.5):.1f} / "
+                f"{_pct(delays, 0.95):.1f} / {max(delays) if delays else float('nan'):.1f} |"
+            )
+        worst[mode] = _pct(result["loaded"][0], 0.95)
+    two, one = worst.values()
+    print(f"\nloaded session, extra step delay p95: one process / two processes = {one / two:.1f}")
 
 
 if __name__ == "__main__":

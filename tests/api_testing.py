@@ -134,6 +134,11 @@ class DaemonProcess:
     def auth(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"}
 
+    def children(self) -> list[int]:
+        """The pids of serve's child processes (its HTTP process), from Linux's /proc."""
+        path = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
+        return [int(pid) for pid in path.read_text().split()] if path.exists() else []
+
     def stderr(self) -> str:
         return self.log.read_text(encoding="utf-8", errors="replace")
 

@@ -64,6 +64,14 @@ class Unavailable(ApiError):
     status = 503
 
 
+def api_error(message: str, status: int) -> ApiError:
+    """The ApiError subclass of ``status`` (an error that crossed a process boundary)."""
+    for kind in (NotFound, Conflict, Unavailable):
+        if kind.status == status:
+            return kind(message)
+    return ApiError(message, status)
+
+
 @dataclass(frozen=True)
 class SessionHandle:
     """A session and its state, as an action answers."""

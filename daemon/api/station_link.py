@@ -41,7 +41,7 @@ from ..settings import Settings
 from ..storage import Database
 from .events import EventBus
 from .security import ControlLease
-from .state import ApiError, Daemon, SessionHandle, StationView, Unavailable
+from .state import ApiError, Daemon, SessionHandle, StationView, Unavailable, api_error
 
 logger = logging.getLogger(__name__)
 
@@ -189,6 +189,7 @@ class RemoteStation(StationView):
         secret: str,
         lease_s: float = 10.0,
         call_timeout_s: float = CALL_TIMEOUT_S,
+        stale_s: float = STALE_S,
     ) -> None:
         self.settings = settings
         self.db = database
@@ -200,6 +201,7 @@ class RemoteStation(StationView):
         self._events_endpoint = events_endpoint
         self._secret = secret
         self._call_timeout_s = call_timeout_s
+        self._stale_s = stale_s
         self._context = zmq.asyncio.Context()
         self._dealer: zmq.asyncio.Socket | None = None
         self._sub: zmq.asyncio.Socket | None = None
@@ -208,6 +210,7 @@ class RemoteStation(StationView):
         self._tasks: list[asyncio.Task[None]] = []
         self._snapshot: dict[str, Any] = {}
         self._snapshot_at = 0.0
+        self._live_joined = asyncio.Event()
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -226,6 +229,10 @@ class RemoteStation(StationView):
             asyncio.create_task(self._receive_live(), name="station-live"),
         ]
         await self._call("snapshot")  # the secret is right and the station answers
+        try:  # and the live stream flows: no event of the station is lost from now on
+            await asyncio.wait_for(self._live_joined.wait(), self._call_timeout_s)
+        except TimeoutError:
+            raise Unavailable("no live messages from the station process") from None
 
     async def stop(self, reason: str = "daemon shutting down") -> None:
         self.bus.close()
@@ -260,7 +267,7 @@ class RemoteStation(StationView):
             self._pending.pop(request_id, None)
         self._take_snapshot(reply.get("snapshot"))
         if not reply.get("ok"):
-            raise ApiError(str(reply.get("error", "station error")), int(reply.get("status", 500)))
+            raise api_error(str(reply.get("error", "station error")), int(reply.get("status", 500)))
         return reply.get("result")
 
     async def _action(self, method: str, **args: Any) -> SessionHandle:
@@ -293,7 +300,7 @@ class RemoteStation(StationView):
 
     def ensure_alive(self) -> None:
         age = time.monotonic() - self._snapshot_at
-        if age > STALE_S:
+        if age > self._stale_s:
             raise Unavailable(f"the station process has not answered for {age:.1f} s")
 
     def active_id(self) -> int | None:
@@ -329,6 +336,7 @@ class RemoteStation(StationView):
             except (IndexError, ValueError):
                 logger.warning("station link: a malformed live message skipped")
                 continue
+            self._live_joined.set()
             if topic == EVENT:
                 self.bus.deliver(document)
             elif topic == SNAPSHOT:

@@ -19,13 +19,17 @@ import secrets
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from types import FrameType
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from mocapbench.daemon.cli import app, err_console
 from mocapbench.daemon.cli.session_commands import ConfigOpt, _settings, open_database
 from mocapbench.motion import MocapbenchError
+
+if TYPE_CHECKING:
+    from mocapbench.daemon.api import Daemon
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +58,14 @@ def serve(
     create_token: Annotated[
         bool,
         typer.Option("--create-token", help="Only create the API token file (if missing), exit."),
+    ] = False,
+    single_process: Annotated[
+        bool,
+        typer.Option(
+            "--single-process",
+            help="Serve the API from the station's own process (debugging; HTTP load then "
+            "slows sessions down, see docs/benchmarks.md).",
+        ),
     ] = False,
 ) -> None:
     """Run the station daemon: sessions, live events and results over HTTP (/api/v1)."""
@@ -85,7 +97,8 @@ def serve(
         token = read_token(path)  # never generated for a remote bind: refuse without one
     db = open_database(settings)
     try:
-        asyncio.run(_serve(settings, db, token, host, port, lease_s))
+        serve_with = _serve_single_process if single_process else _serve
+        asyncio.run(serve_with(settings, db, token, host, port, lease_s))
     finally:
         db.close()
 
@@ -211,3 +224,64 @@ class ApiProcess:
             with contextlib.suppress(ProcessLookupError):
                 process.kill()
             await process.wait()
+
+
+async def _serve_single_process(
+    settings: Any, db: Any, token: str, host: str, port: int, lease_s: float
+) -> None:
+    """The API and the station in one process and one loop (``--single-process``)."""
+    import uvicorn
+
+    from mocapbench.daemon.api import Daemon, create_app
+
+    daemon = Daemon(settings, db, token=token, lease_s=lease_s)
+    config = uvicorn.Config(
+        create_app(daemon),
+        host=host,
+        port=port,
+        log_level=settings.log_level.lower(),
+        timeout_graceful_shutdown=3,
+        ws="websockets",
+        lifespan="on",
+    )
+    server = DaemonServer(config, daemon, asyncio.get_running_loop())
+    await server.serve()
+    if server.lifespan_failed:
+        raise MocapbenchError("the daemon did not start (see the log above)")
+
+
+class DaemonServer:
+    """uvicorn's server, whose exit signal first aborts the active session.
+
+    The first SIGTERM/SIGINT aborts the session at once (the belt stops), closes the event
+    streams, then lets uvicorn shut down (the app's lifespan waits for the session's
+    recordings and database rows). The process exits 0 after a clean shutdown.
+    """
+
+    def __init__(self, config: Any, daemon: Daemon, loop: asyncio.AbstractEventLoop) -> None:
+        import uvicorn
+
+        outer = self
+
+        class _Server(uvicorn.Server):
+            def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+                outer.on_signal(sig)
+                if self.should_exit and sig == signal.SIGINT:
+                    self.force_exit = True
+                else:
+                    self.should_exit = True
+
+        self.daemon = daemon
+        self.loop = loop
+        self.server = _Server(config)
+
+    @property
+    def lifespan_failed(self) -> bool:
+        return bool(self.server.started is False and not self.server.should_exit)
+
+    def on_signal(self, sig: int) -> None:
+        name = signal.Signals(sig).name
+        self.loop.call_soon_threadsafe(self.daemon.begin_shutdown, f"daemon stopped ({name})")
+
+    async def serve(self) -> None:
+        await self.server.serve()

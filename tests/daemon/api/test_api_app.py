@@ -1,7 +1,11 @@
 """The API in process (starlette's TestClient runs the app's lifespan, so the daemon starts
 and stops as under ``mocapbench serve``): open reads, the token on every mutating endpoint,
 the control lease, validation, one active session. The source points at a port nobody
-serves (the hub keeps retrying, as with a mocap PC that is off); the treadmill is ``sim``."""
+serves (the hub keeps retrying, as with a mocap PC that is off); the treadmill is ``sim``.
+
+Every test runs twice: over the Daemon itself, and as ``mocapbench serve`` splits it — the
+Daemon and its StationServer on a loop of their own (a thread in place of the station
+process), the app over a RemoteStation reaching it through the real loopback ZeroMQ link."""
 
 from __future__ import annotations
 
@@ -11,8 +15,10 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from link_testing import LinkedStation
 
 from mocapbench.daemon.api import Daemon, create_app
+from mocapbench.daemon.api.state import StationView
 from mocapbench.daemon.emulated import free_port
 from mocapbench.daemon.settings import (
     Settings,
@@ -49,18 +55,27 @@ def station_settings(tmp_path: Path) -> Settings:
     )
 
 
-@pytest.fixture
-def daemon(tmp_path: Path) -> Iterator[Daemon]:
+@pytest.fixture(params=["one process", "linked"])
+def station(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[StationView]:
+    """What the app runs over: the Daemon, or a RemoteStation linked to one."""
     settings = station_settings(tmp_path)
     db = Database.from_url(settings.storage.url)
     db.upgrade()
-    yield Daemon(settings, db, token=TOKEN, lease_s=30.0, source_retry_s=0.2)
+    daemon = Daemon(settings, db, token=TOKEN, lease_s=30.0, source_retry_s=0.2)
+    if request.param == "one process":
+        yield daemon
+    else:
+        linked = LinkedStation(daemon)
+        remote = linked.start()
+        yield remote
+        linked.stop()
+        remote.db.close()
     db.close()
 
 
 @pytest.fixture
-def client(daemon: Daemon) -> Iterator[TestClient]:
-    with TestClient(create_app(daemon)) as test_client:
+def client(station: StationView) -> Iterator[TestClient]:
+    with TestClient(create_app(station)) as test_client:
         yield test_client
 
 
@@ -103,8 +118,8 @@ def test_every_mutating_endpoint_needs_the_token(
     assert basic.status_code == 401
 
 
-def test_one_controlling_client_and_its_lease(client: TestClient, daemon: Daemon) -> None:
-    daemon.control.duration_s = 0.5  # lapses quickly here
+def test_one_controlling_client_and_its_lease(client: TestClient, station: StationView) -> None:
+    station.control.duration_s = 0.5  # lapses quickly here
     first = take_control(client, "first")
     refused = client.post("/api/v1/control", json={"client": "second"}, headers=AUTH)
     assert refused.status_code == 409 and "'first'" in refused.json()["detail"]
@@ -119,7 +134,7 @@ def test_one_controlling_client_and_its_lease(client: TestClient, daemon: Daemon
     renewed = client.post("/api/v1/control/renew", headers=first)
     assert renewed.status_code == 200 and renewed.json()["client"] == "first"
     # a lease that is not renewed lapses; then another client can take control
-    time.sleep(daemon.control.duration_s + 0.3)
+    time.sleep(station.control.duration_s + 0.3)
     second = take_control(client, "second")
     assert client.post("/api/v1/control/renew", headers=first).status_code == 409
     assert client.delete("/api/v1/control", headers=second).status_code == 204
@@ -181,7 +196,7 @@ def test_one_active_session_at_a_time(client: TestClient) -> None:
 
 
 def test_a_session_without_a_stream_fails_its_checks_and_the_belt_never_starts(
-    client: TestClient, daemon: Daemon
+    client: TestClient,
 ) -> None:
     lease = take_control(client)
     created = client.post("/api/v1/sessions", json={"subject": "S", "operator": "o"}, headers=lease)
