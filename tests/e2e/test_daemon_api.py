@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import threading
 import time
@@ -316,3 +317,58 @@ def test_two_clients_racing_for_control(tmp_path: Path) -> None:
         assert http.post("/api/v1/control/renew", headers=lease).status_code == 409
         abort = http.post(f"/api/v1/sessions/{session}/abort", headers=daemon.auth)
         assert abort.status_code == 200 and abort.json()["state"] == "aborted"
+
+
+# -- the two processes of serve ----------------------------------------------------------------
+
+
+def _gone(pid: int) -> bool:
+    """The process ended (a zombie not yet reaped counts as ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] == "Z"
+
+
+def test_the_http_process_can_die_and_the_session_goes_on(tmp_path: Path) -> None:
+    with station_daemon(tmp_path) as (station, daemon):
+        (http_process,) = daemon.children()
+        command = Path(f"/proc/{http_process}/cmdline").read_bytes().split(b"\0")
+        assert b"mocapbench.daemon.api.worker" in command
+        operator = Operator(daemon)
+        session = operator.create_and_start()
+        operator.run_to_recording(session)
+        os.kill(http_process, signal.SIGKILL)
+        wait_for(lambda: _gone(http_process), 10, "the HTTP process to end")
+        # the station restarts its HTTP process; the session never noticed
+        wait_for(lambda: daemon.children() and daemon.children() != [http_process], 30,
+                 "a new HTTP process")  # fmt: skip
+        wait_for(lambda: _health(daemon) == session, 60, "the API to answer again")
+        assert belt_status(station.treadmill).state.value == "running"
+        operator = Operator(daemon, "after the restart")  # leases lived in the old process
+        detail = operator.wait_state(session, {"done", "aborted"}, SESSION_TIMEOUT_S)
+        log = daemon.stderr()
+    assert detail["state"] == "done", (detail["journal"][-1], log[-3000:])
+    assert "aborted" not in [j["target"] for j in detail["journal"]]
+    assert "the HTTP API process ended (exit -9) while the station runs: restarting it" in log
+
+
+def test_the_http_process_ends_with_the_station(tmp_path: Path) -> None:
+    lab = lab_profile(tmp_path, None)
+    with daemon_process(lab, tmp_path) as daemon:
+        (http_process,) = daemon.children()
+        daemon.proc.kill()
+        daemon.proc.wait(10)
+        # an orphaned HTTP process would hold the port and answer for a station that is gone
+        wait_for(lambda: _gone(http_process), 10, "the orphaned HTTP process to end")
+        assert _health(daemon) is False
+
+
+def _health(daemon: DaemonProcess) -> int | bool | None:
+    """The active session's id from /health (None: no session); False: no answer."""
+    try:
+        response = httpx.get(daemon.url + "/api/v1/health", timeout=2.0)
+    except httpx.HTTPError:
+        return False
+    return response.json()["session"] if response.status_code == 200 else False
