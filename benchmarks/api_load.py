@@ -60,6 +60,8 @@ def _lab(tmp: Path, source: Any, treadmill: Any, system: dict[str, Any]) -> Path
         f"driver = {toml(treadmill.driver)}",
         f"profile = {toml(treadmill.profile)}",
         f"connection = {toml(treadmill.connection)}",
+        "[bus]",
+        'serve_publish = ""',  # the frame bus is measured on its own (zmq_latency)
         "[session]",
         'protocol = "short"',
         f"time_scale = {TIME_SCALE}",
@@ -145,12 +147,13 @@ async def _session(
 
 async def _readers(
     url: str, path: str, clients: int, period_s: float, stop: asyncio.Event, min_s: float = 0.0
-) -> tuple[list[float], float]:
+) -> tuple[list[float], float, list[str]]:
     """``clients`` concurrent readers of ``path``, each one request per ``period_s`` (0: back to
-    back), until ``stop``; (latencies in ms, seconds)."""
+    back), until ``stop``; (latencies in ms of the answered requests, seconds, failures)."""
     import httpx
 
     latencies: list[float] = []
+    failures: list[str] = []
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     started = time.perf_counter()
 
@@ -159,24 +162,45 @@ async def _readers(
         async def reader() -> None:
             while not stop.is_set() or time.perf_counter() - started < min_s:
                 t0 = time.perf_counter()
-                response = await http.get(path)
-                latencies.append(1000.0 * (time.perf_counter() - t0))
-                response.raise_for_status()
+                try:
+                    response = await http.get(path)
+                    response.raise_for_status()
+                except httpx.HTTPError as exc:  # counted, not fatal: what a client would see
+                    failures.append(type(exc).__name__)
+                else:
+                    latencies.append(1000.0 * (time.perf_counter() - t0))
                 await asyncio.sleep(max(0.0, period_s - (time.perf_counter() - t0)))
 
         await asyncio.gather(*(reader() for _ in range(clients)))
-    return latencies, time.perf_counter() - started
+    return latencies, time.perf_counter() - started, failures
 
 
 #: how ``serve`` runs: its default (the API in a process of its own) and the one-process peer
 MODES = {"two processes (default)": (), "one process (--single-process)": ("--single-process",)}
 
 
-async def run(clients: int, period_s: float, idle_s: float) -> dict[str, dict[str, Any]]:
-    return {
-        mode: await run_mode(clients, period_s, idle_s, serve_args)
-        for mode, serve_args in MODES.items()
-    }
+async def run(clients: int, period_s: float, idle_s: float, busy: int) -> dict[str, dict[str, Any]]:
+    async with _busy(busy):
+        return {
+            mode: await run_mode(clients, period_s, idle_s, serve_args)
+            for mode, serve_args in MODES.items()
+        }
+
+
+@contextlib.asynccontextmanager
+async def _busy(count: int) -> AsyncIterator[None]:
+    """``count`` CPU-bound processes for the whole run: a station PC that also runs other
+    work (the vendor's software, say), as the shared machine of these measurements often is."""
+    hogs = [
+        await asyncio.create_subprocess_exec(sys.executable, "-c", "while True: pass")
+        for _ in range(count)
+    ]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            await hog.wait()
 
 
 async def run_mode(
@@ -225,18 +249,25 @@ def main(argv: list[str]) -> None:
     parser.add_argument(
         "--period-s", type=float, default=0.5, help="each reader's poll period (0: no pause)"
     )
+    parser.add_argument(
+        "--busy", type=int, default=0, help="CPU-bound processes running beside (other work)"
+    )
     args = parser.parse_args(argv)
-    results = asyncio.run(run(args.clients, args.period_s, args.idle_s))
-    print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}\n")
+    results = asyncio.run(run(args.clients, args.period_s, args.idle_s, args.busy))
+    print(
+        f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+        f"{args.busy} CPU-bound processes beside\n"
+    )
     every = f"every {args.period_s:g} s" if args.period_s > 0 else "back to back"
-    print(f"| GET /api/v1/sessions/{{id}}, {args.clients} readers {every} | requests | req/s "
-          "| p50 (ms) | p99 (ms) |")  # fmt: skip
-    print("|---|---|---|---|---|")
+    print(f"| GET /api/v1/sessions/{{id}}, {args.clients} readers {every} | answered | failed "
+          "| req/s | p50 (ms) | p99 (ms) |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for mode, result in results.items():
         for label, key in (("no session running", "idle"), ("a session running", "busy")):
-            latencies, seconds = result[key]
+            latencies, seconds, failures = result[key]
             print(
-                f"| {mode}, {label} | {len(latencies)} | {len(latencies) / seconds:.0f} "
+                f"| {mode}, {label} | {len(latencies)} | {len(failures)} "
+                f"| {len(latencies) / seconds:.0f} "
                 f"| {_pct(latencies, 0.5):.1f} | {_pct(latencies, 0.99):.1f} |"
             )
     print("\n| session | end state | steps | extra step delay p50 / p95 / max (ms wall) |")

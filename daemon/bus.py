@@ -182,7 +182,7 @@ class FramePublisher:
         if hwm < 1:
             raise BusError(f"hwm must be at least 1, got {hwm}")
         # A PUB send never blocks, so a synchronous socket (on the caller's context when one is
-        # given, for inproc) sends at once; the methods are async for the callers' uniformity.
+        # given, for inproc) sends at once: ``send_*`` from any callback, ``publish_*`` awaited.
         ctx: zmq.Context[zmq.Socket[bytes]] = (
             zmq.Context.shadow(context.underlying) if context else zmq.Context.instance()
         )
@@ -207,7 +207,7 @@ class FramePublisher:
 
     # -- publishing ------------------------------------------------------------------------
 
-    async def publish_skeleton(
+    def send_skeleton(
         self,
         source: str,
         skeleton: Skeleton,
@@ -241,7 +241,7 @@ class FramePublisher:
             state.header_tail = tail
         self._send_skeleton(state)
 
-    async def publish_frame(self, source: str, frame: Frame) -> None:
+    def send_frame(self, source: str, frame: Frame) -> None:
         """One Frame on ``frames.<source>`` with the next sequence number of that source."""
         state = self._sources.get(source)
         if state is None:
@@ -290,7 +290,7 @@ class FramePublisher:
             raise BusError(f"cannot send on {self.endpoint}: {exc.strerror}") from None
         self.frames_sent[source] = self.frames_sent.get(source, 0) + 1
 
-    async def publish_status(self, source: str, status: dict[str, Any]) -> None:
+    def send_status(self, source: str, status: dict[str, Any]) -> None:
         """A status document (e.g. stream health) on ``status.<source>``."""
         check_source_name(source)
         self._serve_new_subscribers()
@@ -307,7 +307,7 @@ class FramePublisher:
         }
         self._send([topic(STATUS_PREFIX, source), _dumps(document)])
 
-    async def publish_event(self, event: dict[str, Any]) -> None:
+    def send_event(self, event: dict[str, Any]) -> None:
         """An event document (session transitions, ``source_ended``, ...) on ``events``."""
         self._serve_new_subscribers()
         document = {
@@ -318,6 +318,27 @@ class FramePublisher:
             "event": event,
         }
         self._send([EVENTS_TOPIC, _dumps(document)])
+
+    # the coroutine forms (a PUB send never waits; these are for callers that await)
+
+    async def publish_skeleton(
+        self,
+        source: str,
+        skeleton: Skeleton,
+        *,
+        rate_hz: float | None = None,
+        info: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.send_skeleton(source, skeleton, rate_hz=rate_hz, info=info)
+
+    async def publish_frame(self, source: str, frame: Frame) -> None:
+        self.send_frame(source, frame)
+
+    async def publish_status(self, source: str, status: dict[str, Any]) -> None:
+        self.send_status(source, status)
+
+    async def publish_event(self, event: dict[str, Any]) -> None:
+        self.send_event(event)
 
     def skip_sequence_numbers(self, source: str, count: int) -> None:
         """Test-only: consume ``count`` sequence numbers unsent, as if lost on the bus."""

@@ -88,6 +88,7 @@ class BusSettings(BaseModel):
     """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md)."""
 
     publish: str = "tcp://0.0.0.0:5556"
+    serve_publish: str = "tcp://127.0.0.1:5557"  # "" = serve publishes nothing
     hwm: int = Field(default=1000, ge=1)
     status_every_s: float = Field(default=1.0, gt=0)
     silence_s: float = Field(default=2.0, gt=0)

@@ -108,6 +108,8 @@ def lab_profile(
         f"driver = {_toml(treadmill['driver'])}",
         *([f"profile = {_toml(treadmill['profile'])}"] if treadmill.get("profile") else []),
         f"connection = {_toml(treadmill.get('connection', {}))}",
+        "[bus]",  # serve republishes its stream here (a free port: tests run side by side)
+        f"serve_publish = {_toml(f'tcp://127.0.0.1:{free_port()}')}",
         "[session]",
         'protocol = "short"',
         f"time_scale = {TIME_SCALE}",

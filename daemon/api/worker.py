@@ -75,6 +75,9 @@ async def serve(config: dict[str, Any]) -> None:
             port=int(config["port"]),
             log_level=settings.log_level.lower(),
             timeout_graceful_shutdown=3,
+            # the process runs at a lower priority: a keep-alive timer that fires while it
+            # waits for the CPU would close a connection a client is about to reuse
+            timeout_keep_alive=30,
             ws="websockets",
             lifespan="on",
         )

@@ -18,6 +18,7 @@ import os
 import secrets
 import signal
 import sys
+from collections.abc import AsyncIterator
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Annotated, Any
@@ -59,6 +60,14 @@ def serve(
         bool,
         typer.Option("--create-token", help="Only create the API token file (if missing), exit."),
     ] = False,
+    publish: Annotated[
+        str | None,
+        typer.Option(
+            "--publish",
+            help="ZeroMQ endpoint for the station's frames and events (default: "
+            "bus.serve_publish, loopback; 'off' publishes nothing).",
+        ),
+    ] = None,
     single_process: Annotated[
         bool,
         typer.Option(
@@ -72,6 +81,11 @@ def serve(
     from mocapbench.daemon.api.security import ensure_token, is_loopback, read_token, token_path
 
     settings = _settings(config)
+    if publish is not None:
+        endpoint = "" if publish.lower() in ("", "off") else publish
+        settings = settings.model_copy(
+            update={"bus": settings.bus.model_copy(update={"serve_publish": endpoint})}
+        )
     path = token_path(settings.data_dir)
     if create_token:
         _, created = ensure_token(path)
@@ -133,12 +147,32 @@ async def _serve(settings: Any, db: Any, token: str, host: str, port: int, lease
     await link.start()
     api = ApiProcess(settings, token, host, port, lease_s, link)
     try:
-        await api.run_until(stop)
+        async with republishing(daemon):
+            await api.run_until(stop)
     finally:
         daemon.begin_shutdown()
         await api.stop()
         await daemon.stop()  # waits for the session's recordings and database rows
         await link.stop()
+
+
+@contextlib.asynccontextmanager
+async def republishing(daemon: Daemon) -> AsyncIterator[None]:
+    """The station's frames and events on the ZeroMQ bus while serving (bus.serve_publish)."""
+    from mocapbench.daemon.api.republish import StationRepublisher
+    from mocapbench.daemon.bus import FramePublisher
+
+    bus = daemon.settings.bus
+    if not bus.serve_publish:
+        yield
+        return
+    publisher = FramePublisher(bus.serve_publish, hwm=bus.hwm)
+    republisher = StationRepublisher(daemon, publisher, status_every_s=bus.status_every_s)
+    republisher.start()
+    try:
+        yield
+    finally:
+        await republisher.stop()
 
 
 class ApiProcess:
@@ -245,7 +279,8 @@ async def _serve_single_process(
         lifespan="on",
     )
     server = DaemonServer(config, daemon, asyncio.get_running_loop())
-    await server.serve()
+    async with republishing(daemon):
+        await server.serve()
     if server.lifespan_failed:
         raise MocapbenchError("the daemon did not start (see the log above)")
 

@@ -7,12 +7,14 @@ in the database."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
 import signal
 import threading
 import time
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -372,3 +374,56 @@ def _health(daemon: DaemonProcess) -> int | bool | None:
     except httpx.HTTPError:
         return False
     return response.json()["session"] if response.status_code == 200 else False
+
+
+def test_serve_republishes_its_stream_and_the_session_events_on_the_frame_bus(
+    tmp_path: Path,
+) -> None:
+    with station_daemon(tmp_path) as (_, daemon):
+        endpoint = tomllib.loads((tmp_path / "lab.toml").read_text())["bus"]["serve_publish"]
+        operator = Operator(daemon)
+        seen = asyncio.run(_listen_to_the_bus(endpoint, operator.create_and_start))
+    numbers = [f.frame_number for f in seen["frames"]]
+    assert len(numbers) == 200 and numbers == sorted(set(numbers))
+    assert seen["skeleton_joints"] > 10 and seen["dropped"] == 0
+    assert {b"frames", b"skeleton", b"status", b"events"} <= seen["topics"]
+    kinds = [e["event"]["kind"] for e in seen["events"]]
+    assert "session" in kinds and "transition" in kinds  # created and started: idle -> checking
+
+
+async def _listen_to_the_bus(endpoint: str, act: Any) -> dict[str, Any]:
+    """200 frames through our own subscriber (as a second station would read them), then
+    every topic on a raw SUB socket until the session's first transition and a status."""
+    import zmq
+    import zmq.asyncio
+
+    from mocapbench.daemon.bus import ZmqSource
+
+    context = zmq.asyncio.Context()
+    raw = context.socket(zmq.SUB)
+    raw.setsockopt(zmq.SUBSCRIBE, b"")
+    raw.connect(endpoint)
+    seen: dict[str, Any] = {"frames": [], "topics": set(), "events": []}
+    try:
+        async with ZmqSource(endpoint, "natnet", connect_timeout_s=20.0) as source:
+            assert source.skeleton is not None
+            seen["skeleton_joints"] = source.skeleton.n_joints
+            await asyncio.to_thread(act)
+            async for frame in source.frames():
+                seen["frames"].append(frame)
+                if len(seen["frames"]) == 200:
+                    break
+            seen["dropped"] = source.health.snapshot().dropped
+        deadline = time.monotonic() + 30
+        while b"status" not in seen["topics"] or "transition" not in [
+            e["event"]["kind"] for e in seen["events"]
+        ]:
+            assert time.monotonic() < deadline, seen["topics"]
+            topic, body, *_ = await asyncio.wait_for(raw.recv_multipart(), 10)
+            seen["topics"].add(topic.split(b".")[0])
+            if topic == b"events":
+                seen["events"].append(json.loads(body))
+    finally:
+        raw.close(linger=0)
+        context.term()
+    return seen
