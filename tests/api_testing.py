@@ -1,12 +1,14 @@
 """Shared helpers of the daemon/API tests: an emulated station as a process of its own
 (``mocapbench emulate station``), a lab profile that reaches it, ``mocapbench serve`` as a
-subprocess on a free loopback port, and a look at the belt over its own protocol."""
+subprocess on a free loopback port, ``mocapbench adapter`` publishing the station's stream on
+the ZeroMQ bus (a remote mocap PC), and a look at the belt over its own protocol."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -177,6 +179,44 @@ def daemon_process(
         stop_process(proc, 20.0)
 
 
+@dataclass
+class AdapterProcess:
+    endpoint: str  # the bound bus endpoint, tcp://127.0.0.1:PORT
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+    def stderr(self) -> str:
+        return self.log.read_text(encoding="utf-8", errors="replace")
+
+
+@contextlib.contextmanager
+def adapter_process(source: dict[str, Any], tmp_path: Path, *args: str) -> Iterator[AdapterProcess]:
+    """``mocapbench adapter NAME -o KEY=VALUE ... --publish tcp://127.0.0.1:*`` for ``source``
+    (a station's ``[source]`` settings) until it announces its bound endpoint (it does once
+    its source streams)."""
+    options = [f"-o{key}={value}" for key, value in source.get("options", {}).items()]
+    log = tmp_path / f"adapter-{source['name']}-{time.monotonic_ns()}.log"
+    with log.open("wb") as stream:
+        proc = subprocess.Popen(
+            [*CLI, "adapter", source["name"], *options, "--publish", "tcp://127.0.0.1:*", *args],
+            stdout=stream,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "COLUMNS": "200"},  # the announcement on one line
+        )
+    try:
+
+        def announced() -> str | None:
+            if proc.poll() is not None:
+                raise AssertionError(f"adapter ended ({proc.returncode}): {log.read_text()}")
+            found = re.search(r"on (tcp://127\.0\.0\.1:\d+) ", log.read_text(errors="replace"))
+            return found.group(1) if found else None
+
+        endpoint = wait_for(announced, START_TIMEOUT_S, "the adapter to publish")
+        yield AdapterProcess(endpoint, proc, log)
+    finally:
+        stop_process(proc)
+
+
 def belt_status(treadmill: dict[str, Any]) -> Any:
     """The emulated drive's state, read over its own protocol (a driver of our own, read-only:
     it never sends a run command)."""
@@ -206,3 +246,71 @@ def wait_for(predicate: Any, timeout_s: float, what: str, period_s: float = 0.1)
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(period_s)
+
+
+def belt_stopped(treadmill: dict[str, Any]) -> bool:
+    status = belt_status(treadmill)
+    return bool(status.state.value == "stopped" and status.actual_kmh == 0.0)
+
+
+def source_status(daemon: DaemonProcess) -> dict[str, Any]:
+    """The daemon's one source as ``GET /api/v1/sources`` shows it."""
+    return dict(httpx.get(daemon.url + "/api/v1/sources", timeout=10.0).json()[0])
+
+
+def wait_for_stream(daemon: DaemonProcess, timeout_s: float = 30.0) -> dict[str, Any]:
+    """The hub holds the stream before any session: wait until it delivers frames."""
+    return dict(
+        wait_for(
+            lambda: (
+                (s := source_status(daemon))["connected"]
+                and (s["health"] or {}).get("frames")
+                and s
+            ),
+            timeout_s,
+            "the stream",
+        )
+    )
+
+
+class Operator:
+    """The web page's side: holds the lease (renewed on every call) and the token."""
+
+    def __init__(self, daemon: DaemonProcess, name: str = "e2e operator") -> None:
+        self.http = httpx.Client(base_url=daemon.url, timeout=30.0)
+        self.auth = daemon.auth
+        response = self.http.post("/api/v1/control", json={"client": name}, headers=self.auth)
+        assert response.status_code == 200, response.text
+        self.headers = {**self.auth, "X-Control-Lease": response.json()["lease"]}
+
+    def post(self, path: str, **kwargs: Any) -> httpx.Response:
+        self.http.post("/api/v1/control/renew", headers=self.headers).raise_for_status()
+        return self.http.post(path, headers=self.headers, **kwargs)
+
+    def detail(self, session: int) -> dict[str, Any]:
+        response = self.http.get(f"/api/v1/sessions/{session}")
+        assert response.status_code == 200, response.text
+        return dict(response.json())
+
+    def create_and_start(self) -> int:
+        created = self.post("/api/v1/sessions", json={"subject": "S01", "operator": "e2e"})
+        assert created.status_code == 201, created.text
+        session = int(created.json()["id"])
+        started = self.post(f"/api/v1/sessions/{session}/start")
+        assert started.status_code == 200, started.text
+        return session
+
+    def wait_state(self, session: int, states: set[str], timeout_s: float) -> dict[str, Any]:
+        def reached() -> dict[str, Any] | None:
+            self.http.post("/api/v1/control/renew", headers=self.headers)
+            detail = self.detail(session)
+            ended = not detail["active"]
+            return detail if detail["state"] in states or ended else None
+
+        return dict(wait_for(reached, timeout_s, f"session {session} in {states}", 0.2))
+
+    def run_to_recording(self, session: int) -> dict[str, Any]:
+        ready = self.wait_state(session, {"ready"}, 60)
+        assert ready["state"] == "ready", ready["journal"][-1]
+        assert self.post(f"/api/v1/sessions/{session}/confirm").status_code == 200
+        return self.wait_state(session, {"recording"}, 60)

@@ -20,11 +20,14 @@ from typing import Any
 import httpx
 from api_testing import (
     DaemonProcess,
+    Operator,
     belt_status,
+    belt_stopped,
     daemon_process,
     emulated_station,
     lab_profile,
     wait_for,
+    wait_for_stream,
 )
 from websockets.sync.client import connect as ws_connect
 
@@ -33,49 +36,6 @@ from mocapbench.daemon.recording import file_sha256
 from mocapbench.daemon.storage import Database
 
 SESSION_TIMEOUT_S = 180.0
-
-
-class Operator:
-    """The web page's side: holds the lease (renewed on every call) and the token."""
-
-    def __init__(self, daemon: DaemonProcess, name: str = "e2e operator") -> None:
-        self.http = httpx.Client(base_url=daemon.url, timeout=30.0)
-        self.auth = daemon.auth
-        response = self.http.post("/api/v1/control", json={"client": name}, headers=self.auth)
-        assert response.status_code == 200, response.text
-        self.headers = {**self.auth, "X-Control-Lease": response.json()["lease"]}
-
-    def post(self, path: str, **kwargs: Any) -> httpx.Response:
-        self.http.post("/api/v1/control/renew", headers=self.headers).raise_for_status()
-        return self.http.post(path, headers=self.headers, **kwargs)
-
-    def detail(self, session: int) -> dict[str, Any]:
-        response = self.http.get(f"/api/v1/sessions/{session}")
-        assert response.status_code == 200, response.text
-        return dict(response.json())
-
-    def create_and_start(self) -> int:
-        created = self.post("/api/v1/sessions", json={"subject": "S01", "operator": "e2e"})
-        assert created.status_code == 201, created.text
-        session = int(created.json()["id"])
-        started = self.post(f"/api/v1/sessions/{session}/start")
-        assert started.status_code == 200, started.text
-        return session
-
-    def wait_state(self, session: int, states: set[str], timeout_s: float) -> dict[str, Any]:
-        def reached() -> dict[str, Any] | None:
-            self.http.post("/api/v1/control/renew", headers=self.headers)
-            detail = self.detail(session)
-            ended = not detail["active"]
-            return detail if detail["state"] in states or ended else None
-
-        return dict(wait_for(reached, timeout_s, f"session {session} in {states}", 0.2))
-
-    def run_to_recording(self, session: int) -> dict[str, Any]:
-        ready = self.wait_state(session, {"ready"}, 60)
-        assert ready["state"] == "ready", ready["journal"][-1]
-        assert self.post(f"/api/v1/sessions/{session}/confirm").status_code == 200
-        return self.wait_state(session, {"recording"}, 60)
 
 
 class Listener(threading.Thread):
@@ -129,14 +89,7 @@ def station_daemon(tmp_path: Path) -> Iterator[tuple[Any, DaemonProcess]]:
     with emulated_station() as station:
         lab = lab_profile(tmp_path, station)
         with daemon_process(lab, tmp_path) as daemon:
-            # the hub holds the stream before any session: wait until it delivers
-            wait_for(
-                lambda: (httpx.get(daemon.url + "/api/v1/sources").json()[0]["health"] or {}).get(
-                    "frames"
-                ),
-                30,
-                "the stream",
-            )
+            wait_for_stream(daemon)
             yield station, daemon
 
 
@@ -213,11 +166,6 @@ def test_a_whole_session_over_http_with_live_events(tmp_path: Path) -> None:
         assert set(compare.json()["ranking"]) and len(compare.json()["systems"]) == 2
 
 
-def _belt_stopped(treadmill: dict[str, Any]) -> bool:
-    status = belt_status(treadmill)
-    return status.state.value == "stopped" and status.actual_kmh == 0.0
-
-
 def test_abort_mid_stage_stops_the_belt(tmp_path: Path) -> None:
     with station_daemon(tmp_path) as (station, daemon):
         operator = Operator(daemon)
@@ -233,7 +181,7 @@ def test_abort_mid_stage_stops_the_belt(tmp_path: Path) -> None:
         )
         assert aborted.status_code == 200, aborted.text
         detail = operator.wait_state(session, {"aborted"}, 30)
-        wait_for(lambda: _belt_stopped(station.treadmill), 10, "the belt to stop")
+        wait_for(lambda: belt_stopped(station.treadmill), 10, "the belt to stop")
         treadmill = httpx.get(daemon.url + "/api/v1/treadmill").json()
         assert treadmill["connected"] and treadmill["latched"] is None
     assert detail["state"] == "aborted"
@@ -241,7 +189,7 @@ def test_abort_mid_stage_stops_the_belt(tmp_path: Path) -> None:
     assert detail["journal"][-1]["source"] in ("recording", "ramping", "settling")
 
 
-def test_sigterm_mid_session_aborts_it_with_the_belt_stopped(tmp_path: Path) -> None:
+def test_sigterm_mid_session_aborts_it_with_thebelt_stopped(tmp_path: Path) -> None:
     with station_daemon(tmp_path) as (station, daemon):
         operator = Operator(daemon)
         session = operator.create_and_start()
@@ -250,7 +198,7 @@ def test_sigterm_mid_session_aborts_it_with_the_belt_stopped(tmp_path: Path) -> 
         daemon.proc.send_signal(signal.SIGTERM)
         code = daemon.proc.wait(30)
         # the daemon stopped the belt itself before exiting (not the drive's watchdog)
-        assert _belt_stopped(station.treadmill)
+        assert belt_stopped(station.treadmill)
         log = daemon.stderr()
     assert code == 0, log[-3000:]
     assert "Traceback" not in log
