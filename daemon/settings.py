@@ -6,7 +6,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -85,7 +85,9 @@ class SessionSettings(BaseModel):
 
 
 class BusSettings(BaseModel):
-    """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md)."""
+    """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md). ``publish`` and
+    ``status_every_s`` are the publisher's (``mocapbench adapter``); ``hwm`` both ends';
+    ``silence_s`` the subscriber's (a ``zmq://`` source)."""
 
     publish: str = "tcp://0.0.0.0:5556"
     hwm: int = Field(default=1000, ge=1)
@@ -112,6 +114,15 @@ class Settings(BaseSettings):
     bus: BusSettings = Field(default_factory=BusSettings)
     # options of each mocap source by registry name: [sources.dtrack] listen = "udp://..."
     sources: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _bus_defaults_for_a_zmq_source(self) -> Settings:
+        """A ``zmq://`` source subscribes to the bus: [bus] gives its silence and high-water
+        mark unless its own options do (the stored session config then shows both)."""
+        if self.source.name.startswith("zmq://"):
+            bus = {"silence_s": self.bus.silence_s, "hwm": self.bus.hwm}
+            self.source.options = {**bus, **self.source.options}
+        return self
 
     @classmethod
     def settings_customise_sources(

@@ -6,6 +6,7 @@ import asyncio
 import json
 import time
 from collections.abc import Awaitable, Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -24,6 +25,8 @@ from mocapbench.daemon.bus import (
     skeleton_id,
     source_from_url,
 )
+from mocapbench.daemon.hardware import open_mocap_source
+from mocapbench.daemon.settings import load_settings
 from mocapbench.motion import Frame, Skeleton
 
 T = TypeVar("T")
@@ -462,6 +465,23 @@ def test_zmq_urls_parse_and_everything_else_is_refused_clearly():
             source_from_url(bad)
     with pytest.raises(SourceError, match="cannot be given as a URL"):
         open_source("dtrack://0.0.0.0:5000")
+
+
+def test_a_lab_profiles_zmq_source_takes_the_bus_silence_and_hwm(tmp_path: Path) -> None:
+    profile = tmp_path / "lab.toml"
+    profile.write_text(
+        '[source]\nname = "zmq://mocap-pc:5556/natnet"\n[bus]\nsilence_s = 0.5\nhwm = 50\n'
+    )
+    source = open_mocap_source(load_settings(profile).source)
+    assert isinstance(source, ZmqSource) and source.endpoint == "tcp://mocap-pc:5556"
+    assert (source.silence_s, source.hwm, source.source) == (0.5, 50, "natnet")
+    # the source's own options win over [bus]; a registry source gets nothing of the bus
+    with profile.open("a") as lab:
+        lab.write("[source.options]\nsilence_s = 3.0\n")
+    source = open_mocap_source(load_settings(profile).source)
+    assert isinstance(source, ZmqSource) and (source.silence_s, source.hwm) == (3.0, 50)
+    profile.write_text('[source]\nname = "natnet"\n[bus]\nsilence_s = 0.5\n')
+    assert load_settings(profile).source.options == {}
 
 
 def test_the_publisher_refuses_what_it_cannot_send_in_one_clear_error():
