@@ -152,16 +152,16 @@ def test_messages_lost_on_the_bus_are_dropped_frames_in_the_daemons_health(
     adapter_args = ("--hwm", str(BUS_HWM))
     with remote_station(tmp_path, *adapter_args, source_options=options) as (_, _, daemon):
         before = source_status(daemon)["health"]
-        gap = None
-        for _ in range(4):  # TCP buffers grow by themselves: stall again if they held it all
+        gap, stalls = None, 0
+        while gap is None and stalls < 4:  # TCP buffers grow by themselves: again if they held all
             stall(daemon.proc, STALL_S)
+            stalls += 1
             with contextlib.suppress(AssertionError):
                 gap = wait_for(
                     lambda: _health_beyond(daemon, "dropped", before["dropped"]),
                     15,
                     "a sequence gap",
                 )
-                break
         assert gap is not None, f"no gap after 4 stalls of {STALL_S:g} s: {before}"
         # the stream carries on in the same subscription: no reconnect, the counts not reset
         flowing = wait_for(
@@ -171,7 +171,8 @@ def test_messages_lost_on_the_bus_are_dropped_frames_in_the_daemons_health(
         )
         log = daemon.stderr()
 
-    print(f"{gap['health']['dropped'] - before['dropped']} messages lost on the bus")
+    lost = gap["health"]["dropped"] - before["dropped"]
+    print(f"{lost} messages lost on the bus after {stalls} stall(s) of {STALL_S:g} s")
     assert flowing["connected"] and flowing["error"] is None
     assert gap["health"]["frames"] > before["frames"]
     assert gap["health"]["drop_fraction"] > 0
