@@ -95,7 +95,7 @@ def test_a_killed_adapter_aborts_the_session_with_the_belt_stopped(tmp_path: Pat
     assert last["source"] == "recording" and last["target"] == "aborted"
     found = re.fullmatch(r"stream lost: no frame for (\d+\.\d\d) s", last["reason"])
     assert found, last["reason"]
-    assert float(found.group(1)) > STREAM_LOST_S
+    assert float(found.group(1)) >= STREAM_LOST_S  # printed to 0.01 s
     assert aborted_after_s < STREAM_LOST_S + ABORT_MARGIN_S
     assert lost["error"], lost
     assert re.search(r"went silent|no skeleton", lost["error"]), lost["error"]
@@ -122,8 +122,13 @@ def test_a_killed_adapter_aborts_the_session_with_the_belt_stopped(tmp_path: Pat
     assert [(s["index"], s["state"]) for s in stored["stages"]] == [(0, "interrupted")]
 
 
-BUS_HWM = 20  # messages; both ends, so a stalled subscriber overflows soon
-STALL_S = 6.0  # wall seconds: ~2900 messages at 480 frames/s, more than TCP buffers held
+# The adapter keeps the default send high-water mark (1000 messages, 2 s at 480 frames/s), so
+# a scheduling hiccup of its own drops nothing; the daemon's receive queue is short (full, it
+# pushes back on TCP and drops nothing). A stall of the daemon must outlast that, and the
+# kernel's TCP buffers, which held 0 to ~2800 messages in trials and grow by themselves: each
+# stall is longer than the last, until one overflows.
+RECEIVE_HWM = 20
+STALLS_S = (10.0, 15.0, 20.0, 30.0)
 
 
 def stall(proc: subprocess.Popen[bytes], seconds: float) -> None:
@@ -145,24 +150,23 @@ def test_messages_lost_on_the_bus_are_dropped_frames_in_the_daemons_health(
 ) -> None:
     # A sequence gap is a message the publisher dropped at its high-water mark because its
     # subscriber (the daemon) fell behind; a paused publisher makes none (its sequence waits).
-    # Stopping the daemon outright fills the kernel's TCP buffers, then the adapter's queue of
-    # BUS_HWM messages; the rest is dropped. The daemon's silence timeout is set beyond the
-    # stall: a daemon waking from a stall longer than it reports the publisher silent.
-    options = {"hwm": BUS_HWM, "silence_s": 60.0}
-    adapter_args = ("--hwm", str(BUS_HWM))
-    with remote_station(tmp_path, *adapter_args, source_options=options) as (_, _, daemon):
-        before = source_status(daemon)["health"]
+    # The daemon's silence timeout is set beyond the stalls: a daemon waking from a stall
+    # longer than that reports the publisher silent (its timer fires before ZeroMQ has read
+    # the backlog from the kernel).
+    options = {"hwm": RECEIVE_HWM, "silence_s": 60.0}
+    with remote_station(tmp_path, source_options=options) as (_, _, daemon):
         gap, stalls = None, 0
-        while gap is None and stalls < 4:  # TCP buffers grow by themselves: again if they held all
-            stall(daemon.proc, STALL_S)
+        while gap is None and stalls < len(STALLS_S):
+            before = source_status(daemon)["health"]
+            stall(daemon.proc, STALLS_S[stalls])
             stalls += 1
             with contextlib.suppress(AssertionError):
                 gap = wait_for(
-                    lambda: _health_beyond(daemon, "dropped", before["dropped"]),
+                    lambda dropped=before["dropped"]: _health_beyond(daemon, "dropped", dropped),
                     15,
                     "a sequence gap",
                 )
-        assert gap is not None, f"no gap after 4 stalls of {STALL_S:g} s: {before}"
+        assert gap is not None, f"no gap after stalls of {STALLS_S} s: {before}"
         # the stream carries on in the same subscription: no reconnect, the counts not reset
         flowing = wait_for(
             lambda: _health_beyond(daemon, "frames", gap["health"]["frames"]),
@@ -172,7 +176,7 @@ def test_messages_lost_on_the_bus_are_dropped_frames_in_the_daemons_health(
         log = daemon.stderr()
 
     lost = gap["health"]["dropped"] - before["dropped"]
-    print(f"{lost} messages lost on the bus after {stalls} stall(s) of {STALL_S:g} s")
+    print(f"{lost} messages lost on the bus after stalls of {STALLS_S[:stalls]} s")
     assert flowing["connected"] and flowing["error"] is None
     assert gap["health"]["frames"] > before["frames"]
     assert gap["health"]["drop_fraction"] > 0
