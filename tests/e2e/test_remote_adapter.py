@@ -45,11 +45,11 @@ ABORT_MARGIN_S = 10.0  # a loaded 2-core machine stalls now and then
 
 @contextlib.contextmanager
 def remote_station(
-    tmp_path: Path, *adapter_args: str, source_options: dict[str, Any] | None = None
+    tmp_path: Path, source_options: dict[str, Any] | None = None
 ) -> Iterator[tuple[Station, AdapterProcess, DaemonProcess]]:
     with (
         emulated_station() as station,
-        adapter_process(station.source, tmp_path, *adapter_args) as adapter,
+        adapter_process(station.source, tmp_path) as adapter,
     ):
         url = adapter.endpoint.replace("tcp://", "zmq://", 1) + "/natnet"
         source = {"name": url, "options": source_options or {}}
