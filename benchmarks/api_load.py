@@ -272,7 +272,7 @@ def main(argv: list[str]) -> None:
             )
     print("\n| session | end state | steps | extra step delay p50 / p95 / max (ms wall) |")
     print("|---|---|---|---|")
-    worst: dict[str, float] = {}
+    worst: dict[str, tuple[float, float]] = {}
     for mode, result in results.items():
         for label, key in (("no API load", "baseline"), (f"{args.clients} readers", "loaded")):
             delays, state = result[key]
@@ -280,9 +280,12 @@ def main(argv: list[str]) -> None:
                 f"| {mode}, {label} | {state} | {len(delays)} | {_pct(delays, 0.5):.1f} / "
                 f"{_pct(delays, 0.95):.1f} / {max(delays) if delays else float('nan'):.1f} |"
             )
-        worst[mode] = _pct(result["loaded"][0], 0.95)
+        worst[mode] = (_pct(result["loaded"][0], 0.5), _pct(result["loaded"][0], 0.95))
     two, one = worst.values()
-    print(f"\nloaded session, extra step delay p95: one process / two processes = {one / two:.1f}")
+    print(
+        "\nthe session under API load, extra step delay, one process / two processes: "
+        f"p50 {one[0] / two[0]:.1f}, p95 {one[1] / two[1]:.1f}"
+    )
 
 
 if __name__ == "__main__":
