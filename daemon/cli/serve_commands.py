@@ -31,6 +31,7 @@ from mocapbench.motion import MocapbenchError
 
 if TYPE_CHECKING:
     from mocapbench.daemon.api import Daemon
+    from mocapbench.daemon.api.station_link import StationServer
 
 logger = logging.getLogger(__name__)
 
@@ -185,7 +186,13 @@ class ApiProcess:
     RESTART_S = 1.0
 
     def __init__(
-        self, settings: Any, token: str, host: str, port: int, lease_s: float, link: Any
+        self,
+        settings: Any,
+        token: str,
+        host: str,
+        port: int,
+        lease_s: float,
+        link: StationServer,
     ) -> None:
         self.config = {
             "settings": settings.model_dump(mode="json"),
