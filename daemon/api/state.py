@@ -4,7 +4,8 @@ active session, the event bus and the control lease.
 The HTTP app (app.py) is a thin layer over a :class:`StationView`: the :class:`Daemon` itself
 (one process, as tests and embedders use it), or, under ``mocapbench serve``, a
 :class:`~mocapbench.daemon.api.station_link.RemoteStation` in the HTTP process that relays to
-the Daemon in the station process (station_link.py), so HTTP load never delays a session.
+the Daemon in the station process (station_link.py), so no HTTP request runs on the
+session's loop or takes its GIL.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -80,7 +82,7 @@ class SessionHandle:
     state: str
 
 
-class StationView:
+class StationView(ABC):
     """What the HTTP app reads and asks of a station; the stored part (database, protocols)
     is read here, the live part comes from :meth:`active_id`, :meth:`live_progress`,
     :meth:`sources` and :meth:`treadmill_status` of the implementation."""
@@ -94,48 +96,50 @@ class StationView:
 
     # -- live (the implementation's) ------------------------------------------------------
 
+    @abstractmethod
     def active_id(self) -> int | None:
         """The session being prepared or run, if any."""
-        raise NotImplementedError
+        ...
 
+    @abstractmethod
     def live_progress(self, session_id: int) -> dict[str, Any] | None:
         """The engine's progress while ``session_id`` runs, else None."""
-        raise NotImplementedError
+        ...
 
-    def sources(self) -> list[dict[str, Any]]:
-        raise NotImplementedError
+    @abstractmethod
+    def sources(self) -> list[dict[str, Any]]: ...
 
-    def treadmill_status(self) -> dict[str, Any]:
-        raise NotImplementedError
+    @abstractmethod
+    def treadmill_status(self) -> dict[str, Any]: ...
 
-    def ensure_alive(self) -> None:
+    def ensure_alive(self) -> None:  # noqa: B027 - an in-process station always answers
         """Raise :class:`Unavailable` when the station cannot answer."""
 
-    async def start(self) -> None:
-        raise NotImplementedError
+    @abstractmethod
+    async def start(self) -> None: ...
 
-    async def stop(self, reason: str = "daemon shutting down") -> None:
-        raise NotImplementedError
+    @abstractmethod
+    async def stop(self, reason: str = "daemon shutting down") -> None: ...
 
+    @abstractmethod
     async def create_session(
         self, subject: str, operator: str, system: str | None, protocol: str | None
-    ) -> SessionHandle:
-        raise NotImplementedError
+    ) -> SessionHandle: ...
 
-    async def start_session(self, session_id: int) -> SessionHandle:
-        raise NotImplementedError
+    @abstractmethod
+    async def start_session(self, session_id: int) -> SessionHandle: ...
 
-    async def confirm_session(self, session_id: int) -> SessionHandle:
-        raise NotImplementedError
+    @abstractmethod
+    async def confirm_session(self, session_id: int) -> SessionHandle: ...
 
-    async def pause_session(self, session_id: int) -> SessionHandle:
-        raise NotImplementedError
+    @abstractmethod
+    async def pause_session(self, session_id: int) -> SessionHandle: ...
 
-    async def resume_session(self, session_id: int) -> SessionHandle:
-        raise NotImplementedError
+    @abstractmethod
+    async def resume_session(self, session_id: int) -> SessionHandle: ...
 
-    async def abort_session(self, session_id: int, reason: str) -> SessionHandle:
-        raise NotImplementedError
+    @abstractmethod
+    async def abort_session(self, session_id: int, reason: str) -> SessionHandle: ...
 
     # -- stored (shared) ------------------------------------------------------------------
 

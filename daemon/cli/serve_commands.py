@@ -3,7 +3,8 @@
 Two processes. This one, the station, keeps the configured source open and the treadmill
 connected (never started on connect), and runs the sessions; its child serves the FastAPI app
 of daemon/api/ with uvicorn (daemon/api/worker.py), linked to it over loopback ZeroMQ
-(daemon/api/station_link.py), so HTTP load cannot slow a session down. SIGTERM or Ctrl-C
+(daemon/api/station_link.py): no HTTP request runs on the session's loop or takes its GIL,
+and the HTTP process can fail without the session noticing. SIGTERM or Ctrl-C
 aborts an active session at once (belt ``stop(success=False)``), stops the HTTP process, waits
 until the session's recordings are closed and its state is in the database, then exits 0.
 """
