@@ -763,10 +763,22 @@ class SessionEngine:
         gap_s = (frame.frame_number - rec.last_step_frame) / self.nominal_rate_hz
         if gap_s > self.settings.max_step_gap_s and not rec.step_gap_reported:
             rec.step_gap_reported = True
-            reason = f"step detection failing: no step for {gap_s:.1f} s in stage {rec.spec.name}"
+            reason = (
+                f"step detection failing: no step for {gap_s:.1f} s in stage {rec.spec.name}"
+                + self._rejections_since(rec.last_step_frame)
+            )
             task = asyncio.create_task(self._abort_for_step_gap(reason), name="session-step-gap")
             self._side_tasks.add(task)
             task.add_done_callback(self._side_tasks.discard)
+
+    def _rejections_since(self, frame_number: int) -> str:
+        """What the step counter threw away since ``frame_number`` (the operator's first clue)."""
+        rejected = self._counter.rejected if self._counter is not None else []
+        recent = [r for r in rejected if r.step.stop_frame > frame_number]
+        if not recent:
+            return " (no toe-off found)"
+        reasons = list(dict.fromkeys(r.reason for r in recent[-3:]))
+        return f" ({len(recent)} step(s) rejected: {'; '.join(reasons)})"
 
     async def _abort_for_step_gap(self, reason: str) -> None:
         """A belt that stopped (fault, e-stop) stops the steps too: read it before blaming the

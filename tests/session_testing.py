@@ -40,6 +40,10 @@ SETTINGS = EngineSettings(
     quality_every_steps=10,
     rate_tolerance=0.25,
     max_drop_fraction=0.05,
+    # 3 s of session time are 0.75 s here: a loaded machine's stall can drop the frames of
+    # every step in that window. The step gap is shown working on its own (test_engine.py,
+    # max_step_gap_s 2.0 and 1.0 there).
+    max_step_gap_s=6.0,
 )
 
 #: one stage, just enough steps to score (5 per side): the quick protocol of most tests. The

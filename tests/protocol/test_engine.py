@@ -287,6 +287,7 @@ def test_a_subject_whose_steps_cannot_be_detected_aborts_the_stage() -> None:
     assert_safely_stopped(session)
     assert session.outcome is not None
     assert session.outcome.reason.startswith("step detection failing: no step for 2.")
+    assert session.outcome.reason.endswith("(no toe-off found)")  # the operator's clue
 
 
 # -- checks -----------------------------------------------------------------------------------
