@@ -287,7 +287,8 @@ def test_a_subject_whose_steps_cannot_be_detected_aborts_the_stage() -> None:
     assert_safely_stopped(session)
     assert session.outcome is not None
     assert session.outcome.reason.startswith("step detection failing: no step for 2.")
-    assert session.outcome.reason.endswith("(no toe-off found)")  # the operator's clue
+    # the operator's clue: nothing found, or the step the freeze stretched, rejected
+    assert re.search(r"\((no toe-off found|\d+ step\(s\) rejected: .+)\)$", session.outcome.reason)
 
 
 # -- checks -----------------------------------------------------------------------------------
