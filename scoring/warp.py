@@ -67,8 +67,10 @@ def slerp(q0: FloatArray, q1: FloatArray, t: FloatArray) -> FloatArray:
 def resample_step(step: StepData, at: FloatArray) -> StepData:
     """``step`` at fractional frame indices ``at`` (lerp positions and time, slerp rotations)."""
     at = np.clip(np.asarray(at, dtype=np.float64), 0, step.n_frames - 1)
-    low = np.minimum(np.floor(at).astype(int), step.n_frames - 2) if step.n_frames > 1 else at * 0
-    low = low.astype(int)
+    if step.n_frames > 1:
+        low: NDArray[np.intp] = np.minimum(np.floor(at).astype(np.intp), step.n_frames - 2)
+    else:
+        low = np.zeros(at.shape, dtype=np.intp)
     high = np.minimum(low + 1, step.n_frames - 1)
     frac = at - low
     pos = step.positions[low] + frac[:, None, None] * (step.positions[high] - step.positions[low])
