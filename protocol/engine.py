@@ -266,6 +266,9 @@ class SessionEngine:
         self._belt_kmh: float | None = None
         self._belt_state: str | None = None
         self._last_frame_wall: float | None = None
+        #: the plan itself stopped the belt (before the first stage, by a pause); only then may
+        #: a stage start it: a belt found stopped otherwise stopped under the subject
+        self._belt_stopped_by_plan = True
         self._t0 = time.monotonic()
 
     # -- listeners ----------------------------------------------------------------------------
@@ -583,7 +586,10 @@ class SessionEngine:
         m.go(S.RAMPING, reason, index)
         status = await self.treadmill.status()
         if status.state is not BeltState.RUNNING:
+            if not self._belt_stopped_by_plan:
+                raise _Abort(self._unexpected_stop(status.state.value, status.actual_kmh))
             await self.treadmill.start()
+        self._belt_stopped_by_plan = False
         target = self.treadmill.check_speed(stage.speed_kmh)
         self._target_kmh = target
         await self._ramp_to(target)
@@ -637,6 +643,17 @@ class SessionEngine:
         if status.state is BeltState.RUNNING and not self.treadmill.latched:
             await self._ramp_to(0.0)
         await self.treadmill.stop(success=True)
+        self._belt_stopped_by_plan = True
+
+    def _unexpected_stop(self, state: str, kmh: float) -> str:
+        """Why a belt that stopped under the subject is not started again."""
+        held = self.treadmill.latched
+        if held:
+            return f"treadmill: {held}"
+        return (
+            f"treadmill: the belt stopped without a command (reads {state} at {kmh:.2f} km/h); "
+            "it is not restarted: check the subject, then start a new session"
+        )
 
     async def _settle(self, stage: StageSpec, target: float) -> None:
         detector = SteadyStateDetector(target, stage.settle.tolerance_kmh, stage.settle.hold_s)

@@ -10,6 +10,10 @@ A person stands on the belt, so this layer enforces, whatever the driver:
 * never starting the belt on connect, and setting the setpoint to zero before every start;
 * belt state read back from the device, never inferred from the last command;
 * a device fault or e-stop latches: no start until :meth:`SafeTreadmill.reset` by an operator;
+* so does a belt that stops without a stop command (the device's watchdog tripped, or someone
+  stopped it at the console), and a heartbeat gap long enough that the device's watchdog may
+  have tripped (this process stalled): a belt that stopped under a person never starts again
+  by itself;
 * any driver error during a ramp ends in ``stop(success=False)``.
 
 Usage::
@@ -72,6 +76,10 @@ class SafetyLimits:
     heartbeat_failures: int = 2
     #: refuse a device without its own comm-loss watchdog (a crash would leave it running)
     require_device_watchdog: bool = True
+    #: a heartbeat gap longer than this means this process stalled and the device's watchdog
+    #: may have stopped the belt: the belt is held. None = two default heartbeat periods (two
+    #: thirds of the device watchdog, at most 1 s), however often ``heartbeat_s`` beats
+    max_heartbeat_gap_s: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.max_kmh > 0 and self.accel_mps2 > 0 and self.ramp_tick_s > 0):
@@ -98,6 +106,9 @@ class SafeTreadmill:
         self._latched: str | None = None
         self._contact_lost: BaseException | None = None
         self._commanded_kmh = 0.0
+        #: the belt was started by us and not stopped by us since: reading it stopped is a fault
+        self._expect_running = False
+        self._last_beat: float | None = None
         self.last_status: TreadmillStatus | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -150,6 +161,7 @@ class SafeTreadmill:
         self._observe(status)
         if self._latched is not None and status.state is BeltState.RUNNING:
             await self._emergency_stop(self._latched)
+        self._last_beat = self._clock()
         logger.info(
             "%s connected: belt %s at %.3f km/h, device watchdog %s, %s ramp",
             self.driver.name,
@@ -199,8 +211,22 @@ class SafeTreadmill:
     def heartbeat_period_s(self) -> float:
         if self.limits.heartbeat_s is not None:
             return self.limits.heartbeat_s
+        return self._default_heartbeat_s()
+
+    def _default_heartbeat_s(self) -> float:
         watchdog = self.driver.watchdog_s
         return min(0.5, watchdog / 3.0) if watchdog else 0.5
+
+    @property
+    def max_heartbeat_gap_s(self) -> float:
+        """The longest heartbeat gap that still counts as "this process kept up"."""
+        if self.limits.max_heartbeat_gap_s is not None:
+            return self.limits.max_heartbeat_gap_s
+        return 2.0 * self._default_heartbeat_s()
+
+    def heartbeat_gap_s(self) -> float:
+        """Seconds since the device last heard a heartbeat from us (0 before connect)."""
+        return 0.0 if self._last_beat is None else self._clock() - self._last_beat
 
     def quantise(self, kmh: float) -> float:
         """The speed the device will actually be commanded for a request of ``kmh``."""
@@ -221,6 +247,9 @@ class SafeTreadmill:
         self.last_status = status
         if self._latched is not None:
             return
+        self._check_heartbeat_gap()
+        if self._latched is not None:
+            return
         if status.state.is_latched:
             self._latched = f"device reports {status.state.value}" + (
                 f" ({status.detail})" if status.detail else ""
@@ -228,6 +257,13 @@ class SafeTreadmill:
         elif status.state is BeltState.RUNNING and status.watchdog_armed is False:
             # someone started it without the comm-loss stop: a crash would leave it running
             self._latched = "belt running without the device's comm-loss watchdog"
+        elif self._expect_running and status.state is not BeltState.RUNNING:
+            self._expect_running = False
+            self._latched = (
+                f"the belt stopped without a stop command (reads {status.state.value} at "
+                f"{status.actual_kmh:.2f} km/h): the device's comm-loss watchdog or its own "
+                "controls stopped it"
+            )
         elif status.state is BeltState.RUNNING and self._setpoint_disagrees(status):
             # a device that clamps or ignores setpoints is not doing what we think
             self._latched = (
@@ -244,9 +280,30 @@ class SafeTreadmill:
         tolerance = max(self.driver.resolution_kmh, 1e-6) * 0.5 + 1e-9
         return abs(status.target_kmh - self._commanded_kmh) > tolerance
 
+    def _check_heartbeat_gap(self) -> None:
+        """Latch when the device may have gone without a heartbeat long enough to trip."""
+        gap = self.heartbeat_gap_s()
+        if self._latched is not None or self._heartbeat_task is None:
+            return
+        if gap <= self.max_heartbeat_gap_s:
+            return
+        watchdog = self.driver.watchdog_s
+        tripped = (
+            f"; the device's {watchdog:g} s comm-loss watchdog has stopped the belt"
+            if watchdog and gap > watchdog
+            else "; the belt is being stopped"
+        )
+        self._latched = (
+            f"the station stalled for {gap:.1f} s without a heartbeat to the treadmill "
+            f"(limit {self.max_heartbeat_gap_s:.2f} s){tripped}"
+        )
+        self._expect_running = False
+        logger.error("%s: belt held until operator reset", self._latched)
+
     def _require_contact(self) -> None:
         if not self._connected:
             raise TreadmillError("treadmill not connected")
+        self._check_heartbeat_gap()
         if self._contact_lost is not None:
             raise ContactLost(
                 f"{self.driver.name} stopped answering ({self._contact_lost}); its own "
@@ -262,6 +319,7 @@ class SafeTreadmill:
         if self._latched is not None:
             raise BeltLatched(f"not starting: {self._latched}; an operator reset is required")
         if status.state is BeltState.RUNNING:
+            self._expect_running = True
             return
         async with self._lock:
             # a leftover setpoint would make the belt jump to it on start
@@ -274,6 +332,7 @@ class SafeTreadmill:
                 await self._emergency_stop(self._latched)
                 raise BeltLatched(f"belt did not start: {self._latched}")
             if status.state is BeltState.RUNNING:
+                self._expect_running = True
                 return
             if self._clock() > deadline:
                 await self._emergency_stop("start not confirmed")
@@ -373,12 +432,14 @@ class SafeTreadmill:
         status = await self._read_status()
         if status.state is BeltState.RUNNING and self._latched is None:
             await self._ramp_to(0.0)
+        self._expect_running = False
         async with self._lock:
             await self.driver.stop(success=True)
         await self._read_status()
 
     async def _emergency_stop(self, reason: str) -> None:
         logger.error("%s: stopping the belt (stop(success=False))", reason)
+        self._expect_running = False
         try:
             async with self._lock:
                 await self.driver.stop(success=False)
@@ -398,6 +459,8 @@ class SafeTreadmill:
             raise BeltLatched(f"device still reports {status.state.value} after reset")
         logger.warning("operator reset: clearing %s", self._latched)
         self._latched = None
+        self._expect_running = False
+        self._last_beat = self._clock()
         self._observe(status)
 
     # -- heartbeat ------------------------------------------------------------------------
@@ -407,8 +470,15 @@ class SafeTreadmill:
         period = self.heartbeat_period_s
         while True:
             await asyncio.sleep(period)
+            if self._latched is None:
+                self._check_heartbeat_gap()
+                if self._latched is not None:
+                    await self._emergency_stop(self._latched)
             try:
                 async with self._lock:
+                    # the gap measures this process keeping time, not the device answering
+                    # (an unanswered heartbeat is the contact check below)
+                    self._last_beat = self._clock()
                     await self.driver.heartbeat()
                     status = await self.driver.status()
             except (TreadmillError, OSError, TimeoutError) as exc:

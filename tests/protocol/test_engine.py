@@ -435,3 +435,56 @@ def test_the_protocol_is_checked_against_the_treadmill_and_an_engine_runs_once()
 
     run(scenario())
     assert LIMITS.max_kmh == 8.0
+
+
+# -- a belt that stopped under the subject never starts again by itself (issue 14) ------------
+
+TWO_STAGES = MeasuringProtocol(
+    "two-stages",
+    "8 steps at 4 km/h, then 8 at 6 km/h",
+    (
+        StageSpec("4kmh", 4.0, 8, warmup_steps=2, settle=SettleRule(0.15, 2.5)),
+        StageSpec("6kmh", 6.0, 8, warmup_steps=2, settle=SettleRule(0.15, 2.5)),
+    ),
+    RampLimits(1.0),
+)
+
+
+def test_an_engine_stalled_between_stages_aborts_and_never_restarts_the_belt() -> None:
+    """The issue's defect: the session's loop blocked (a synchronous database call) for longer
+    than the drive's watchdog as the first stage ended; the drive stopped the belt. The engine
+    must not start it again: it aborts, latched, saying the station stalled."""
+    stalled: list[float] = []
+
+    def stall_into_stage_two(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        data = event.data
+        into_stage_two = data.get("target") == "ramping" and data.get("stage") == 1
+        if event.kind == "transition" and into_stage_two and not stalled:
+            stalled.append(session.sim.actual_kmh())
+            time.sleep(1.6)  # the sim's watchdog is 1 s
+
+    session = run(run_session(TWO_STAGES, script=stall_into_stage_two))
+    assert stalled and stalled[0] > 3.5  # the belt was running at the first stage's speed
+    assert session.sim.starts == 1, "the belt was started again after it stopped"
+    assert_safely_stopped(session)
+    reason = session.outcome.reason if session.outcome else ""
+    assert "stalled for 1." in reason and "watchdog" in reason, reason
+    assert "recording" not in session.states()[session.states().index("ramping", 3) :]
+
+
+def test_a_belt_stopped_by_someone_else_between_stages_is_not_restarted() -> None:
+    """The drive stopped at its console (or by any cause outside the session) mid-stage."""
+    stopped: list[bool] = []
+
+    def stop_at_the_console(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "step" and event.data["stage"] == 0 and not stopped:
+            stopped.append(True)
+            session.sim.belt.stop(session.sim._now())
+
+    session = run(run_session(TWO_STAGES, script=stop_at_the_console))
+    assert stopped and session.sim.starts == 1
+    assert_safely_stopped(session)
+    reason = session.outcome.reason if session.outcome else ""
+    assert "without a stop command" in reason or "without a command" in reason, reason

@@ -179,3 +179,82 @@ def test_a_device_that_silently_clamps_the_setpoint_is_stopped_and_held() -> Non
             assert not sim.belt.running
 
     asyncio.run(scenario())
+
+
+# -- a belt that stopped under the subject never starts again by itself (issue 14) ------------
+
+
+def test_a_stalled_process_holds_the_belt_and_refuses_to_move_it_again() -> None:
+    """The event loop blocked longer than the device watchdog: the device stopped the belt;
+    every later command is refused until an operator reset, and the reason says so."""
+
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0, watchdog_s=0.5)
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(4.0)
+            await wait_for(lambda: sim.actual_kmh() > 3.9, timeout_s=2.0)
+            time.sleep(0.8)  # the whole loop stalls: no heartbeat reaches the device
+            status = await belt.status()  # reading is allowed, and notices the gap
+            assert status.state is BeltState.STOPPED and sim.belt.watchdog_tripped
+            assert belt.latched is not None and "stalled for 0.8" in belt.latched
+            assert "watchdog has stopped the belt" in belt.latched
+            with pytest.raises(BeltLatched):
+                await belt.start()
+            with pytest.raises(BeltLatched):
+                await belt.set_speed(4.0)
+            await asyncio.sleep(0.2)
+            assert not sim.belt.running  # coasting down at the drive's own deceleration
+            await belt.reset()  # the operator
+            assert belt.latched is None
+            await belt.start()
+
+    asyncio.run(scenario())
+
+
+def test_a_stall_shorter_than_the_gap_limit_changes_nothing() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0, watchdog_s=1.5)  # gap limit: 1 s
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(2.0)
+            time.sleep(0.3)
+            await belt.set_speed(3.0)
+            assert belt.latched is None
+            assert belt.max_heartbeat_gap_s == pytest.approx(1.0)
+
+    asyncio.run(scenario())
+
+
+def test_a_belt_stopped_behind_our_back_is_held_not_restarted() -> None:
+    """Stopped at the console (or by the device's watchdog) while we drove it: start() and
+    set_speed() refuse until an operator reset."""
+
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(3.0)
+            sim.belt.stop(sim._now())  # not through SafeTreadmill
+            await asyncio.sleep(0.15)  # a heartbeat or two read it back
+            assert belt.latched is not None and "without a stop command" in belt.latched
+            with pytest.raises(BeltLatched):
+                await belt.start()
+            assert not sim.belt.running
+
+    asyncio.run(scenario())
+
+
+def test_stopping_through_safe_treadmill_and_starting_again_is_allowed() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill(accel_mps2=20.0)
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(2.0)
+            await belt.stop()
+            await asyncio.sleep(0.15)
+            assert belt.latched is None
+            await belt.start()
+            assert (await belt.status()).state is BeltState.RUNNING
+
+    asyncio.run(scenario())
