@@ -5,22 +5,33 @@ to the end, with a mark where each stage's recording starts and ends; it is what
 and ``salvage`` read. A UDP source's datagrams also go, byte for byte, to ``stream.pcapng``
 (the evidence, replayable through the real client stack). Both are appended and flushed per
 record, so a ``kill -9`` of the session process leaves them readable.
+
+A write that fails (the volume is full, the disk went away) stops the recording at once: the
+recorder writes nothing more, keeps what is on disk readable, and tells ``on_failure`` one
+line for the operator, which the runner turns into an abort — a session whose frames are not
+being kept must not go on with a person walking for nothing.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
-from collections.abc import Mapping
+import shutil
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mocapbench.adapters.capture.framefile import FrameFileWriter
+from mocapbench.adapters.capture.framefile import (
+    FrameFileError,
+    FrameFileWriter,
+    read_frame_file,
+)
 from mocapbench.adapters.capture.packets import Address
 from mocapbench.adapters.capture.pcap import PcapngWriter
 from mocapbench.adapters.mocap.source import MocapSource
-from mocapbench.motion import Frame
+from mocapbench.motion import Frame, MocapbenchError
 
 logger = logging.getLogger(__name__)
 
@@ -35,6 +46,46 @@ class RecordingSummary:
     sha256: str
     bytes: int
     frames: int  # frames (mcf) or datagrams (pcapng)
+
+
+class RecordingVolumeFull(MocapbenchError):
+    """The recording volume has less free space than a session needs."""
+
+
+def free_bytes(folder: Path) -> int:
+    """Free space for an unprivileged writer on the volume that holds (or will hold) folder."""
+    probe = Path(folder).absolute()
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    return shutil.disk_usage(probe).free
+
+
+def _megabytes(count: int) -> str:
+    return f"{count / 1e6:.0f} MB" if count >= 1e6 else f"{count} bytes"
+
+
+def check_free_space(folder: Path, min_free_mb: float) -> None:
+    """Refuse (RecordingVolumeFull, one line) when the volume is below the floor."""
+    free = free_bytes(folder)
+    if free < min_free_mb * 1e6:
+        raise RecordingVolumeFull(
+            f"recording volume has {_megabytes(free)} free on {Path(folder).absolute()}, below "
+            f"the floor of {min_free_mb:g} MB (session.min_free_mb): free space there first"
+        )
+
+
+def write_failure_message(folder: Path, what: str, exc: BaseException) -> str:
+    """The operator's line for a failed write: a full volume says so, with what is left."""
+    try:
+        free = free_bytes(folder)
+    except OSError:
+        free = -1
+    cause = exc.__cause__ or exc.__context__ or exc
+    full = isinstance(cause, OSError) and cause.errno in (errno.ENOSPC, errno.EDQUOT)
+    if full or "No space left" in str(exc) or 0 <= free < 1e6:
+        where = Path(folder).absolute()
+        return f"recording volume full: {_megabytes(max(free, 0))} free on {where}"
+    return f"recording failed: writing {what} in {folder}: {exc}"
 
 
 def file_sha256(path: Path) -> str:
@@ -59,6 +110,10 @@ class SessionRecorder:
         self.datagrams = 0
         self._stage: str | None = None
         self._pending_marks: list[tuple[str, dict[str, Any]]] = []
+        #: the first write failure, for the operator; nothing is written after it
+        self.failure: str | None = None
+        #: called once, with :attr:`failure`, when a write fails
+        self.on_failure: Callable[[str], None] | None = None
         # every source has the tap; only UDP sources call it (the pcapng opens on the first)
         source.datagram_tap = self.on_datagram
 
@@ -75,25 +130,47 @@ class SessionRecorder:
         return self._frames.frames if self._frames is not None else 0
 
     def on_datagram(self, payload: bytes, source: Address, local: Address, time_ns: int) -> None:
-        if self._pcap is None or self._pcap_stream is None:
-            self._pcap_stream = (self.folder / PCAPNG_FILE).open("wb")
-            self._pcap = PcapngWriter(self._pcap_stream)
-        self._pcap.write_udp(payload, source, local, time_ns)
-        self._pcap_stream.flush()
+        if self.failure is not None:
+            return
+        try:
+            if self._pcap is None or self._pcap_stream is None:
+                self._pcap_stream = (self.folder / PCAPNG_FILE).open("wb")
+                self._pcap = PcapngWriter(self._pcap_stream)
+            self._pcap.write_udp(payload, source, local, time_ns)
+            self._pcap_stream.flush()
+        except OSError as exc:
+            self._failed(PCAPNG_FILE, exc)
+            return
         self.datagrams += 1
 
     def on_frame(self, frame: Frame, stage: str | None) -> None:
-        writer = self._frames or self._open_frames()
-        if writer is None:
-            return  # no skeleton yet: nothing a frame could be read back against
-        writer.write(frame)
+        if self.failure is not None:
+            return
+        try:
+            writer = self._frames or self._open_frames()
+            if writer is None:
+                return  # no skeleton yet: nothing a frame could be read back against
+            writer.write(frame)
+        except (FrameFileError, OSError) as exc:
+            self._failed(FRAMES_FILE, exc)
 
     def mark(self, label: str, **info: Any) -> None:
         """A stage boundary; kept until the frames file exists (it needs the skeleton)."""
+        if self.failure is not None:
+            return
         if self._frames is None:
             self._pending_marks.append((label, info))
-        else:
+            return
+        try:
             self._frames.mark(label, **info)
+        except (FrameFileError, OSError) as exc:
+            self._failed(FRAMES_FILE, exc)
+
+    def _failed(self, what: str, exc: BaseException) -> None:
+        self.failure = write_failure_message(self.folder, what, exc)
+        logger.error("%s", self.failure)
+        if self.on_failure is not None:
+            self.on_failure(self.failure)
 
     def _open_frames(self) -> FrameFileWriter | None:
         skeleton = self.source.skeleton
@@ -107,16 +184,36 @@ class SessionRecorder:
         return self._frames
 
     def close(self) -> list[RecordingSummary]:
-        """Close the files; their checksums and sizes, for the database."""
+        """Close the files; their checksums and sizes (of what is on disk), for the database.
+
+        Never raises for a failing volume: what was written stays readable."""
         self.source.datagram_tap = None
         summaries = []
         if self._frames is not None:
-            self._frames.close()
-            summaries.append(self._summary(self.frames_path, "mcf", self._frames.frames))
+            try:
+                self._frames.close()
+            except (FrameFileError, OSError) as exc:
+                if self.failure is None:
+                    self._failed(FRAMES_FILE, exc)
+            summaries.append(self._summary(self.frames_path, "mcf", self._frames_on_disk()))
         if self._pcap_stream is not None:
-            self._pcap_stream.close()
+            try:
+                self._pcap_stream.close()
+            except OSError as exc:
+                if self.failure is None:
+                    self._failed(PCAPNG_FILE, exc)
             summaries.append(self._summary(self.folder / PCAPNG_FILE, "pcapng", self.datagrams))
         return summaries
+
+    def _frames_on_disk(self) -> int:
+        """Frames written; after a failed write, those the file really holds."""
+        assert self._frames is not None
+        if self.failure is None:
+            return self._frames.frames
+        try:
+            return len(read_frame_file(self.frames_path).frames)
+        except MocapbenchError:
+            return 0
 
     @staticmethod
     def _summary(path: Path, fmt: str, count: int) -> RecordingSummary:

@@ -2,8 +2,13 @@
 
 The runner writes the session row before anything is acquired, journals every transition as it
 happens, keeps the stage rows current, records the raw streams (daemon/recording.py) and, when
-the session is done, stores its steps and scores. The terminal command, the HTTP API and the
-demo all run sessions through it; what they add is only how the operator is asked and shown.
+the session is done, stores its steps and scores. Once acquisition has begun, every database
+write goes through a :class:`~.storage.writer.DatabaseWriter` (a worker thread), so a database
+that hangs or goes away can never stall the session's loop, and with it the treadmill's
+heartbeat; the recording on disk, stage marks included, never waits for the database.
+
+The terminal command, the HTTP API and the demo all run sessions through it; what they add is
+only how the operator is asked and shown.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore
 
 from .hardware import open_mocap_source, open_safe_treadmill
-from .recording import RecordingSummary, SessionRecorder
+from .recording import RecordingSummary, SessionRecorder, check_free_space
 from .session_scores import (
     STAGE_END,
     STAGE_START,
@@ -47,12 +52,16 @@ from .session_scores import (
 )
 from .settings import Settings, SystemSettings
 from .storage import Database, MocapSystemInfo, StepRow
+from .storage.writer import DatabaseWriter, WriterStatus
 
 logger = logging.getLogger(__name__)
 
 ENDED = (SessionState.DONE, SessionState.ABORTED)
 #: how long the end of a session waits for the vendor to confirm a take command
 TAKE_COMMAND_WAIT_S = 15.0
+#: how long the end of a session waits for a database that is unreachable to take its rows
+#: (a daemon's writer goes on retrying after that; a CLI process says what to run)
+END_WRITE_WAIT_S = 30.0
 
 
 def take_name(session_id: int, stage: str, attempt: int = 1) -> str:
@@ -102,6 +111,8 @@ class SessionReport:
     recordings: list[RecordingSummary] = field(default_factory=list)
     vendor_takes: list[str] = field(default_factory=list)  # the takes the vendor recorded
     take_errors: list[str] = field(default_factory=list)
+    #: set when the database had not taken every row when the session ended
+    storage_error: str | None = None
 
 
 def system_info(system: SystemSettings) -> MocapSystemInfo:
@@ -166,6 +177,7 @@ class SessionRunner:
         self._take_running = False
         self._take_commands: list[concurrent.futures.Future[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._writer: DatabaseWriter | None = None
         self.vendor_takes: list[str] = []
         self.take_errors: list[str] = []
         self.take_prompt = ""
@@ -226,9 +238,13 @@ class SessionRunner:
         )
         session_id = self.create()
         folder = self.session_folder(session_id)
+        self._refuse_without_space(session_id, folder)
         recorder = self._recorder = SessionRecorder(folder, source, self._file_meta(session_id))
         frames_row = self.db.add_recording(session_id, path=str(recorder.frames_path), format="mcf")
         logger.info("session %d: recording to %s", session_id, folder)
+        writer = self._writer = DatabaseWriter(
+            self.db, name=f"session-{session_id}-db", on_status=self._on_database_status
+        )
         outcome: SessionOutcome | None = None
         failure: str | None = None
         self._loop = asyncio.get_running_loop()
@@ -251,6 +267,7 @@ class SessionRunner:
                 )
                 engine.machine.add_listener(self._on_transition)
                 engine.add_frame_listener(recorder.on_frame)
+                recorder.on_failure = engine.abort  # frames no longer kept: stop at once
                 if on_engine is not None:
                     on_engine(engine)
                 try:
@@ -264,16 +281,17 @@ class SessionRunner:
             summaries = recorder.close()
             self._store_recordings(session_id, frames_row, summaries, source)
         if outcome is None:
-            self.db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
-            self.db.add_journal(
-                session_id,
-                at=datetime.now(UTC),
-                source="idle",
-                target="aborted",
-                reason=failure or "hardware failure",
-                stage=None,
-            )
-            return SessionReport(
+            reason = failure or "hardware failure"
+            at = datetime.now(UTC)
+
+            def hardware_failed(db: Database) -> None:
+                db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
+                db.add_journal(
+                    session_id, at=at, source="idle", target="aborted", reason=reason, stage=None
+                )
+
+            writer.submit("journal the abort", hardware_failed)
+            report = SessionReport(
                 session_id,
                 "aborted",
                 failure or "",
@@ -282,6 +300,8 @@ class SessionRunner:
                 vendor_takes=list(self.vendor_takes),
                 take_errors=list(self.take_errors),
             )
+            await self._finish_writes(report)
+            return report
         self._store_steps(session_id, outcome)
         report = SessionReport(
             session_id,
@@ -294,25 +314,73 @@ class SessionRunner:
         )
         if outcome.state is SessionState.DONE:
             self._store_scores(session_id, outcome, report)
+        await self._finish_writes(report)
         return report
+
+    def _refuse_without_space(self, session_id: int, folder: Path) -> None:
+        """No session on a volume that cannot hold its recording (the row says why)."""
+        try:
+            check_free_space(folder, self.settings.session.min_free_mb)
+        except MocapbenchError as exc:
+            self.db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
+            self.db.add_journal(
+                session_id,
+                at=datetime.now(UTC),
+                source="idle",
+                target="aborted",
+                reason=str(exc),
+                stage=None,
+            )
+            raise
+
+    async def _finish_writes(self, report: SessionReport) -> None:
+        """Wait for the database to take every row; say what to do when it does not."""
+        writer = self._writer
+        assert writer is not None
+        if await asyncio.to_thread(writer.close, END_WRITE_WAIT_S):
+            return
+        status = writer.status
+        report.storage_error = (
+            f"{status.message}; the recording in {report.folder} is complete: the rows are "
+            f"written when the database answers while this process runs, otherwise run "
+            f"`mocapbench salvage {report.folder}` once it is back"
+        )
+        logger.error("session %d: %s", report.session_id, report.storage_error)
+
+    def _write(self, action: str, apply: Callable[[Database], Any]) -> None:
+        """One database write, in order, off the session's loop (see the module docstring)."""
+        assert self._writer is not None
+        self._writer.submit(action, apply)
+
+    def _on_database_status(self, status: WriterStatus) -> None:
+        """From the writer's thread: tell the operator, through the engine's progress."""
+        engine, loop = self.engine, self._loop
+        notice = None if status.unreachable_since is None else f"{status.message}; results kept"
+        if engine is not None and loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(engine.set_notice, "database", notice)
 
     # -- database bookkeeping --------------------------------------------------------------
 
     def _on_transition(self, transition: Transition) -> None:
         assert self.session_id is not None
         session_id = self.session_id
-        self.db.set_session_state(
-            session_id, transition.target.value, ended=transition.target in ENDED
-        )
-        self.db.add_journal(
-            session_id,
-            at=transition.at,
-            source=transition.source.value,
-            target=transition.target.value,
-            reason=transition.reason,
-            stage=transition.stage,
-        )
+        # the recording first: its stage marks must never depend on the database
         self._track_stage(transition)
+
+        def journal(db: Database) -> None:
+            db.set_session_state(
+                session_id, transition.target.value, ended=transition.target in ENDED
+            )
+            db.add_journal(
+                session_id,
+                at=transition.at,
+                source=transition.source.value,
+                target=transition.target.value,
+                reason=transition.reason,
+                stage=transition.stage,
+            )
+
+        self._write(f"journal {transition.target.value}", journal)
 
     def _track_stage(self, transition: Transition) -> None:
         """Stage rows and the frames file's stage marks follow the transitions.
@@ -326,8 +394,8 @@ class SessionRunner:
             self._recording = None
             completed = transition.target in STAGE_COMPLETED_BY
             recorder.mark(STAGE_END, index=index, attempt=attempt, completed=completed)
-            self.db.update_stage(
-                self._stage_ids[(index, attempt)],
+            self._update_stage(
+                (index, attempt),
                 ended_at=transition.at,
                 state="completed" if completed else "interrupted",
             )
@@ -338,21 +406,34 @@ class SessionRunner:
         spec = self.protocol.stages[index]
         if transition.target is SessionState.RAMPING:
             attempt = self._attempts[index] = self._attempts.get(index, 0) + 1
-            self._stage_ids[(index, attempt)] = self.db.add_stage(
-                self.session_id, index, spec.name, spec.speed_kmh, spec.steps, attempt
-            )
+            key, session_id = (index, attempt), self.session_id
+
+            def add_stage(db: Database) -> None:
+                self._stage_ids[key] = db.add_stage(
+                    session_id, index, spec.name, spec.speed_kmh, spec.steps, attempt
+                )
+
+            self._write(f"add stage {spec.name}", add_stage)
         elif transition.target is SessionState.RECORDING:
             attempt = self._attempts.get(index, 1)
             self._recording = (index, attempt)
             recorder.mark(
                 STAGE_START, index=index, name=spec.name, speed_kmh=spec.speed_kmh, attempt=attempt
             )
-            self.db.update_stage(
-                self._stage_ids[(index, attempt)], started_at=transition.at, state="recording"
-            )
+            self._update_stage((index, attempt), started_at=transition.at, state="recording")
             name = take_name(self.session_id, spec.name, attempt)
-            stage_id = self._stage_ids[(index, attempt)]
-            self._take_command(lambda: self._start_take(name, stage_id), "recording")
+            key = (index, attempt)
+            self._take_command(lambda: self._start_take(name, key), "recording")
+
+    def _update_stage(self, key: tuple[int, int], **fields: Any) -> None:
+        """Update a stage row once the writer has created it (writes run in order)."""
+
+        def update(db: Database) -> None:
+            stage_id = self._stage_ids.get(key)
+            if stage_id is not None:  # its creation was refused (logged there)
+                db.update_stage(stage_id, **fields)
+
+        self._write("update stage", update)
 
     # -- the vendor's own recording (take control) -----------------------------------------
 
@@ -380,21 +461,25 @@ class SessionRunner:
         assert self.session_id is not None
         logger.warning("session %d: vendor take: %s", self.session_id, message)
         self.take_errors.append(message)
-        self.db.add_journal(
-            self.session_id,
-            at=datetime.now(UTC),
-            source=state,
-            target=state,
-            reason=f"vendor take: {message}",
-            stage=None,
+        session_id, at = self.session_id, datetime.now(UTC)
+        self._write(
+            "journal a vendor take",
+            lambda db: db.add_journal(
+                session_id,
+                at=at,
+                source=state,
+                target=state,
+                reason=f"vendor take: {message}",
+                stage=None,
+            ),
         )
 
-    async def _start_take(self, name: str, stage_id: int) -> None:
+    async def _start_take(self, name: str, stage: tuple[int, int]) -> None:
         assert self._take_control is not None
         await self._take_control.start_take(name)
         self._take_running = True
         self.vendor_takes.append(name)
-        self.db.update_stage(stage_id, vendor_take=name)
+        self._update_stage(stage, vendor_take=name)
         logger.info("session %s: vendor take %s started", self.session_id, name)
 
     async def _stop_take(self) -> None:
@@ -426,37 +511,51 @@ class SessionRunner:
     ) -> None:
         health = source.health.snapshot().__dict__
         for summary in summaries:
-            row = frames_row
-            if summary.format != "mcf":
-                row = self.db.add_recording(
-                    session_id, path=str(summary.path), format=summary.format
+
+            def finish(db: Database, summary: RecordingSummary = summary) -> None:
+                row = frames_row
+                if summary.format != "mcf":
+                    row = db.add_recording(
+                        session_id, path=str(summary.path), format=summary.format
+                    )
+                db.finish_recording(
+                    row,
+                    sha256=summary.sha256,
+                    bytes=summary.bytes,
+                    frames=summary.frames,
+                    health=health,
                 )
-            self.db.finish_recording(
-                row,
-                sha256=summary.sha256,
-                bytes=summary.bytes,
-                frames=summary.frames,
-                health=health,
-            )
+
+            self._write(f"finish recording {summary.path.name}", finish)
 
     def _store_steps(self, session_id: int, outcome: SessionOutcome) -> None:
         for stage in outcome.stages:
-            stage_id = self._stage_ids.get((stage.index, stage.attempt))
+            key = (stage.index, stage.attempt)
             rows = [
                 StepRow(
                     s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, stage.spec.speed_kmh
                 )
                 for s in stage.steps
             ]
-            self.db.add_steps(session_id, stage_id, rows)
-            if stage_id is not None:
-                self.db.update_stage(
-                    stage_id,
-                    steps_recorded=len(stage.steps),
-                    belt_kmh_mean=stage.belt_kmh_mean,
-                    first_frame=stage.first_frame,
-                    last_frame=stage.last_frame,
-                )
+
+            def store(
+                db: Database,
+                key: tuple[int, int] = key,
+                stage: StageResult = stage,
+                rows: list[StepRow] = rows,
+            ) -> None:
+                stage_id = self._stage_ids.get(key)
+                db.add_steps(session_id, stage_id, rows)
+                if stage_id is not None:
+                    db.update_stage(
+                        stage_id,
+                        steps_recorded=len(stage.steps),
+                        belt_kmh_mean=stage.belt_kmh_mean,
+                        first_frame=stage.first_frame,
+                        last_frame=stage.last_frame,
+                    )
+
+            self._write(f"store the steps of {stage.spec.name}", store)
 
     def _score_recording(self, _results: Sequence[StageResult]) -> SystemScore:
         """The engine's SCORING step (in a worker thread): scores from the recording on disk —
@@ -476,6 +575,11 @@ class SessionRunner:
             logger.warning("session %d: not scored: %s", session_id, report.score_error)
             return
         stages, per_stage = self._scored
-        rows = session_score_rows(outcome.score, per_stage, stages, self._stage_ids)
-        self.db.add_scores(session_id, rows, origin="live")
+        score = outcome.score
+
+        def store(db: Database) -> None:
+            rows = session_score_rows(score, per_stage, stages, self._stage_ids)
+            db.add_scores(session_id, rows, origin="live")
+
+        self._write("store the scores", store)
         report.score = outcome.score

@@ -82,6 +82,8 @@ class SessionSettings(BaseModel):
     time_scale: float = Field(default=1.0, gt=0)
     #: name, start and stop the vendor's own recording of each stage where the source can
     vendor_takes: bool = True
+    #: a session does not start while the recording volume has less free space than this
+    min_free_mb: float = Field(default=500.0, ge=0)
 
 
 class BusSettings(BaseModel):

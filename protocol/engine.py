@@ -49,6 +49,9 @@ logger = logging.getLogger(__name__)
 
 S = SessionState
 
+#: the frame pump hands the loop to the other tasks at least this often
+PUMP_SLICE_NS = 5_000_000
+
 
 @dataclass(frozen=True)
 class EngineSettings:
@@ -269,6 +272,7 @@ class SessionEngine:
         #: the plan itself stopped the belt (before the first stage, by a pause); only then may
         #: a stage start it: a belt found stopped otherwise stopped under the subject
         self._belt_stopped_by_plan = True
+        self._notices: dict[str, str] = {}
         self._t0 = time.monotonic()
 
     # -- listeners ----------------------------------------------------------------------------
@@ -368,6 +372,15 @@ class SessionEngine:
 
     # -- live view ----------------------------------------------------------------------------
 
+    def set_notice(self, topic: str, text: str | None) -> None:
+        """Something the operator must see that is not the session's own state (e.g. the
+        database being unreachable); None clears it. Shown in :meth:`progress`."""
+        if text is None:
+            self._notices.pop(topic, None)
+        else:
+            self._notices[topic] = text
+            logger.warning("%s: %s", topic, text)
+
     def session_time_s(self) -> float:
         """Session time since the engine started: wall seconds times the time scale."""
         return (time.monotonic() - self._t0) * self.settings.time_scale
@@ -409,6 +422,7 @@ class SessionEngine:
             },
             "health": self.health(),
             "quality": self._latest_quality,
+            "notices": dict(self._notices),
         }
 
     # -- the session --------------------------------------------------------------------------
@@ -705,6 +719,7 @@ class SessionEngine:
     # -- frames -------------------------------------------------------------------------------
 
     async def _pump_frames(self) -> None:
+        yielded_ns = time.monotonic_ns()
         try:
             async for frame in self.source.frames():
                 now_ns = time.monotonic_ns()
@@ -726,8 +741,11 @@ class SessionEngine:
                 steps = counter.push(frame) if self._counting and counter is not None else []
                 if rec is not None:
                     self._on_recording_frame(rec, frame, steps)
-                if self.frames_received % 32 == 0:
-                    await asyncio.sleep(0)  # a backlog must not starve the other tasks
+                if now_ns - yielded_ns > PUMP_SLICE_NS:
+                    # a backlog must not starve the other tasks (the belt's heartbeat above
+                    # all): on a loaded host one frame can take milliseconds
+                    await asyncio.sleep(0)
+                    yielded_ns = time.monotonic_ns()
         except asyncio.CancelledError:
             raise
         except Exception as exc:

@@ -76,9 +76,10 @@ class SafetyLimits:
     heartbeat_failures: int = 2
     #: refuse a device without its own comm-loss watchdog (a crash would leave it running)
     require_device_watchdog: bool = True
-    #: a heartbeat gap longer than this means this process stalled and the device's watchdog
-    #: may have stopped the belt: the belt is held. None = two default heartbeat periods (two
-    #: thirds of the device watchdog, at most 1 s), however often ``heartbeat_s`` beats
+    #: a heartbeat gap longer than this while the belt runs means this process stalled and the
+    #: device's watchdog may have stopped the belt: the belt is held. None = two default
+    #: heartbeat periods (two thirds of the device watchdog, at most 1 s), however often
+    #: ``heartbeat_s`` beats
     max_heartbeat_gap_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -109,6 +110,7 @@ class SafeTreadmill:
         #: the belt was started by us and not stopped by us since: reading it stopped is a fault
         self._expect_running = False
         self._last_beat: float | None = None
+        self._status_inflight: asyncio.Future[TreadmillStatus] | None = None
         self.last_status: TreadmillStatus | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -238,6 +240,14 @@ class SafeTreadmill:
         return await self._read_status()
 
     async def _read_status(self) -> TreadmillStatus:
+        """One read-back; callers that ask while one is on the wire share its answer, so the
+        engine's polls never queue up in front of the heartbeat on a slow link."""
+        inflight = self._status_inflight
+        if inflight is None or inflight.done():
+            inflight = self._status_inflight = asyncio.ensure_future(self._fetch_status())
+        return await asyncio.shield(inflight)
+
+    async def _fetch_status(self) -> TreadmillStatus:
         async with self._lock:
             status = await self.driver.status()
         self._observe(status)
@@ -285,7 +295,8 @@ class SafeTreadmill:
         gap = self.heartbeat_gap_s()
         if self._latched is not None or self._heartbeat_task is None:
             return
-        if gap <= self.max_heartbeat_gap_s:
+        # a stopped belt cannot be stopped under anyone: only a belt we drive is at stake
+        if not self._expect_running or gap <= self.max_heartbeat_gap_s:
             return
         watchdog = self.driver.watchdog_s
         tripped = (
@@ -468,11 +479,16 @@ class SafeTreadmill:
     async def _heartbeat_loop(self) -> None:
         failures = 0
         period = self.heartbeat_period_s
+        stopped_for = self._latched  # a latch found on connect was handled there
         while True:
-            await asyncio.sleep(period)
+            # beats on a fixed schedule from the previous send, so the device's interval is the
+            # period (not period + the exchange's round trips) on a slow link or loaded host
+            last = self._last_beat if self._last_beat is not None else self._clock()
+            await asyncio.sleep(max(0.0, last + period - self._clock()))
             if self._latched is None:
                 self._check_heartbeat_gap()
                 if self._latched is not None:
+                    stopped_for = self._latched
                     await self._emergency_stop(self._latched)
             try:
                 async with self._lock:
@@ -480,7 +496,7 @@ class SafeTreadmill:
                     # (an unanswered heartbeat is the contact check below)
                     self._last_beat = self._clock()
                     await self.driver.heartbeat()
-                    status = await self.driver.status()
+                await self._read_status()  # observed there: faults, e-stops, stops
             except (TreadmillError, OSError, TimeoutError) as exc:
                 failures += 1
                 logger.warning("treadmill heartbeat failed (%d): %s", failures, exc)
@@ -491,8 +507,7 @@ class SafeTreadmill:
                     return
                 continue
             failures = 0
-            was_latched = self._latched is not None
-            self._observe(status)
-            if self._latched is not None and not was_latched:
+            if self._latched is not None and self._latched != stopped_for:
                 # take the run command away too, so clearing the e-stop cannot restart the belt
+                stopped_for = self._latched
                 await self._emergency_stop(self._latched)

@@ -93,7 +93,7 @@ def session_run(
     ui = TerminalSession(auto_confirm=yes)
     report = asyncio.run(ui.run(runner))
     _print_report(report)
-    if report.state != "done":
+    if report.state != "done" or report.storage_error:
         raise typer.Exit(1)
 
 
@@ -224,6 +224,7 @@ def progress_rows(progress: dict[str, Any]) -> list[tuple[str, str]]:
         ("belt km/h", belt),
         ("stream", stream),
         ("running quality", _quality_text(progress.get("quality"))),
+        *((topic, text) for topic, text in (progress.get("notices") or {}).items()),
     ]
 
 
@@ -240,6 +241,8 @@ def _print_report(report: SessionReport) -> None:
         console.print(f"vendor takes: {', '.join(report.vendor_takes)}")
     for error in report.take_errors:
         err_console.print(f"vendor take: {error}", highlight=False)
+    if report.storage_error:
+        err_console.print(f"database: {report.storage_error}", highlight=False)
 
 
 @app.command()

@@ -5,6 +5,7 @@ Importing this package imports SQLAlchemy; CLI commands import it inside the com
 
 from .database import (
     Database,
+    DatabaseUnreachable,
     MocapSystemInfo,
     ScoreRow,
     StepRow,
@@ -17,6 +18,7 @@ from .database import (
 
 __all__ = [
     "Database",
+    "DatabaseUnreachable",
     "MocapSystemInfo",
     "ScoreRow",
     "StepRow",

@@ -30,7 +30,15 @@ from sqlalchemy import (
     text,
 )
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.exc import (
+    ArgumentError,
+    DBAPIError,
+    DisconnectionError,
+    InterfaceError,
+    NoSuchModuleError,
+    OperationalError,
+    SQLAlchemyError,
+)
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
@@ -90,6 +98,11 @@ HEADLINE_MEASURES = (
 
 class StorageError(MocapbenchError):
     """The database cannot be reached, is not at this software's schema, or refused a write."""
+
+
+class DatabaseUnreachable(StorageError):
+    """The server or file did not answer (connection refused or lost, timed out, locked):
+    the same write may succeed later."""
 
 
 @dataclass(frozen=True)
@@ -156,6 +169,13 @@ def _one_line(exc: BaseException, password: str | None) -> str:
     if password:
         message = message.replace(password, "***")
     return message
+
+
+def _is_transient(exc: SQLAlchemyError) -> bool:
+    """A fault of the connection, not of the statement: retrying the write can succeed."""
+    if isinstance(exc, OperationalError | InterfaceError | DisconnectionError):
+        return True
+    return isinstance(exc, DBAPIError) and bool(exc.connection_invalidated)
 
 
 def _finite(value: float | None) -> float | None:
@@ -340,9 +360,8 @@ class Database:
         except StorageError:
             raise
         except SQLAlchemyError as exc:
-            raise StorageError(
-                f"cannot {action} in {self.url}: {_one_line(exc, self._password)}"
-            ) from None
+            kind = DatabaseUnreachable if _is_transient(exc) else StorageError
+            raise kind(f"cannot {action} in {self.url}: {_one_line(exc, self._password)}") from None
 
     @contextmanager
     def _write(self, action: str) -> Iterator[Session]:

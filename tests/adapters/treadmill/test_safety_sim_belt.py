@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import re
 import time
 
 import pytest
@@ -197,7 +198,8 @@ def test_a_stalled_process_holds_the_belt_and_refuses_to_move_it_again() -> None
             time.sleep(0.8)  # the whole loop stalls: no heartbeat reaches the device
             status = await belt.status()  # reading is allowed, and notices the gap
             assert status.state is BeltState.STOPPED and sim.belt.watchdog_tripped
-            assert belt.latched is not None and "stalled for 0.8" in belt.latched
+            stalled = re.search(r"stalled for ([0-9.]+) s", belt.latched or "")
+            assert stalled and float(stalled.group(1)) >= 0.8, belt.latched
             assert "watchdog has stopped the belt" in belt.latched
             with pytest.raises(BeltLatched):
                 await belt.start()
