@@ -112,6 +112,8 @@ class SafeTreadmill:
         self._last_beat: float | None = None
         self._status_inflight: asyncio.Future[TreadmillStatus] | None = None
         self.last_status: TreadmillStatus | None = None
+        #: when (this clock) ``last_status`` was read; a reading only ever gets older
+        self.last_status_at: float | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -205,6 +207,15 @@ class SafeTreadmill:
         return self._latched
 
     @property
+    def contact_lost(self) -> str | None:
+        """Why the device is taken to be gone (unanswered heartbeats), or None."""
+        return None if self._contact_lost is None else str(self._contact_lost) or "no answer"
+
+    def status_age_s(self) -> float | None:
+        """Seconds since the belt was last read back (None: never)."""
+        return None if self.last_status_at is None else self._clock() - self.last_status_at
+
+    @property
     def commanded_kmh(self) -> float:
         """The setpoint last sent, at device resolution."""
         return self._commanded_kmh
@@ -254,7 +265,7 @@ class SafeTreadmill:
         return status
 
     def _observe(self, status: TreadmillStatus) -> None:
-        self.last_status = status
+        self.last_status, self.last_status_at = status, self._clock()
         if self._latched is not None:
             return
         self._check_heartbeat_gap()

@@ -123,7 +123,10 @@ class SourceOut(BaseModel):
 class TreadmillOut(BaseModel):
     driver: str
     connected: bool
+    #: the last reading; "unknown" once it is older than a few seconds or the drive is gone
     state: str
+    #: seconds since the belt was last read back (None: never)
+    status_age_s: float | None
     actual_kmh: float | None
     target_kmh: float | None
     commanded_kmh: float | None

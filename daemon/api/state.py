@@ -40,6 +40,8 @@ from .security import ControlLease
 logger = logging.getLogger(__name__)
 
 SKELETON_HZ = 30.0
+#: a belt reading older than this is shown as unknown (the heartbeat reads it every <= 0.5 s)
+STATUS_STALE_S = 2.0
 IDLE_HEALTH_S = 1.0
 
 
@@ -350,19 +352,30 @@ class Daemon(StationView):
         return treadmill
 
     def treadmill_status(self) -> dict[str, Any]:
+        """The belt as last read back, never older than it says: a reading older than
+        ``STATUS_STALE_S`` (or a device that stopped answering) shows as unknown."""
         treadmill = self.treadmill
         status = treadmill.last_status if treadmill is not None else None
+        age = treadmill.status_age_s() if treadmill is not None else None
+        lost = treadmill.contact_lost if treadmill is not None else None
+        fresh = status is not None and age is not None and age <= STATUS_STALE_S and not lost
+        connected = bool(treadmill is not None and treadmill.connected and not lost)
+        if status is None or treadmill is None:
+            state = "disconnected"
+        else:
+            state = status.state.value if fresh else "unknown"
         return {
             "driver": self.settings.treadmill.driver,
-            "connected": bool(treadmill is not None and treadmill.connected),
-            "state": status.state.value if status is not None else "disconnected",
-            "actual_kmh": status.actual_kmh if status is not None else None,
-            "target_kmh": status.target_kmh if status is not None else None,
+            "connected": connected,
+            "state": state,
+            "status_age_s": age,
+            "actual_kmh": status.actual_kmh if status is not None and fresh else None,
+            "target_kmh": status.target_kmh if status is not None and fresh else None,
             "commanded_kmh": treadmill.commanded_kmh if treadmill is not None else None,
-            "watchdog_armed": status.watchdog_armed if status is not None else None,
+            "watchdog_armed": status.watchdog_armed if status is not None and fresh else None,
             "latched": treadmill.latched if treadmill is not None else None,
             "max_kmh": treadmill.limits.max_kmh if treadmill is not None else None,
-            "error": self.treadmill_error,
+            "error": self.treadmill_error or lost,
             "controller": self.control.holder,
         }
 

@@ -375,3 +375,27 @@ async def _listen_to_the_bus(endpoint: str, act: Any) -> dict[str, Any]:
         raw.close(linger=0)
         context.term()
     return seen
+
+
+def test_a_belt_drive_that_dies_shows_as_gone_not_as_its_last_reading(tmp_path: Path) -> None:
+    """The drive's process is killed while the belt runs: the daemon's treadmill status turns
+    to not connected and unknown within seconds, instead of "running at 4 km/h" until the next
+    session (issue 14)."""
+    with station_daemon(tmp_path) as (station, daemon):
+        operator = Operator(daemon)
+        session = operator.create_and_start()
+        operator.run_to_recording(session)
+        before = httpx.get(daemon.url + "/api/v1/treadmill").json()
+        assert before["connected"] and before["state"] == "running", before
+        assert before["status_age_s"] is not None and before["status_age_s"] < 2.0
+        station.proc.kill()  # the belt drive (and the mocap server) die with their process
+        station.proc.wait()
+
+        def gone() -> dict[str, Any] | None:
+            now = httpx.get(daemon.url + "/api/v1/treadmill").json()
+            return now if not now["connected"] and now["state"] == "unknown" else None
+
+        after = wait_for(gone, 10, "the treadmill status to admit the drive is gone")
+        assert after["actual_kmh"] is None
+        detail = operator.wait_state(session, {"aborted"}, 30)
+    assert detail["state"] == "aborted"
