@@ -82,8 +82,10 @@ class SalvageResult:
     stages: int
     frames: int
     truncated: bool
-    score_set: int
-    score: SystemScore
+    #: None when the stages could not be scored (``not_scored`` says why)
+    score_set: int | None
+    score: SystemScore | None
+    not_scored: str | None = None
 
 
 def _frames_file(path: Path) -> Path:
@@ -189,10 +191,18 @@ def salvage_recording(
     _add_missing_stages(db, session_id, stages, ids)
     _store_offline_steps(db, session_id, stages, ids, params)
     system = str(content.meta.get("system") or detail.get("system") or "system")
-    pooled, per_stage = score_recorded(system, stages, params)
-    set_id = db.add_scores(
-        session_id, session_score_rows(pooled, per_stage, stages, ids), origin="salvage"
-    )
+    pooled: SystemScore | None = None
+    set_id: int | None = None
+    not_scored: str | None = None
+    try:
+        pooled, per_stage = score_recorded(system, stages, params)
+    except MocapbenchError as exc:  # too few steps: the session is restored all the same
+        not_scored = str(exc)
+        logger.warning("session %d: not scored: %s", session_id, not_scored)
+    else:
+        set_id = db.add_scores(
+            session_id, session_score_rows(pooled, per_stage, stages, ids), origin="salvage"
+        )
     recording = _frames_recording(db.session_detail(session_id))
     db.finish_recording(
         int(recording["id"]),
@@ -208,10 +218,11 @@ def salvage_recording(
         source=previous,
         target=SALVAGED,
         reason=f"rebuilt from {file.name} after a crash"
-        + (" (torn last record ignored)" if content.truncated else ""),
+        + (" (torn last record ignored)" if content.truncated else "")
+        + (f"; not scored: {not_scored}" if not_scored else ""),
         stage=None,
     )
     db.set_session_state(session_id, SALVAGED, ended=True)
     return SalvageResult(
-        session_id, len(stages), len(content.frames), content.truncated, set_id, pooled
+        session_id, len(stages), len(content.frames), content.truncated, set_id, pooled, not_scored
     )

@@ -278,8 +278,10 @@ def salvage(
     console.print(
         f"session {result.session_id}: salvaged {result.stages} stage(s), {result.frames} frames"
         + (" (torn tail ignored)" if result.truncated else "")
-        + f"; score set {result.score_set}"
+        + (f"; score set {result.score_set}" if result.score_set is not None else "")
     )
+    if result.not_scored:
+        err_console.print(f"not scored: {result.not_scored}", highlight=False)
 
 
 @app.command("report")
