@@ -32,6 +32,7 @@ from mocapbench.protocol.definition import MeasuringProtocol, load_protocol
 from mocapbench.protocol.engine import (
     EngineSettings,
     SessionEngine,
+    SessionEvent,
     SessionOutcome,
     StageResult,
 )
@@ -44,6 +45,7 @@ from .recording import RecordingSummary, SessionRecorder, check_free_space
 from .session_scores import (
     STAGE_END,
     STAGE_START,
+    STAGE_STEPS,
     RecordedStage,
     recorded_stages,
     score_recorded,
@@ -266,6 +268,7 @@ class SessionRunner:
                     scorer=self._score_recording,
                 )
                 engine.machine.add_listener(self._on_transition)
+                engine.add_listener(self._on_event)
                 engine.add_frame_listener(recorder.on_frame)
                 recorder.on_failure = engine.abort  # frames no longer kept: stop at once
                 if on_engine is not None:
@@ -381,6 +384,19 @@ class SessionRunner:
             )
 
         self._write(f"journal {transition.target.value}", journal)
+
+    def _on_event(self, event: SessionEvent) -> None:
+        """A stage's scored steps go into the recording, before its end mark: the one
+        definition that live scoring, rescore, salvage and reports all read."""
+        if event.kind != "stage" or self._recorder is None:
+            return
+        data = event.data
+        self._recorder.mark(
+            STAGE_STEPS,
+            index=data["stage"],
+            attempt=data["attempt"],
+            steps=data["scored_steps"],
+        )
 
     def _track_stage(self, transition: Transition) -> None:
         """Stage rows and the frames file's stage marks follow the transitions.

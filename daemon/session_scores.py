@@ -1,7 +1,10 @@
 """From a session's frames file to scores: the recorded stages as Takes, and score rows.
 
 The live session, ``rescore`` and ``salvage`` all go through here, so a score in the database
-always comes from the recording on disk by one code path.
+always comes from the recording on disk by one code path. A stage's scored steps are the ones
+the session engine counted (warm-ups excluded), with the belt speed measured during each,
+written by the runner as a ``stage_steps`` mark; only a stage without one (cut by a crash, or
+recorded by an older version) has its steps found again by the offline detector.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import numpy as np
 
 from mocapbench.adapters.capture.framefile import FrameFileContent
 from mocapbench.motion import MocapbenchError, Take
+from mocapbench.scoring.gait import SCORED_STEPS, GivenStep
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore, score_system
 
@@ -24,6 +28,7 @@ logger = logging.getLogger(__name__)
 
 STAGE_START = "stage_start"
 STAGE_END = "stage_end"
+STAGE_STEPS = "stage_steps"
 
 
 @dataclass(frozen=True)
@@ -36,25 +41,35 @@ class RecordedStage:
     attempt: int
     completed: bool  # False: interrupted (pause, abort) or cut by a crash
     take: Take
+    #: how many steps the engine counted in it (None: no ``stage_steps`` mark, found offline)
+    counted_steps: int | None = None
 
 
 def recorded_stages(content: FrameFileContent) -> list[RecordedStage]:
     """Every stage attempt in the file, in order (an unclosed last one counts as cut)."""
     found: list[RecordedStage] = []
     open_mark: Any = None
+    steps: list[dict[str, Any]] | None = None
     for mark in content.marks:
         if mark.label == STAGE_START:
-            open_mark = mark
+            open_mark, steps = mark, None
+        elif mark.label == STAGE_STEPS and open_mark is not None:
+            steps = list(mark.info.get("steps") or [])
         elif mark.label == STAGE_END and open_mark is not None:
-            found += _stage(content, open_mark, mark.frame_index, bool(mark.info.get("completed")))
+            completed = bool(mark.info.get("completed"))
+            found += _stage(content, open_mark, mark.frame_index, completed, steps)
             open_mark = None
     if open_mark is not None:
-        found += _stage(content, open_mark, len(content.frames), False)
+        found += _stage(content, open_mark, len(content.frames), False, None)
     return found
 
 
 def _stage(
-    content: FrameFileContent, start: Any, stop: int, completed: bool
+    content: FrameFileContent,
+    start: Any,
+    stop: int,
+    completed: bool,
+    steps: list[dict[str, Any]] | None,
 ) -> list[RecordedStage]:
     if stop - start.frame_index < 2:
         return []
@@ -62,6 +77,8 @@ def _stage(
     take = content.to_take(start=start.frame_index, stop=stop)
     speed = float(info.get("speed_kmh", 0.0))
     extra = {**take.meta.extra, "belt_speed_kmh": np.full(take.n_frames, speed)}
+    if steps is not None:
+        extra[SCORED_STEPS] = scored_steps_of_take(take, steps)
     take = replace(take, meta=replace(take.meta, extra=extra))
     return [
         RecordedStage(
@@ -71,8 +88,26 @@ def _stage(
             attempt=int(info.get("attempt", 1)),
             completed=completed,
             take=take,
+            counted_steps=None if steps is None else len(steps),
         )
     ]
+
+
+def scored_steps_of_take(take: Take, steps: Sequence[dict[str, Any]]) -> list[GivenStep]:
+    """The engine's counted steps (source frame numbers) as frame indices of ``take``; a step
+    whose frames are not all in the take (a gap at its edge) is left out, and said so."""
+    numbers = np.asarray(take.frame)
+    given: list[GivenStep] = []
+    for step in steps:
+        first, last = int(step["start_frame"]), int(step["stop_frame"])
+        start, stop = np.searchsorted(numbers, [first, last])
+        if stop >= len(numbers) or numbers[start] != first or numbers[stop] != last:
+            logger.warning("scored step %d..%d is not in the recording: left out", first, last)
+            continue
+        belt = step.get("belt_kmh")
+        speed = float(belt) if belt is not None and np.isfinite(belt) else None
+        given.append(GivenStep(str(step["side"]), int(start), int(stop), speed))
+    return given
 
 
 def usable_stages(stages: Sequence[RecordedStage], *, include_cut: bool) -> list[RecordedStage]:

@@ -117,6 +117,22 @@ class StageResult:
     end_s: float
     belt_kmh_mean: float
     attempt: int
+    #: the belt speed measured during each counted step (mean of its frames' readings)
+    step_belt_kmh: tuple[float, ...] = ()
+
+    def scored_steps(self) -> list[dict[str, Any]]:
+        """The stage's scored steps as data: exactly the counted steps (warm-ups excluded),
+        each with the belt speed measured during it; written into the recording."""
+        speeds = self.step_belt_kmh or (float("nan"),) * len(self.steps)
+        return [
+            {
+                "side": step.side,
+                "start_frame": step.start_frame,
+                "stop_frame": step.stop_frame,
+                "belt_kmh": speed,
+            }
+            for step, speed in zip(self.steps, speeds, strict=True)
+        ]
 
 
 @dataclass(frozen=True)
@@ -704,6 +720,10 @@ class SessionEngine:
         kept = [i for i, f in enumerate(rec.frames) if first <= f.frame_number <= last]
         belt = [rec.belt_kmh[i] for i in kept]
         self._stage_frames[rec.index] = ([rec.frames[i] for i in kept], belt)
+        numbers = np.fromiter((f.frame_number for f in rec.frames), dtype=np.int64)
+        readings = np.asarray(rec.belt_kmh, dtype=np.float64)
+        step_belt = tuple(_mean_between(numbers, readings, s.start_frame, s.stop_frame)
+                          for s in rec.steps)  # fmt: skip
         return StageResult(
             index=rec.index,
             spec=rec.spec,
@@ -714,6 +734,7 @@ class SessionEngine:
             end_s=rec.frames[kept[-1]].source_time,
             belt_kmh_mean=float(np.mean(belt)) if belt else float("nan"),
             attempt=rec.attempt,
+            step_belt_kmh=step_belt,
         )
 
     # -- frames -------------------------------------------------------------------------------
@@ -945,6 +966,13 @@ class SessionEngine:
                 self._publish("health", self.health())
 
 
+def _mean_between(numbers: np.ndarray, values: np.ndarray, first: int, last: int) -> float:
+    """Mean of the finite ``values`` whose frame ``numbers`` lie in ``first..last``."""
+    inside = values[(numbers >= first) & (numbers <= last)]
+    inside = inside[np.isfinite(inside)]
+    return float(inside.mean()) if inside.size else float("nan")
+
+
 def _stage_data(result: StageResult) -> dict[str, Any]:
     sides = {"left": 0, "right": 0}
     for step in result.steps:
@@ -960,4 +988,5 @@ def _stage_data(result: StageResult) -> dict[str, Any]:
         "end_s": result.end_s,
         "belt_kmh_mean": result.belt_kmh_mean,
         "attempt": result.attempt,
+        "scored_steps": result.scored_steps(),
     }

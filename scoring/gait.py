@@ -46,6 +46,21 @@ class Step:
         return self.stop_time - self.start_time
 
 
+#: ``take.meta.extra`` key: steps already decided (a live session's counted steps), which
+#: ``cut_steps`` uses as they are instead of finding its own
+SCORED_STEPS = "scored_steps"
+
+
+@dataclass(frozen=True)
+class GivenStep:
+    """A step decided before scoring: frame indices ``start..stop`` of the take."""
+
+    side: str
+    start: int
+    stop: int
+    belt_speed_kmh: float | None = None
+
+
 @dataclass(frozen=True)
 class RejectedStep:
     side: Side
@@ -174,6 +189,19 @@ def _extrema(signal: FloatArray, rate_hz: float) -> NDArray[np.int64]:
 # -- steps --------------------------------------------------------------------------------------
 
 
+def _given_steps(take: Take, given: list[GivenStep]) -> tuple[Step, ...]:
+    steps = []
+    for g in given:
+        if g.side not in SIDES or not 0 <= g.start < g.stop < take.n_frames:
+            raise StepDetectionError(f"given step {g} does not fit a take of {take.n_frames}")
+        side: Side = "left" if g.side == "left" else "right"
+        time = take.time
+        steps.append(
+            Step(side, g.start, g.stop, float(time[g.start]), float(time[g.stop]), g.belt_speed_kmh)
+        )
+    return tuple(steps)
+
+
 def cut_steps(take: Take, params: ScoringParameters | None = None) -> StepCut:
     """Toe-offs of both feet, then steps between contralateral toe-offs, with rejections."""
     params = params or ScoringParameters()
@@ -185,6 +213,9 @@ def cut_steps(take: Take, params: ScoringParameters | None = None) -> StepCut:
         toe_offs = toe_offs_zeni(points, axis, rate, params)
     else:
         toe_offs = toe_offs_oconnor(points, rate, params)
+    given = take.meta.extra.get(SCORED_STEPS)
+    if given is not None:
+        return StepCut(_given_steps(take, given), (), toe_offs, axis, joints)
     events = sorted([(int(f), side) for side in SIDES for f in toe_offs[side]])
     steps: list[Step] = []
     rejected: list[RejectedStep] = []

@@ -75,6 +75,9 @@ def test_a_whole_session_reaches_done_with_scores(
         assert stage["steps_recorded"] >= 20
     sides = [s["side"] for s in detail["steps"] if s["rejected"] is None]
     assert sides.count("left") >= 18 and sides.count("right") >= 18
+    # the scores are of exactly the counted steps, warm-ups excluded (one definition)
+    counted = {side: sides.count(side) for side in ("left", "right")}
+    assert {side: report.score.sides[side].n_steps for side in counted} == counted
     # scores: pooled (stage None) and per stage, PCA efficiency a fraction
     scores = live_set["scores"]
     pooled = {(s["measure"], s["side"]): s["value"] for s in scores if s["stage_id"] is None}
@@ -88,6 +91,11 @@ def test_a_whole_session_reaches_done_with_scores(
     assert not content.truncated and len(content.frames) == mcf["frames"]
     labels = [m.label for m in content.marks]
     assert labels.count("stage_start") == 2 and labels.count("stage_end") == 2
+    # each stage's scored steps are in the recording, with the belt speed measured during each
+    marked = [m.info for m in content.marks if m.label == "stage_steps"]
+    assert [len(m["steps"]) for m in marked] == [s["steps_recorded"] for s in stages.values()]
+    measured = [st["belt_kmh"] for m in marked for st in m["steps"]]
+    assert all(abs(v - 5.0) < 1.3 for v in measured)  # 4 and 6 km/h stages, as read back
     if system in ("optitrack", "art"):  # UDP sources: the datagrams too, byte for byte
         pcap = read_udp(Path(recordings["pcapng"]["path"]))
         assert len(pcap.datagrams) == recordings["pcapng"]["frames"] > 0
