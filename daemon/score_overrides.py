@@ -33,10 +33,14 @@ def _convert(key: str, text: str, default: Any) -> Any:
     return text
 
 
-def parse_overrides(items: Sequence[str]) -> ScoringParameters:
-    """``["lowpass_hz=8", "joints.left_foot=LAnkle"]`` -> parameters (defaults elsewhere)."""
+def parse_overrides(
+    items: Sequence[str], base: ScoringParameters | None = None
+) -> ScoringParameters:
+    """``["lowpass_hz=8", "joints.left_foot=LAnkle"]`` -> parameters (``base`` elsewhere, the
+    defaults unless given). The one parser of ``--param`` for score, compare and rescore."""
+    base = base or _DEFAULTS
     changes: dict[str, Any] = {}
-    joints: dict[str, str] = {}
+    joints: dict[str, str] = dataclasses.asdict(base.joints)
     fields = {f.name for f in dataclasses.fields(ScoringParameters)}
     joint_fields = {f.name for f in dataclasses.fields(JointNames)}
     for item in items:
@@ -62,10 +66,9 @@ def parse_overrides(items: Sequence[str]) -> ScoringParameters:
             changes[key] = _convert(key, text, getattr(_DEFAULTS, key))
         except ValueError:
             raise MocapbenchError(f"--param {key}: {text!r} is not a valid value") from None
-    if joints:
-        changes["joints"] = JointNames(**joints)
+    changes["joints"] = JointNames(**joints)
     try:
-        return dataclasses.replace(_DEFAULTS, **changes)
+        return dataclasses.replace(base, **changes)
     except (TypeError, ValueError) as exc:
         raise MocapbenchError(f"--param: {exc}") from None
 

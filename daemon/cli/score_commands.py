@@ -13,6 +13,7 @@ from rich.table import Table
 
 from mocapbench.daemon.cli import app, current_settings
 from mocapbench.daemon.results import expand_inputs, load_takes, score_document
+from mocapbench.daemon.score_overrides import parse_overrides
 from mocapbench.motion import MocapbenchError
 from mocapbench.scoring.params import JointNames, ScoringParameters
 from mocapbench.scoring.pipeline import Comparison, SystemScore, compare_systems, score_system
@@ -41,7 +42,21 @@ EntropyOption = Annotated[
 ]
 
 
-def build_parameters(joints: list[str] | None, events: str, entropy: str) -> ScoringParameters:
+ParamOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--param",
+        help="Scoring parameter override, KEY=VALUE (repeatable; as for rescore). "
+        "Wins over --joint, --events and --entropy.",
+    ),
+]
+
+
+def build_parameters(
+    joints: list[str] | None, events: str, entropy: str, overrides: list[str] | None = None
+) -> ScoringParameters:
+    """The named options first, then every ``--param`` (one parser for score, compare and
+    rescore: ``score_overrides.parse_overrides``)."""
     names: dict[str, str] = {}
     for item in joints or []:
         key, sep, value = item.partition("=")
@@ -54,11 +69,12 @@ def build_parameters(joints: list[str] | None, events: str, entropy: str) -> Sco
         raise MocapbenchError(f"--events must be zeni or oconnor, not {events!r}")
     if entropy not in ("pooled-joint-mm", "per-dimension", "fixed-width-mm"):
         raise MocapbenchError(f"--entropy: unknown reading {entropy!r}")
-    return ScoringParameters(
+    named = ScoringParameters(
         joints=JointNames(**names),
         event_method=events,  # type: ignore[arg-type]
         entropy_reading=entropy,  # type: ignore[arg-type]
     )
+    return parse_overrides(overrides or [], base=named)
 
 
 def score_systems(
@@ -152,9 +168,10 @@ def score(
     joint: JointOption = None,
     events: EventOption = "zeni",
     entropy: EntropyOption = "pooled-joint-mm",
+    param: ParamOption = None,
 ) -> None:
     """Score one system: PCA efficiency, entropy, SPARC and LDLJ per stance side."""
-    params = build_parameters(joint, events, entropy)
+    params = build_parameters(joint, events, entropy, param)
     systems = score_systems({system: files}, params, quiet=as_json)
     emit(systems, None, as_json, report)
 
@@ -169,6 +186,7 @@ def compare(
     joint: JointOption = None,
     events: EventOption = "zeni",
     entropy: EntropyOption = "pooled-joint-mm",
+    param: ParamOption = None,
 ) -> None:
     """Score several systems and rank them, with the paper's selectivity statistic."""
     groups: dict[str, list[str]] = {}
@@ -179,6 +197,6 @@ def compare(
         groups.setdefault(name, []).append(pattern)
     if len(groups) < 2:
         raise MocapbenchError("compare needs at least two systems (--system A=... --system B=...)")
-    params = build_parameters(joint, events, entropy)
+    params = build_parameters(joint, events, entropy, param)
     systems = score_systems(groups, params, quiet=as_json)
     emit(systems, compare_systems(systems), as_json, report)

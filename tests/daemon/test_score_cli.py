@@ -116,3 +116,44 @@ def test_bad_input_says_what_was_found_and_what_is_needed(
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_score_and_compare_take_param_overrides_like_rescore(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 14), Stage(6.0, 14)))
+    for name in ("art", "captury"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+    overrides = ("--param", "n_components=3", "--param", "canonical_frames=40")
+    scored = run_cli("score", str(tmp_path / "art.bvh"), "--json", *overrides)
+    assert scored.returncode == 0, scored.stderr
+    document = json.loads(scored.stdout)
+    assert document["parameters"]["n_components"] == 3
+    left = document["systems"]["system"]["measures"]["left"]
+    assert left["canonical_frames"] == 40
+    # the efficiency is the cumulative ratio of the first 3 components, not of 10
+    assert left["pca_efficiency"] == pytest.approx(sum(left["explained_variance_ratio"][:3]))
+    compared = run_cli(
+        "compare",
+        "--system",
+        f"art={tmp_path / 'art.bvh'}",
+        "--system",
+        f"captury={tmp_path / 'captury.bvh'}",
+        "--json",
+        "--events",
+        "oconnor",
+        "--param",
+        "entropy_reading=fixed-width-mm",
+    )
+    assert compared.returncode == 0, compared.stderr
+    parameters = json.loads(compared.stdout)["parameters"]
+    assert parameters["entropy_reading"] == "fixed-width-mm"
+    assert parameters["event_method"] == "oconnor"
+
+
+@pytest.mark.parametrize("command", ["score", "compare"])
+def test_a_bad_param_is_a_clear_error(tmp_path: Path, command: str) -> None:
+    systems = ["--system", "a=x.bvh", "--system", "b=y.bvh"] if command == "compare" else ["x"]
+    result = run_cli(command, *systems, "--param", "no_such=1")
+    assert result.returncode == 2
+    assert "unknown scoring parameter" in result.stderr
+    assert "Traceback" not in result.stderr

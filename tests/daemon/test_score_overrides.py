@@ -49,3 +49,10 @@ def test_stored_parameters_read_back_equal() -> None:
     assert parameters_from_dict(params.as_dict()) == params
     with pytest.raises(MocapbenchError, match="unknown fields"):
         parameters_from_dict({**params.as_dict(), "from_the_future": 1})
+
+
+def test_overrides_apply_over_a_base_and_keep_its_joints() -> None:
+    base = ScoringParameters(event_method="oconnor", joints=JointNames(pelvis="Hips"))
+    params = parse_overrides(["lowpass_hz=9", "joints.left_foot=LAnkle"], base=base)
+    assert params.event_method == "oconnor" and params.lowpass_hz == 9.0
+    assert params.joints == JointNames(pelvis="Hips", left_foot="LAnkle")
