@@ -312,13 +312,29 @@ def _locate_bad_line(
 # -- units and axes -------------------------------------------------------------------------
 
 
+def _placement_joints(hierarchy: _Hierarchy) -> set[int]:
+    """Joints whose OFFSET places the body in the room rather than describing it: the root and,
+    when the skeleton branches, the single-child chain from the root to the first joint with
+    several children (e.g. ``joint_Root -> Hips`` whose OFFSET is the subject's start position)."""
+    children: dict[int, list[int]] = {}
+    for j, item in enumerate(hierarchy.joints):
+        children.setdefault(item.parent, []).append(j)
+    chain, last = [0], 0
+    while len(children.get(last, [])) == 1:
+        last = children[last][0]
+        chain.append(last)
+    return set(chain) if len(children.get(last, [])) > 1 else {0}
+
+
 def _rest_positions(hierarchy: _Hierarchy) -> tuple[FloatArray, FloatArray]:
-    """Rest-pose joint and end-site positions in file units and axes (no rotation)."""
+    """Rest-pose joint and end-site positions of the body in file units and axes (no rotation),
+    the placement OFFSETs (see :func:`_placement_joints`) left out."""
     joints = hierarchy.joints
+    placement = _placement_joints(hierarchy)
     positions = np.zeros((len(joints), 3))
     for j, joint in enumerate(joints):
         base = positions[joint.parent] if joint.parent >= 0 else np.zeros(3)
-        positions[j] = base + np.asarray(joint.offset)
+        positions[j] = base + (0.0 if j in placement else np.asarray(joint.offset))
     ends = np.array(
         [positions[p] + np.asarray(o) for p, o in hierarchy.end_sites], dtype=np.float64
     ).reshape(-1, 3)
@@ -326,7 +342,7 @@ def _rest_positions(hierarchy: _Hierarchy) -> tuple[FloatArray, FloatArray]:
 
 
 def guess_units(extent: float) -> str:
-    """``auto`` units from the rest pose's largest extent (a human is 1-2.5 m tall).
+    """``auto`` units from the body's largest extent in the rest pose (a human is 1-2.5 m tall).
 
     Below 10 the file is taken to be in metres, below 500 in centimetres, else millimetres.
     """
@@ -337,18 +353,70 @@ def guess_units(extent: float) -> str:
     return "mm"
 
 
-def guess_up(hierarchy: _Hierarchy) -> str:
-    """``auto`` up axis: the axis along which the limbs extend most in the rest pose.
+#: the rest pose decides the up axis only when its limbs clearly stand along Y or Z
+_CLEAR_REST_POSE = 2.0
 
-    In a T- or A-pose legs and head extend along the vertical and only the arms sideways, so
-    summing |root-to-leaf| components per axis picks the vertical; positive is taken as up.
-    Only Y and Z are candidates (BVH files are Y-up or Z-up).
+
+def _rest_pose_up(hierarchy: _Hierarchy) -> str | None:
+    """Up axis from the bones of the rest pose, or None when the pose does not say.
+
+    Every bone (OFFSET below the placement joints, End Sites included) adds its length along
+    each axis: in a T- or A-pose legs, spine and neck stand vertical and only arms and feet lie
+    horizontal. Skeletons whose bones all run along their joints' own X axes (rest rotations
+    carried by the motion, as in the fixtures) stand along neither Y nor Z: None.
     """
+    placement = _placement_joints(hierarchy)
+    bones = [np.asarray(j.offset) for i, j in enumerate(hierarchy.joints) if i not in placement]
+    bones += [np.asarray(o) for _, o in hierarchy.end_sites]
+    if not bones:
+        return None
+    span = np.abs(np.array(bones, dtype=np.float64)).sum(axis=0)
+    vertical, other = (2, 1) if span[2] > span[1] else (1, 2)
+    if span[vertical] < _CLEAR_REST_POSE * span[other] or span[vertical] < 0.5 * span[0]:
+        return None
+    return "zy"[vertical == 1]
+
+
+def _motion_up(hierarchy: _Hierarchy, values: FloatArray, frame_time: float) -> str:
+    """Up axis from the motion: the body's lowest points (the feet on the floor) lie on a plane.
+
+    Per frame the lowest joint along the true vertical stays at floor height (within foot roll),
+    while along a horizontal axis the extreme joint swings and travels. So the axis whose
+    per-frame minimum varies least, relative to the body's extent along it, is up.
+    """
+    sample = values[:: max(1, len(values) // 200)]
+    meta = TakeMeta(system="", source="", rate_hz=_rate(frame_time), units="m", up="z")
+    take = _to_take(hierarchy, sample, frame_time, 1.0, _axis_change("z"), meta)
+    positions, _ = forward_kinematics(
+        take.skeleton, take.root_position, take.rotation, take.local_translation
+    )
+    body = [j for j in range(len(hierarchy.joints)) if j not in _placement_joints(hierarchy)]
+    positions = positions[:, body or [0]]
+    flatness = {}
+    for axis in (1, 2):
+        lowest = positions[:, :, axis].min(axis=1)
+        extent = float(np.median(np.ptp(positions[:, :, axis], axis=1)))
+        spread = float(np.percentile(lowest, 95) - np.percentile(lowest, 5))
+        flatness[axis] = spread / extent if extent > 0 else float("inf")
+    return "y" if flatness[1] <= flatness[2] else "z"
+
+
+def guess_up(
+    hierarchy: _Hierarchy, values: FloatArray | None = None, frame_time: float = 0.01
+) -> str:
+    """``auto`` up axis (Y or Z; positive is up), decided by the body, never by placement OFFSETs.
+
+    The rest pose's bones decide where they clearly stand along one axis
+    (:func:`_rest_pose_up`); otherwise the motion does (:func:`_motion_up`), and with fewer
+    than two frames of motion the larger bone span.
+    """
+    from_rest = _rest_pose_up(hierarchy)
+    if from_rest is not None:
+        return from_rest
+    if values is not None and len(values) >= 2:
+        return _motion_up(hierarchy, values, frame_time)
     positions, ends = _rest_positions(hierarchy)
-    has_child = {j.parent for j in hierarchy.joints}
-    leaves = [positions[j] for j in range(len(positions)) if j not in has_child]
-    points = np.vstack([np.array(leaves).reshape(-1, 3), ends])
-    span = np.abs(points - positions[0]).sum(axis=0)
+    span = np.ptp(np.vstack([positions, ends]), axis=0)
     return "z" if span[2] > span[1] else "y"
 
 
@@ -414,7 +482,7 @@ def parse_bvh(
     all_points = np.vstack([rest, ends])
     extent = float(np.ptp(all_points, axis=0).max()) if len(all_points) > 1 else 0.0
     file_units = guess_units(extent) if units == "auto" else units
-    file_up = guess_up(hierarchy) if up == "auto" else up
+    file_up = guess_up(hierarchy, values, frame_time) if up == "auto" else up
     if units == "auto" or up == "auto":
         logger.debug("%s: units %s, up %s (extent %.3g)", source, file_units, file_up, extent)
     if file_units not in METRES_PER_UNIT:

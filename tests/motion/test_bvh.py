@@ -319,3 +319,90 @@ def test_any_rotation_order_matches_scipy(take: Take, order: list[str]) -> None:
         rows.append(" ".join(out))
     again = parse_bvh(header + "\n" + "\n".join(rows) + "\n", units="m", up="z")
     assert np.abs(again.global_positions() - take.global_positions()).max() < 1e-6
+
+
+# -- up axis and units from the body, not from placement OFFSETs --------------------------------
+
+OFFSET_LINE = re.compile(r"^(\s*OFFSET)\s+(\S+)\s+(\S+)\s+(\S+)\s*$", re.MULTILINE)
+
+
+def _shift_offsets(text: str, count: int, shift: tuple[float, float, float]) -> str:
+    """``text`` with the first ``count`` OFFSET lines (root, then pelvis) moved by ``shift``."""
+    matches = list(OFFSET_LINE.finditer(text))[:count]
+    for match in reversed(matches):
+        moved = [float(match.group(k + 2)) + shift[k] for k in range(3)]
+        line = f"{match.group(1)} {moved[0]:.6f} {moved[1]:.6f} {moved[2]:.6f}"
+        text = text[: match.start()] + line + text[match.end() :]
+    return text
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("metres", [-6.0, -1.5, 2.0, 4.27, 9.0])
+def test_auto_up_and_units_ignore_root_and_pelvis_offsets_of_the_fixtures(
+    axis: int, metres: float
+) -> None:
+    """A Y-up BVH whose root -> pelvis OFFSET carries the start position in the room (the
+    issue's ``OFFSET 4.59 91.49 -427.24``, cm) must still read as Y up, in centimetres."""
+    require_fixtures(BANDAI)
+    rng = random.Random(axis * 100 + int(metres * 10))
+    path = rng.choice(bandai_files("dataset-2"))
+    text = path.read_text()
+    original = parse_bvh(text, units="cm", up="y").global_positions()
+    shift = [0.0, 0.0, 0.0]
+    shift[axis] = metres * 100.0  # the file is in centimetres
+    for count in (1, 2):  # the root's OFFSET, then the root's and the pelvis's
+        take = parse_bvh(_shift_offsets(text, count, (shift[0], shift[1], shift[2])))
+        assert (take.meta.up, take.meta.units) == ("y", "cm"), (path.name, count)
+        # the fixtures' position channels place every joint, so positions stay the same
+        assert np.abs(take.global_positions() - original).max() < 1e-9
+
+
+@pytest.mark.parametrize("up", ["y", "z"])
+@pytest.mark.parametrize("units", ["m", "cm", "mm"])
+@pytest.mark.parametrize("shift_m", [(3.0, 0.0, 0.0), (0.0, -4.0, 0.0), (0.0, 0.0, 7.5)])
+def test_auto_up_and_units_of_a_written_walk_ignore_the_root_offset(
+    up: str, units: str, shift_m: tuple[float, float, float]
+) -> None:
+    from mocapbench.motion.bvh import METRES_PER_UNIT
+    from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
+
+    take = synthesize(BeltSchedule((Stage(4.0, 6),)), skeleton="vicon", rate_hz=60.0, seed=3)
+    text = format_bvh(take, units=units, up=up)
+    scale = 1.0 / METRES_PER_UNIT[units]
+    shifted = _shift_offsets(text, 1, (shift_m[0] * scale, shift_m[1] * scale, shift_m[2] * scale))
+    read = parse_bvh(shifted)
+    assert (read.meta.up, read.meta.units) == (up, units)
+    assert np.abs(read.global_positions() - take.global_positions()).max() < 1e-6
+
+
+def _tilted_rest_pose(take: Take, tilt: Rotation) -> Take:
+    """The same motion with every bone of the rest pose turned by ``tilt``: offsets R·o, local
+    rotations R·q·R⁻¹ (the root's q·R⁻¹), so the global positions do not change."""
+    sk = take.skeleton
+    ends = np.array(sk.end_site_offsets).reshape(-1, 3)
+    skeleton = Skeleton(
+        sk.names,
+        sk.parents,
+        tilt.apply(np.array(sk.offsets)),
+        sk.end_site_parents,
+        tilt.apply(ends) if len(ends) else ends,
+    )
+    turned = np.empty_like(take.rotation)
+    for j in range(sk.n_joints):
+        local = Rotation.from_quat(take.rotation[:, j])
+        turned[:, j] = (local * tilt.inv() if j == 0 else tilt * local * tilt.inv()).as_quat()
+    return Take(skeleton, take.time, take.frame, take.root_position, turned, take.valid, take.meta)
+
+
+@pytest.mark.parametrize("up", ["y", "z"])
+def test_an_ambiguous_rest_pose_is_decided_by_the_motion(up: str) -> None:
+    """Bones tilted 45° between Y and Z in the rest pose (the motion stands them up): the rest
+    pose cannot say which axis is up, the feet on the floor can — on a treadmill too."""
+    from mocapbench.motion.walker import BeltSchedule, Stage, synthesize
+
+    take = synthesize(BeltSchedule((Stage(4.0, 8),)), skeleton="vicon", rate_hz=60.0, seed=5)
+    tilted = _tilted_rest_pose(take, Rotation.from_euler("x", 45, degrees=True))
+    assert np.abs(tilted.global_positions() - take.global_positions()).max() < 1e-9
+    read = parse_bvh(format_bvh(tilted, units="cm", up=up))
+    assert read.meta.up == up
+    assert np.abs(read.global_positions() - take.global_positions()).max() < 1e-6
