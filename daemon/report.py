@@ -160,6 +160,33 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
                 [[k, " > ".join(v)] for k, v in document["ranking"].items()],
             )
         )
+        paper_rows = [
+            [
+                m,
+                system,
+                r["own_difference"],
+                r["closest"],
+                r["distance_to_closest"],
+                r["ratio"],
+                "yes" if r["selective"] else "no",
+            ]
+            for m, per_system in (document.get("selectivity_paper") or {}).items()
+            for system, r in per_system.items()
+        ]
+        parts.append(
+            "<h3>Selectivity (the paper's): own left/right difference against the distance to "
+            "the closest system; selective when the distance is at least 3 times larger</h3>"
+        )
+        parts.append(
+            _table(
+                ["measure", "system", "own L/R diff.", "closest", "distance", "ratio", "selective"],
+                paper_rows,
+            )
+        )
+        parts.append(
+            "<h3>Pair statistic (ours): neighbours in rank order, distance against the larger "
+            "left/right difference of the two; above 1 the two are told apart</h3>"
+        )
         rows = [
             [
                 m,

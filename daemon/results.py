@@ -93,6 +93,7 @@ def score_document(
     if comparison is not None:
         document["ranking"] = comparison.ranking
         document["selectivity"] = comparison.selectivity
+        document["selectivity_paper"] = comparison.selectivity_paper
     return dict(_clean(document))
 
 

@@ -1,4 +1,5 @@
-"""The measures: PCA efficiency, Shannon entropy (named readings), SPARC, LDLJ, selectivity.
+"""The measures: PCA efficiency, Shannon entropy (named readings), SPARC, LDLJ, selectivity
+(the paper's per-system statistic and our pair statistic).
 
 PCA efficiency (Manns et al. 2016): one row per step (its canonical-timeline frames
 concatenated), columns centred and scaled to unit variance — columns whose standard deviation
@@ -221,12 +222,51 @@ def ranking(means: Mapping[str, Mapping[str, float]]) -> dict[str, list[str]]:
     return out
 
 
-def selectivity(
+#: the paper's rule: a system is selective when the closest system is at least this many times
+#: farther away than its own left/right difference
+PAPER_SELECTIVITY_FACTOR = 3.0
+
+
+def paper_selectivity(
+    sides: Mapping[str, Mapping[str, Mapping[str, float]]],
+) -> dict[str, dict[str, dict[str, float | str | bool]]]:
+    """The paper's selectivity, per measure and system: the system's own left/right difference
+    against the distance of its mean to the closest other system's mean; selective when that
+    distance is at least three times the difference (``ratio >= 3``).
+
+    ``sides[system][side][measure]`` with side in left, right, mean; ``out[measure][system]``.
+    """
+    out: dict[str, dict[str, dict[str, float | str | bool]]] = {}
+    for measure in HIGHER_IS_BETTER:
+        finite = [s for s in sides if np.isfinite(sides[s]["mean"].get(measure, float("nan")))]
+        rows: dict[str, dict[str, float | str | bool]] = {}
+        for system in finite if len(finite) > 1 else []:
+            own = abs(sides[system]["left"][measure] - sides[system]["right"][measure])
+            mean = sides[system]["mean"][measure]
+            closest = min(
+                (s for s in finite if s != system),
+                key=lambda s: abs(sides[s]["mean"][measure] - mean),
+            )
+            distance = abs(sides[closest]["mean"][measure] - mean)
+            ratio = distance / own if own > 0 else float("inf")
+            rows[system] = {
+                "own_difference": own,
+                "distance_to_closest": distance,
+                "closest": closest,
+                "ratio": ratio,
+                "selective": bool(ratio >= PAPER_SELECTIVITY_FACTOR),
+            }
+        out[measure] = rows
+    return out
+
+
+def pair_selectivity(
     sides: Mapping[str, Mapping[str, Mapping[str, float]]], order: Mapping[str, list[str]]
 ) -> dict[str, list[dict[str, float | str | bool]]]:
-    """The paper's selectivity: for each system and the next one in rank order, the distance
-    between their means against the larger of their left/right differences. A ratio above 1
-    means the two systems are told apart by more than each differs between its own sides.
+    """Our pair statistic (not the paper's, see :func:`paper_selectivity`): for each system and
+    the next one in rank order, the distance between their means against the larger of their
+    left/right differences. A ratio above 1 means the two systems are told apart by more than
+    each differs between its own sides.
 
     ``sides[system][side][measure]`` with side in left, right, mean.
     """

@@ -23,9 +23,10 @@ from .measures import (
     PCAResult,
     entropy,
     feature_matrix,
+    pair_selectivity,
+    paper_selectivity,
     pca_efficiency,
     ranking,
-    selectivity,
     smoothness,
 )
 from .params import ScoringParameters
@@ -213,11 +214,14 @@ def _score_side(side: str, steps: list[StepData], params: ScoringParameters) -> 
 class Comparison:
     systems: dict[str, SystemScore]
     ranking: dict[str, list[str]]
-    selectivity: dict[str, list[dict[str, float | str | bool]]]
+    selectivity: dict[str, list[dict[str, float | str | bool]]]  # ours: neighbouring pairs
+    selectivity_paper: dict[str, dict[str, dict[str, float | str | bool]]]  # per system
 
 
 def compare_systems(systems: Mapping[str, SystemScore]) -> Comparison:
-    """Rank order per measure and the selectivity of neighbouring systems."""
+    """Rank order per measure, the paper's per-system selectivity and our pair statistic."""
     sides = {name: score.side_measures() for name, score in systems.items()}
     order = ranking({name: s["mean"] for name, s in sides.items()})
-    return Comparison(dict(systems), order, selectivity(sides, order))
+    return Comparison(
+        dict(systems), order, pair_selectivity(sides, order), paper_selectivity(sides)
+    )

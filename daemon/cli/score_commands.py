@@ -133,11 +133,12 @@ def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) 
     if comparison is not None:
         for measure, order in comparison.ranking.items():
             console.print(f"[bold]{measure}[/]: {' > '.join(order)}")
-        for row in comparison.selectivity["pca_efficiency"]:
+        for name, row in comparison.selectivity_paper["pca_efficiency"].items():
             verdict = "selective" if row["selective"] else "NOT selective"
             console.print(
-                f"  PCA efficiency {row['system']} vs {row['next']}: ratio "
-                f"{float(row['ratio']):.2f} ({verdict})"
+                f"  PCA efficiency {name}: closest system {row['closest']} at "
+                f"{float(row['ratio']):.2f} x its own left/right difference "
+                f"({verdict}; the paper: >= 3)"
             )
 
 
@@ -188,7 +189,7 @@ def compare(
     entropy: EntropyOption = "pooled-joint-mm",
     param: ParamOption = None,
 ) -> None:
-    """Score several systems and rank them, with the paper's selectivity statistic."""
+    """Score several systems and rank them, with the paper's selectivity and our pair statistic."""
     groups: dict[str, list[str]] = {}
     for item in system:
         name, sep, pattern = item.partition("=")

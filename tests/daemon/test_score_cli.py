@@ -83,6 +83,19 @@ def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
     assert document["ranking"]["entropy_bits"] == ["art", "captury"]
     row = document["selectivity"]["pca_efficiency"][0]
     assert row["system"] == "art" and row["next"] == "captury" and row["ratio"] > 1
+    measures = {n: document["systems"][n]["measures"] for n in ("art", "captury")}
+    for name, other in (("art", "captury"), ("captury", "art")):
+        paper = document["selectivity_paper"]["pca_efficiency"][name]
+        own = abs(
+            measures[name]["left"]["pca_efficiency"] - measures[name]["right"]["pca_efficiency"]
+        )
+        distance = abs(
+            measures[name]["mean"]["pca_efficiency"] - measures[other]["mean"]["pca_efficiency"]
+        )
+        assert paper["closest"] == other
+        assert paper["own_difference"] == pytest.approx(own)
+        assert paper["distance_to_closest"] == pytest.approx(distance)
+        assert paper["selective"] == (distance >= 3 * own)
 
 
 @pytest.mark.parametrize(

@@ -252,3 +252,43 @@ def test_name_words() -> None:
     assert name_words("mixamorig:LeftToeBase") == ["left", "toe", "base"]
     assert name_words("LFoot") == ["l", "foot"]
     assert name_words("Foot_L") == ["foot", "l"]
+
+
+def _sides(values: dict[str, tuple[float, float]], measure: str) -> dict:
+    return {
+        name: {
+            "left": {measure: left},
+            "right": {measure: right},
+            "mean": {measure: (left + right) / 2},
+        }
+        for name, (left, right) in values.items()
+    }
+
+
+def test_paper_selectivity_is_per_system_against_the_closest_system() -> None:
+    """The paper's rule, worked by hand: own |left - right| against the distance of the mean
+    to the closest other system's mean; selective when that distance is >= 3 times larger."""
+    from mocapbench.scoring.measures import paper_selectivity
+
+    values = {"a": (0.990, 0.989), "b": (0.970, 0.960), "c": (0.900, 0.800)}
+    result = paper_selectivity(_sides(values, "pca_efficiency"))["pca_efficiency"]
+    # a: mean 0.9895, own 0.001; closest b (mean 0.965) at 0.0245 -> ratio 24.5, selective
+    assert result["a"]["closest"] == "b"
+    assert result["a"]["own_difference"] == pytest.approx(0.001)
+    assert result["a"]["distance_to_closest"] == pytest.approx(0.0245)
+    assert result["a"]["ratio"] == pytest.approx(24.5) and result["a"]["selective"]
+    # b: own 0.010, closest a at 0.0245 -> 2.45, not selective (the pair statistic would
+    # judge a-b by the larger difference of the two, 0.010, and call them apart: 2.45 > 1)
+    assert result["b"]["closest"] == "a" and result["b"]["ratio"] == pytest.approx(2.45)
+    assert not result["b"]["selective"]
+    # c: own 0.100, closest b (mean 0.965 vs 0.85) at 0.115 -> 1.15
+    assert result["c"]["closest"] == "b" and result["c"]["ratio"] == pytest.approx(1.15)
+
+
+def test_paper_selectivity_threshold_is_three_inclusive() -> None:
+    from mocapbench.scoring.measures import paper_selectivity
+
+    values = {"a": (1.0, 2.0), "b": (4.5, 4.5)}  # a: own 1, mean 1.5; b at 4.5: distance 3
+    result = paper_selectivity(_sides(values, "ldlj"))["ldlj"]
+    assert result["a"]["ratio"] == pytest.approx(3.0) and result["a"]["selective"]
+    assert result["b"]["ratio"] == float("inf") and result["b"]["selective"]
