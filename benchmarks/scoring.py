@@ -83,6 +83,30 @@ def in_process(path: Path) -> dict[str, float]:
     return out
 
 
+def interval_cost(path: Path, repeats: int = 5) -> None:
+    """Scoring with and without the intervals over steps, side by side (CPU seconds of this
+    process, reading included, the best of ``repeats``: the least disturbed on a shared
+    machine). BLAS threads should be pinned to 1 (OPENBLAS_NUM_THREADS) so CPU is wall."""
+    from mocapbench.scoring.params import ScoringParameters
+
+    default = ScoringParameters()
+    cases = {
+        "no intervals (bootstrap_resamples=0)": ScoringParameters(bootstrap_resamples=0),
+        f"intervals ({default.bootstrap_resamples} resamples, default)": default,
+        "intervals (200 resamples)": ScoringParameters(bootstrap_resamples=200),
+    }
+    best = dict.fromkeys(cases, float("inf"))
+    for _ in range(repeats):
+        for name, params in cases.items():  # interleaved: load changes hit every case alike
+            started = time.process_time()
+            score_system("bench", [(str(path), read_bvh(path))], params)
+            best[name] = min(best[name], time.process_time() - started)
+    base = best["no intervals (bootstrap_resamples=0)"]
+    print("\n| scoring (read + score, CPU s, best of 5) | seconds | ratio |\n|---|---|---|")
+    for name, seconds in best.items():
+        print(f"| {name} | {seconds:.2f} | {seconds / base:.2f} |")
+
+
 def cli_wall(path: Path) -> float:
     command = [
         sys.executable,
@@ -122,6 +146,9 @@ def main(argv: list[str]) -> None:
             f"target: {target.name}: {take.n_frames} frames, {take.skeleton.n_joints} joints, "
             f"{target.stat().st_size / 1e6:.1f} MB"
         )
+        interval_cost(target)
+        if "--intervals-only" in argv:
+            return
         wall = cli_wall(target)
         print(f"`mocapbench score FILE --json`, whole process: **{wall:.2f} s** wall (best of 3)")
         stages = min((in_process(target) for _ in range(3)), key=lambda s: s["total"])

@@ -52,8 +52,12 @@ def entropy_figure(systems: dict[str, SystemScore]) -> str:
     names = list(systems)
     x = np.arange(len(names))
     for offset, side in ((-0.2, "left"), (0.2, "right")):
-        values = [systems[n].sides[side].entropy.bits for n in names]
-        axis.bar(x + offset, values, width=0.38, label=f"{side} stance")
+        values = np.array([systems[n].sides[side].entropy.bits for n in names])
+        bounds = np.array(
+            [systems[n].intervals().get(side, {}).get("entropy_bits", [np.nan] * 2) for n in names]
+        ).reshape(len(names), 2)
+        errors = np.nan_to_num(np.abs(bounds - values[:, None]).T)
+        axis.bar(x + offset, values, width=0.38, yerr=errors, capsize=3, label=f"{side} stance")
     bound = [np.mean([systems[n].sides[s].entropy.log2_n for s in SIDES]) for n in names]
     axis.scatter(x, bound, marker="_", s=400, color="black", label="log2 N (bound)")
     axis.set_xticks(x, names)
@@ -62,6 +66,41 @@ def entropy_figure(systems: dict[str, SystemScore]) -> str:
     axis.set_ylim(max(0.0, low - 1.0), float(max(bound)) + 0.5)
     axis.legend(fontsize=8)
     axis.grid(axis="y", alpha=0.3)
+    return _svg(figure)
+
+
+MEASURE_LABELS = {
+    "pca_efficiency": "PCA efficiency (%)",
+    "entropy_bits": "entropy (bits)",
+    "sparc": "SPARC",
+    "ldlj": "LDLJ",
+}
+
+
+def intervals_figure(systems: dict[str, SystemScore]) -> str:
+    """Every measure per system and side with its interval over steps as an error bar."""
+    figure, axes = plt.subplots(1, len(MEASURE_LABELS), figsize=(12, 3.2))
+    names = list(systems)
+    x = np.arange(len(names))
+    for axis, (measure, label) in zip(axes, MEASURE_LABELS.items(), strict=True):
+        scale = 100.0 if measure == "pca_efficiency" else 1.0
+        for offset, side in ((-0.2, "left"), (0.0, "mean"), (0.2, "right")):
+            values = np.array([systems[n].side_measures()[side][measure] for n in names]) * scale
+            bounds = (
+                np.array(
+                    [
+                        systems[n].intervals().get(side, {}).get(measure, [np.nan, np.nan])
+                        for n in names
+                    ]
+                ).reshape(len(names), 2)
+                * scale
+            )
+            errors = np.nan_to_num(np.abs(bounds - values[:, None]).T)
+            axis.errorbar(x + offset, values, yerr=errors, fmt="o", ms=4, capsize=3, label=side)
+        axis.set_xticks(x, names, rotation=20)
+        axis.set_title(label, fontsize=9)
+        axis.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7)
     return _svg(figure)
 
 
@@ -128,6 +167,7 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
                     m["ldlj"],
                 ]
             )
+    first = next(iter(systems.values())).parameters
     origin = document.get("origin", "")
     data = f" Data: {html.escape(origin)}." if origin else ""
     parts = [
@@ -168,6 +208,8 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
                 r["closest"],
                 r["distance_to_closest"],
                 r["ratio"],
+                *(r.get("ratio_interval") or [float("nan")] * 2),
+                r.get("selective_probability", float("nan")),
                 "yes" if r["selective"] else "no",
             ]
             for m, per_system in (document.get("selectivity_paper") or {}).items()
@@ -179,9 +221,30 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
         )
         parts.append(
             _table(
-                ["measure", "system", "own L/R diff.", "closest", "distance", "ratio", "selective"],
+                [
+                    "measure",
+                    "system",
+                    "own L/R diff.",
+                    "closest",
+                    "distance",
+                    "ratio",
+                    "ratio low",
+                    "ratio high",
+                    "P(selective)",
+                    "selective",
+                ],
                 paper_rows,
             )
+        )
+        superiority_rows = [
+            [m, a, b, r["probability"], r["difference"], *r["difference_interval"]]
+            for m, table in (document.get("superiority") or {}).items()
+            for a, row in table.items()
+            for b, r in row.items()
+        ]
+        parts.append("<h3>How likely A beats B (resamples), and the difference A − B</h3>")
+        parts.append(
+            _table(["measure", "A", "B", "P(A better)", "A − B", "low", "high"], superiority_rows)
         )
         parts.append(
             "<h3>Pair statistic (ours): neighbours in rank order, distance against the larger "
@@ -227,6 +290,11 @@ def render_report(document: dict[str, Any], systems: dict[str, SystemScore]) -> 
     parts += [
         "<h2>Explained variance (Fig. 1)</h2>",
         explained_variance_figure(systems),
+        "<h2>Measures with their intervals over steps</h2>",
+        intervals_figure(systems),
+        f"<p class='note'>Error bars: {100 * first.bootstrap_level:g} % intervals, delete-d "
+        f"jackknife over blocks of {first.bootstrap_block_steps} step(s), "
+        f"{first.bootstrap_resamples} resamples, seed {first.bootstrap_seed}.</p>",
         "<h2>Entropy (Fig. 2)</h2>",
         entropy_figure(systems),
         "<h2>Step durations</h2>",

@@ -94,6 +94,7 @@ def score_document(
         document["ranking"] = comparison.ranking
         document["selectivity"] = comparison.selectivity
         document["selectivity_paper"] = comparison.selectivity_paper
+        document["superiority"] = comparison.superiority
     return dict(_clean(document))
 
 

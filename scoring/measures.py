@@ -27,7 +27,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,6 +72,11 @@ def standardise(matrix: FloatArray, min_std: float) -> tuple[FloatArray, int]:
 
 
 def pca_efficiency(matrix: FloatArray, params: ScoringParameters) -> PCAResult:
+    return pca_with_gram(matrix, params)[0]
+
+
+def pca_with_gram(matrix: FloatArray, params: ScoringParameters) -> tuple[PCAResult, FloatArray]:
+    """PCA efficiency and the steps' Gram matrix of the standardised features (for resamples)."""
     scaled, dropped = standardise(matrix, params.near_constant_std)
     # variances along the components = eigenvalues of the steps' Gram matrix (n_steps^2, far
     # smaller than the thousands of columns), the squared singular values of ``scaled``
@@ -82,7 +87,7 @@ def pca_efficiency(matrix: FloatArray, params: ScoringParameters) -> PCAResult:
     needed = {
         t: int(np.searchsorted(cumulative, t - 1e-12) + 1) for t in params.variance_thresholds
     }
-    return PCAResult(
+    result = PCAResult(
         efficiency=float(cumulative[min(params.n_components, len(cumulative)) - 1]),
         explained_ratio=ratio,
         components_needed=needed,
@@ -90,6 +95,7 @@ def pca_efficiency(matrix: FloatArray, params: ScoringParameters) -> PCAResult:
         n_columns=scaled.shape[1],
         dropped_columns=dropped,
     )
+    return result, gram
 
 
 # -- entropy ------------------------------------------------------------------------------------
@@ -104,47 +110,169 @@ class EntropyResult:
     per_histogram: tuple[float, ...]
 
 
-def shannon_entropy(values: FloatArray, bins: int) -> float:
-    """H = -sum p log2 p of ``values`` in ``bins`` equal bins over [min, max], in bits."""
+def _bin_index(values: FloatArray, bins: int) -> tuple[NDArray[np.int64], bool]:
+    """Each value's bin of ``bins`` equal bins over [min, max]; False if the range is empty."""
     low, high = float(values.min()), float(values.max())
     if high <= low or bins < 2:
+        return np.zeros(values.shape, dtype=np.int64), False
+    index = ((values - low) / (high - low) * bins).astype(np.int64)
+    return np.minimum(index, bins - 1), True
+
+
+def shannon_entropy(values: FloatArray, bins: int) -> float:
+    """H = -sum p log2 p of ``values`` in ``bins`` equal bins over [min, max], in bits."""
+    index, spread = _bin_index(values, bins)
+    if not spread:
         return 0.0
-    counts = np.bincount(
-        np.minimum(((values - low) / (high - low) * bins).astype(np.int64), bins - 1),
-        minlength=bins,
-    )
+    counts = np.bincount(index, minlength=bins)
     p = counts[counts > 0] / values.size
     return float(-(p * np.log2(p)).sum())
 
 
-def entropy(steps: Sequence[StepData], params: ScoringParameters) -> EntropyResult:
+@dataclass(frozen=True)
+class Histograms:
+    """The histograms of one entropy reading, kept per step so that any selection of steps
+    (a bootstrap resample) is counted again without re-binning.
+
+    Every histogram receives ``samples_per_step`` samples from every step. A sample alone in
+    its bin over all steps adds 1 * log2(1) = 0 to sum(c log2 c) in any selection, so only
+    the samples of shared bins are kept: step ``s``'s are ``shared_bin[starts[s]:starts[s+1]]``
+    (bins numbered across all histograms); ``histogram_of_bin`` says whose a bin is;
+    ``spread[k]`` is False for a histogram whose values are all equal (its entropy is 0).
+    """
+
+    shared_bin: NDArray[np.int64]
+    starts: NDArray[np.int64]  # (steps + 1,)
+    histogram_of_bin: NDArray[np.int64]  # (shared bins,)
+    samples_per_step: int
+    spread: NDArray[np.bool_]  # (histograms,)
+    bin_counts: tuple[int, ...]
+    reading: str
+    # per step and histogram, its lowest and highest value; the bin rule's width as a function
+    # of a histogram's range; the side's dH/dlog2(bin width) per histogram (scoring.uncertainty)
+    step_low: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    step_high: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    width_sensitivity: FloatArray = field(default_factory=lambda: np.zeros(0))
+    bin_factor: float = 0.0  # B = ceil(bin_factor * max|x|) (0: B = fixed_bins)
+    fixed_bins: int = 0  # B when the count does not follow the values (0: a fixed width)
+
+    def bin_width(self, low: FloatArray, high: FloatArray) -> FloatArray:
+        """Bin width of histograms whose values span [low, high] under this reading's rule
+        (constant for a fixed width: no change)."""
+        span = high - low
+        if self.bin_factor > 0:
+            return np.asarray(span / np.ceil(self.bin_factor * np.maximum(-low, high)))
+        if self.fixed_bins > 0:
+            return np.asarray(span / self.fixed_bins)
+        return np.ones_like(span)
+
+    def per_histogram_bits(self, selection: NDArray[np.int64] | None = None) -> FloatArray:
+        """Entropy of every histogram over the selected steps (all when None), in bits."""
+        n_steps = len(self.starts) - 1
+        if selection is None:
+            selection = np.arange(n_steps)
+        ids = np.concatenate(
+            [self.shared_bin[self.starts[s] : self.starts[s + 1]] for s in selection]
+        )
+        n_samples = len(selection) * self.samples_per_step
+        counts = np.bincount(ids, minlength=len(self.histogram_of_bin)).astype(np.float64)
+        counts[counts == 0] = 1.0  # log2(1) = 0: empty bins add nothing either
+        sums = np.bincount(
+            self.histogram_of_bin, weights=counts * np.log2(counts), minlength=len(self.spread)
+        )
+        # H = -sum (c/N) log2 (c/N) = log2 N - sum(c log2 c) / N
+        return np.where(self.spread, math.log2(n_samples) - sums / n_samples, 0.0)
+
+    def bits(self, selection: NDArray[np.int64] | None = None) -> float:
+        return float(self.per_histogram_bits(selection).mean())
+
+
+#: log2 steps of the bin width over which the entropy's sensitivity to it is measured
+_WIDTH_STEP = 0.1
+
+
+def _histograms(
+    columns: list[FloatArray],
+    bins: list[int],
+    reading: str,
+    samples_per_step: int,
+    bin_factor: float = 0.0,
+    fixed_bins: int = 0,
+) -> Histograms:
+    """``columns[k]`` is histogram k's values as ``(steps, samples_per_step)``."""
+    ids, spread, offset = [], [], 0
+    for values, count in zip(columns, bins, strict=True):
+        index, has_spread = _bin_index(values, count)
+        ids.append(index + offset)
+        spread.append(has_spread)
+        offset += max(count, 1)
+    stacked = np.concatenate(ids, axis=1)  # (steps, samples of all histograms)
+    full_counts = np.bincount(stacked.ravel(), minlength=offset)
+    shared = full_counts > 1
+    compact = np.cumsum(shared) - 1  # global bin -> number among the shared bins
+    keep = shared[stacked]
+    edges = np.cumsum([max(c, 1) for c in bins])
+    sensitivity = np.zeros(len(columns))
+    if bin_factor > 0 or fixed_bins > 0:  # a rule whose width follows the values
+        for k, (values, count) in enumerate(zip(columns, bins, strict=True)):
+            finer = shannon_entropy(values.ravel(), round(count * 2**_WIDTH_STEP))
+            coarser = shannon_entropy(values.ravel(), round(count / 2**_WIDTH_STEP))
+            sensitivity[k] = -(coarser - finer) / (2 * _WIDTH_STEP)
+    return Histograms(
+        shared_bin=compact[stacked[keep]].astype(np.int64),  # row-major: step by step
+        starts=np.concatenate([[0], np.cumsum(keep.sum(axis=1))]).astype(np.int64),
+        histogram_of_bin=np.searchsorted(edges, np.flatnonzero(shared), side="right").astype(
+            np.int64
+        ),
+        samples_per_step=samples_per_step,
+        spread=np.asarray(spread, dtype=bool),
+        bin_counts=tuple(bins),
+        reading=reading,
+        step_low=np.stack([c.min(axis=1) for c in columns], axis=1),
+        step_high=np.stack([c.max(axis=1) for c in columns], axis=1),
+        width_sensitivity=sensitivity,
+        bin_factor=bin_factor,
+        fixed_bins=fixed_bins,
+    )
+
+
+def entropy_histograms(steps: Sequence[StepData], params: ScoringParameters) -> Histograms:
+    """The histograms of ``params.entropy_reading`` over ``steps`` (bins fixed by all steps)."""
     n_steps = len(steps)
     reading = params.entropy_reading
     if reading == "per-dimension":
         scaled, _ = standardise(feature_matrix(steps, params.features), params.near_constant_std)
         bins = math.ceil(params.entropy_bin_factor * n_steps)
-        values = [shannon_entropy(column, bins) for column in scaled.T]
-        return EntropyResult(
-            float(np.mean(values)), math.log2(n_steps), bins, reading, tuple(values)
-        )
+        columns = [scaled[:, [k]] for k in range(scaled.shape[1])]
+        return _histograms(columns, [bins] * len(columns), reading, 1, fixed_bins=bins)
     positions_mm = np.stack([s.positions for s in steps]) * 1000.0  # (steps, frames, J, 3)
-    per_joint, bin_counts = [], []
+    columns, bin_counts = [], []
     for joint in range(positions_mm.shape[2]):
-        xyz = positions_mm[:, :, joint, :].reshape(-1, 3)
-        pooled = (xyz - xyz.mean(axis=0)).ravel()
+        xyz = positions_mm[:, :, joint, :]
+        centred = (xyz - xyz.reshape(-1, 3).mean(axis=0)).reshape(n_steps, -1)
         if reading == "fixed-width-mm":
-            bins = max(1, math.ceil(float(np.ptp(pooled)) / params.entropy_bin_width_mm))
+            bins = max(1, math.ceil(float(np.ptp(centred)) / params.entropy_bin_width_mm))
         else:
-            bins = math.ceil(params.entropy_bin_factor * n_steps * float(np.abs(pooled).max()))
-        per_joint.append(shannon_entropy(pooled, bins))
+            bins = math.ceil(params.entropy_bin_factor * n_steps * float(np.abs(centred).max()))
+        columns.append(centred)
         bin_counts.append(bins)
-    samples = positions_mm.shape[0] * positions_mm.shape[1] * 3
+    factor = params.entropy_bin_factor * n_steps if reading == "pooled-joint-mm" else 0.0
+    return _histograms(columns, bin_counts, reading, positions_mm.shape[1] * 3, factor)
+
+
+def entropy(steps: Sequence[StepData], params: ScoringParameters) -> EntropyResult:
+    histograms = entropy_histograms(steps, params)
+    return entropy_result(histograms, len(steps))
+
+
+def entropy_result(histograms: Histograms, n_steps: int) -> EntropyResult:
+    per_histogram = histograms.per_histogram_bits()
     return EntropyResult(
-        float(np.mean(per_joint)),
-        math.log2(samples),
-        int(np.median(bin_counts)),
-        reading,
-        tuple(per_joint),
+        float(per_histogram.mean()),
+        math.log2(n_steps * histograms.samples_per_step),
+        int(np.median(histograms.bin_counts)),
+        histograms.reading,
+        tuple(float(v) for v in per_histogram),
     )
 
 
@@ -201,11 +329,22 @@ def swing_foot_speed(step: StepData) -> FloatArray:
     return np.asarray(np.linalg.norm(np.gradient(foot, axis=0), axis=1) * step.rate_hz)
 
 
+def smoothness_per_step(steps: Sequence[StepData]) -> tuple[FloatArray, FloatArray]:
+    """SPARC and LDLJ of the swing-foot speed of every step (native rate)."""
+    speeds = [swing_foot_speed(s) for s in steps]
+    sparcs = [sparc(v, s.rate_hz) for v, s in zip(speeds, steps, strict=True)]
+    ldljs = [log_dimensionless_jerk(v, s.rate_hz) for v, s in zip(speeds, steps, strict=True)]
+    return np.asarray(sparcs, dtype=np.float64), np.asarray(ldljs, dtype=np.float64)
+
+
+def _nanmean(values: FloatArray) -> float:
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+
+
 def smoothness(steps: Sequence[StepData]) -> tuple[float, float]:
     """Mean SPARC and mean LDLJ of the swing-foot speed over ``steps`` (native rate)."""
-    sparcs = [sparc(swing_foot_speed(s), s.rate_hz) for s in steps]
-    ldljs = [log_dimensionless_jerk(swing_foot_speed(s), s.rate_hz) for s in steps]
-    return float(np.nanmean(sparcs)), float(np.nanmean(ldljs))
+    sparcs, ldljs = smoothness_per_step(steps)
+    return _nanmean(sparcs), _nanmean(ldljs)
 
 
 # -- comparison ---------------------------------------------------------------------------------

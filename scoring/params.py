@@ -52,6 +52,11 @@ class ScoringParameters:
       before scaling to unit variance (they would only amplify rounding noise).
       ``entropy_reading``/``entropy_bin_factor``/``entropy_bin_width_mm``: see scoring.measures.
       ``min_steps_per_side``: fewer usable steps is an error, not a score.
+    Uncertainty (scoring.uncertainty)
+      ``bootstrap_resamples`` delete-d subsets of each side's steps (0: no intervals), drawn
+      from ``bootstrap_seed`` (with the system and side names, so a score is reproducible), in
+      blocks of ``bootstrap_block_steps`` consecutive steps (steps are not independent);
+      ``bootstrap_level``: the coverage of the intervals.
     """
 
     event_method: EventMethod = "zeni"
@@ -77,6 +82,11 @@ class ScoringParameters:
     entropy_bin_factor: float = 1.5
     entropy_bin_width_mm: float = 1.0
     min_steps_per_side: int = 5
+
+    bootstrap_resamples: int = 100
+    bootstrap_seed: int = 0
+    bootstrap_level: float = 0.95
+    bootstrap_block_steps: int = 1
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -21,15 +21,29 @@ from .gait import SIDES, RejectedStep, Side, StepCut, cut_steps
 from .measures import (
     EntropyResult,
     PCAResult,
-    entropy,
+    entropy_histograms,
+    entropy_result,
     feature_matrix,
     pair_selectivity,
     paper_selectivity,
-    pca_efficiency,
+    pca_with_gram,
     ranking,
-    smoothness,
+    smoothness_per_step,
 )
 from .params import ScoringParameters
+from .uncertainty import (
+    INTERVAL_MEASURES,
+    Replicates,
+    block_subsets,
+    entropy_replicates,
+    mean_replicates,
+    paper_selectivity_intervals,
+    pca_replicates,
+    percentile_interval,
+    resample_seed,
+    spread_around,
+    superiority,
+)
 from .warp import Registration, register_steps
 
 
@@ -47,6 +61,7 @@ class SideScore:
     ldlj: float
     step_durations: tuple[float, ...]
     registration: Registration
+    replicates: Replicates = field(default_factory=lambda: Replicates({}))
 
     def measures(self) -> dict[str, Any]:
         return {
@@ -102,6 +117,27 @@ class SystemScore:
         out["mean"] = {k: float(np.mean([out[s][k] for s in SIDES])) for k in headline}
         return out
 
+    def side_replicates(self) -> dict[str, dict[str, np.ndarray]]:
+        """Re-centred bootstrap replicates per side and of the mean of the sides (the sides'
+        steps are resampled independently; replicate r of the mean is the mean of both r)."""
+        out: dict[str, dict[str, np.ndarray]] = {
+            side: self.sides[side].replicates.values for side in SIDES
+        }
+        out["mean"] = {
+            m: (out["left"][m] + out["right"][m]) / 2.0
+            for m in INTERVAL_MEASURES
+            if m in out["left"] and m in out["right"]
+        }
+        return out
+
+    def intervals(self) -> dict[str, dict[str, list[float]]]:
+        """``[low, high]`` of every measure per side and of the mean (empty without resamples)."""
+        level = self.parameters.bootstrap_level
+        return {
+            side: {m: list(percentile_interval(r, level)) for m, r in reps.items()}
+            for side, reps in self.side_replicates().items()
+        }
+
     def to_dict(self) -> dict[str, Any]:
         measures: dict[str, Any] = {side: self.sides[side].measures() for side in SIDES}
         measures["mean"] = self.side_measures()["mean"]
@@ -115,6 +151,7 @@ class SystemScore:
                 "belt_speed_kmh": self.belt_speeds,
             },
             "measures": measures,
+            "intervals": self.intervals(),
             "takes": [t.__dict__ for t in self.takes],
         }
 
@@ -161,7 +198,7 @@ def score_system(
                 f"{params.min_steps_per_side} per side are needed"
             )
     sides: dict[str, SideScore] = {
-        side: _score_side(side, per_side[side], params) for side in SIDES
+        side: _score_side(system, side, per_side[side], params) for side in SIDES
     }
     speeds: dict[str, list[float | None]] = {
         s: [st.belt_speed_kmh for st in per_side[s]] for s in SIDES
@@ -192,22 +229,53 @@ def _check_same_skeleton(system: str, takes: Sequence[tuple[str, Take]]) -> None
             )
 
 
-def _score_side(side: str, steps: list[StepData], params: ScoringParameters) -> SideScore:
+def _score_side(
+    system: str, side: str, steps: list[StepData], params: ScoringParameters
+) -> SideScore:
     signed = align_quaternion_signs(steps, params.sign_iterations)
     registration = register_steps(signed, params)
     warped = list(registration.steps)
-    pca = pca_efficiency(feature_matrix(warped, params.features), params)
-    sparc_value, ldlj_value = smoothness(signed)
+    pca, gram = pca_with_gram(feature_matrix(warped, params.features), params)
+    histograms = entropy_histograms(warped, params)
+    entropy = entropy_result(histograms, len(warped))
+    sparcs, ldljs = smoothness_per_step(signed)
+    sparc_value, ldlj_value = _nanmean(sparcs), _nanmean(ldljs)
+    replicates = Replicates({})
+    if params.bootstrap_resamples > 0:
+        rng = resample_seed(params.bootstrap_seed, system, side)
+        selections = block_subsets(
+            len(warped), params.bootstrap_resamples, params.bootstrap_block_steps, rng
+        )
+        raw = {
+            "pca_efficiency": (
+                pca.efficiency,
+                pca_replicates(gram, selections, params.n_components),
+            ),
+            "entropy_bits": (
+                entropy.bits,
+                entropy_replicates(histograms, selections),
+            ),
+            "sparc": (sparc_value, mean_replicates(sparcs, selections)),
+            "ldlj": (ldlj_value, mean_replicates(ldljs, selections)),
+        }
+        replicates = Replicates(
+            {m: spread_around(e, r, selections.scale) for m, (e, r) in raw.items()}
+        )
     return SideScore(
         side=side,
         n_steps=len(steps),
         pca=pca,
-        entropy=entropy(warped, params),
+        entropy=entropy,
         sparc=sparc_value,
         ldlj=ldlj_value,
         step_durations=tuple(float(s.time[-1]) for s in steps),
         registration=registration,
+        replicates=replicates,
     )
+
+
+def _nanmean(values: np.ndarray) -> float:
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
 
 
 @dataclass(frozen=True)
@@ -215,13 +283,28 @@ class Comparison:
     systems: dict[str, SystemScore]
     ranking: dict[str, list[str]]
     selectivity: dict[str, list[dict[str, float | str | bool]]]  # ours: neighbouring pairs
-    selectivity_paper: dict[str, dict[str, dict[str, float | str | bool]]]  # per system
+    selectivity_paper: dict[str, dict[str, dict[str, Any]]]  # per system, with its interval
+    superiority: dict[str, dict[str, dict[str, dict[str, Any]]]] = field(default_factory=dict)
 
 
 def compare_systems(systems: Mapping[str, SystemScore]) -> Comparison:
-    """Rank order per measure, the paper's per-system selectivity and our pair statistic."""
+    """Rank order per measure, the paper's per-system selectivity (with its interval), our pair
+    statistic, and per measure and ordered pair how likely A beats B (``superiority``)."""
     sides = {name: score.side_measures() for name, score in systems.items()}
     order = ranking({name: s["mean"] for name, s in sides.items()})
+    replicates = {name: score.side_replicates() for name, score in systems.items()}
+    level = next(iter(systems.values())).parameters.bootstrap_level
+    paper: dict[str, dict[str, dict[str, Any]]] = {
+        m: dict(rows) for m, rows in paper_selectivity(sides).items()
+    }
+    for measure, per_system in paper_selectivity_intervals(replicates, level).items():
+        for name, extra in per_system.items():
+            if name in paper.get(measure, {}):
+                paper[measure][name] = {**paper[measure][name], **extra}
     return Comparison(
-        dict(systems), order, pair_selectivity(sides, order), paper_selectivity(sides)
+        dict(systems),
+        order,
+        pair_selectivity(sides, order),
+        paper,
+        superiority({n: r["mean"] for n, r in replicates.items()}, sides, level),
     )

@@ -99,6 +99,13 @@ def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.4g}"
 
 
+def _cell(score: dict[str, Any]) -> str:
+    """A stored measure, with its interval over steps where it has one: ``0.8 [0.79, 0.81]``."""
+    low, high = score.get("low"), score.get("high")
+    interval = f" [{low:.4g}, {high:.4g}]" if low is not None and high is not None else ""
+    return _fmt(score["value"]) + interval
+
+
 def results_table(entries: list[dict[str, Any]]) -> Table:
     """Per session and latest score set per origin: one row per stage and side."""
     measures: set[str] = set()
@@ -117,11 +124,11 @@ def results_table(entries: list[dict[str, Any]]) -> Table:
             table.add_row(*head, "—", "—", "—", "—", *("" for _ in columns))
             continue
         for score_set in entry["score_sets"]:
-            cells: dict[tuple[int, str, str | None], dict[str, float | None]] = {}
+            cells: dict[tuple[int, str, str | None], dict[str, str]] = {}
             for score in score_set["scores"]:
                 stage_index = -1 if score["stage_index"] is None else score["stage_index"]
                 key = (stage_index, score["stage"] or "session", score["side"])
-                cells.setdefault(key, {})[score["measure"]] = score["value"]
+                cells.setdefault(key, {})[score["measure"]] = _cell(score)
             for stage_index, stage, side in sorted(
                 cells, key=lambda k: (k[0], k[1], SIDE_ORDER.get(k[2], 9), str(k[2]))
             ):
@@ -132,7 +139,7 @@ def results_table(entries: list[dict[str, Any]]) -> Table:
                     str(score_set["id"]),
                     stage,
                     side or "—",
-                    *(_fmt(values[m]) if m in values else "" for m in columns),
+                    *(values.get(m, "") for m in columns),
                 )
                 head = ["", "", "", ""]  # the session's columns once per session
     return table

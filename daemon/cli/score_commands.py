@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -101,8 +102,15 @@ def score_systems(
     return out
 
 
+def _with_interval(value: float, interval: list[float] | None, scale: float, digits: int) -> str:
+    text = f"{scale * value:.{digits}f}"
+    if interval and all(np.isfinite(interval)):
+        text += f" [{scale * interval[0]:.{digits}f}, {scale * interval[1]:.{digits}f}]"
+    return text
+
+
 def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) -> None:
-    table = Table(title="mocapbench scores (Manns, Otto & Mauer 2016)")
+    table = Table(title="mocapbench scores (Manns, Otto & Mauer 2016); [95 % interval over steps]")
     for column in (
         "system",
         "side",
@@ -116,18 +124,19 @@ def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) 
         table.add_column(column, justify="left" if column in ("system", "side") else "right")
     for name, score in systems.items():
         sides = score.side_measures()
+        intervals = score.intervals()
         for side in ("left", "right", "mean"):
-            m = sides[side]
+            m, iv = sides[side], intervals.get(side, {})
             steps = str(score.sides[side].n_steps) if side != "mean" else ""
             table.add_row(
                 name,
                 side,
                 steps,
-                f"{100 * m['pca_efficiency']:.2f}",
-                f"{m['entropy_bits']:.2f}",
+                _with_interval(m["pca_efficiency"], iv.get("pca_efficiency"), 100, 2),
+                _with_interval(m["entropy_bits"], iv.get("entropy_bits"), 1, 2),
                 f"{m['entropy_log2_n']:.2f}",
-                f"{m['sparc']:.3f}",
-                f"{m['ldlj']:.2f}",
+                _with_interval(m["sparc"], iv.get("sparc"), 1, 3),
+                _with_interval(m["ldlj"], iv.get("ldlj"), 1, 2),
             )
     console.print(table)
     if comparison is not None:

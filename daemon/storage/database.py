@@ -123,6 +123,8 @@ class ScoreRow:
     stage_id: int | None  # None: the whole session
     parameters: dict[str, Any]
     scorer_version: str
+    low: float | None = None  # the measure's bootstrap interval, when it has one
+    high: float | None = None
 
 
 def normalise_url(url: str) -> str:
@@ -629,6 +631,8 @@ class Database:
                             "measure": row.measure,
                             "side": row.side,
                             "value": _finite(row.value),
+                            "low": _finite(row.low),
+                            "high": _finite(row.high),
                             "stage_id": row.stage_id,
                             "parameters": dict(row.parameters),
                             "scorer_version": row.scorer_version,
@@ -771,6 +775,8 @@ class Database:
                         "measure": score.measure,
                         "side": score.side,
                         "value": score.value,
+                        "low": score.low,
+                        "high": score.high,
                         "stage_id": score.stage_id,
                         "stage": stage.name if stage else None,
                         "stage_index": stage.index if stage else None,
@@ -842,8 +848,17 @@ def rows_from_score(
     """The headline measures of a ``SystemScore`` per side and the mean, plus the step counts,
     as score rows (``stage_id`` None: the whole session)."""
     parameters = score.parameters.as_dict()
+    intervals = score.intervals()
     rows = [
-        ScoreRow(measure, side, float(value), stage_id, parameters, score.software_version)
+        ScoreRow(
+            measure,
+            side,
+            float(value),
+            stage_id,
+            parameters,
+            score.software_version,
+            *intervals.get(side, {}).get(measure, (None, None)),
+        )
         for side, measures in score.side_measures().items()
         for measure, value in measures.items()
         if measure in HEADLINE_MEASURES

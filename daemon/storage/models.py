@@ -227,6 +227,9 @@ class Score(Base):
     measure: Mapped[str] = mapped_column(String(64))
     side: Mapped[str | None] = mapped_column(String(8))
     value: Mapped[float | None] = mapped_column(Float)  # None: not finite / not computable
+    # the bootstrap interval over steps (parameters: bootstrap_*); None: no interval
+    low: Mapped[float | None] = mapped_column(Float, nullable=True)
+    high: Mapped[float | None] = mapped_column(Float, nullable=True)
     stage_id: Mapped[int | None] = mapped_column(ForeignKey("stage.id"))
     parameters: Mapped[dict[str, Any]] = mapped_column(default=dict)
     scorer_version: Mapped[str] = mapped_column(String(50))

@@ -60,8 +60,12 @@ def test_score_json_document_has_the_documented_keys(tmp_path: Path) -> None:
             "ldlj",
         ):
             assert isinstance(measures[key], float | int), (side, key)
+        for key in ("pca_efficiency", "entropy_bits", "sparc", "ldlj"):
+            low, high = system["intervals"][side][key]
+            assert low < measures[key] < high, (side, key)
     html = report.read_text()
-    assert html.count("<svg") >= 3 and "Parameters" in html and "http" not in html.split("<svg")[0]
+    assert html.count("<svg") >= 4 and "Parameters" in html and "http" not in html.split("<svg")[0]
+    assert "Measures with their intervals over steps" in html and "jackknife" in html
 
 
 def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
@@ -96,6 +100,12 @@ def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
         assert paper["own_difference"] == pytest.approx(own)
         assert paper["distance_to_closest"] == pytest.approx(distance)
         assert paper["selective"] == (distance >= 3 * own)
+        assert len(paper["ratio_interval"]) == 2
+    for measure in ("pca_efficiency", "entropy_bits", "sparc", "ldlj"):
+        pair = document["superiority"][measure]
+        assert pair["art"]["captury"]["probability"] + pair["captury"]["art"][
+            "probability"
+        ] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize(

@@ -65,7 +65,7 @@ def seed(url: str) -> dict[str, int]:
         db.add_scores(
             ids["a"],
             [
-                ScoreRow("pca_efficiency", "left", 0.8123, None, PARAMS, "0.1.0"),
+                ScoreRow("pca_efficiency", "left", 0.8123, None, PARAMS, "0.1.0", 0.8011, 0.8234),
                 ScoreRow("pca_efficiency", "right", 0.7987, None, PARAMS, "0.1.0"),
                 ScoreRow("entropy_bits", "mean", 5.25, None, PARAMS, "0.1.0"),
                 ScoreRow("pca_efficiency", "left", 0.7011, stage, PARAMS, "0.1.0"),
@@ -88,10 +88,10 @@ def test_upgrade_then_status_on_a_sqlite_file(tmp_path: Path) -> None:
     assert status["current_revision"] is None and status["up_to_date"] is False
     assert "out of date: run `mocapbench db upgrade`" in invoke("db", "status", "--url", url)
     upgraded = invoke("db", "upgrade", "--url", url)
-    assert "migrated from an empty database to revision 0002" in upgraded
-    assert "already at revision 0002" in invoke("db", "upgrade", "--url", url)
+    assert "migrated from an empty database to revision 0003" in upgraded
+    assert "already at revision 0003" in invoke("db", "upgrade", "--url", url)
     shown = invoke("db", "status", "--url", url)
-    assert "revision  0002; this software: 0002" in shown
+    assert "revision  0003; this software: 0003" in shown
     assert "mocap_system" in shown and "journal" in shown and "out of date" not in shown
 
 
@@ -120,6 +120,12 @@ def test_results_table_and_json(tmp_path: Path) -> None:
     }
     assert values[(None, "left", "pca_efficiency")] == pytest.approx(0.8123)
     assert values[("4kmh", "left", "steps")] == 100
+    bounds = {
+        (r["stage"], r["side"], r["measure"]): (r["low"], r["high"])
+        for r in sessions[0]["score_sets"][0]["scores"]
+    }
+    assert bounds[(None, "left", "pca_efficiency")] == (0.8011, 0.8234)
+    assert bounds[(None, "right", "pca_efficiency")] == (None, None)
 
     table = invoke("results", "--url", url, "--session", str(ids["a"]))
     lines = table.splitlines()
@@ -127,6 +133,7 @@ def test_results_table_and_json(tmp_path: Path) -> None:
     assert session_rows and "0.7987" not in session_rows[0]  # left and right on rows of their own
     assert any("4kmh" in line and "0.7011" in line and "100" in line for line in lines)
     assert any("5.25" in line for line in lines)
+    assert "[0.8011, 0.8234]" in table.replace("\n", "") or "[0.8011," in table  # the interval
     assert "qualisys-lab" not in table
 
     by_system = invoke("results", "--url", url, "--system", "qualisys-lab", "--json")

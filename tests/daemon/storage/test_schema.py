@@ -189,4 +189,4 @@ def test_the_revision_tool_finds_nothing_to_migrate(capsys: pytest.CaptureFixtur
 
     assert main(["--check"]) == 0
     assert "match the models" in capsys.readouterr().out
-    assert next_revision_id() == "0003"
+    assert next_revision_id() == "0004"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from mocapbench.daemon.storage import Database, MocapSystemInfo, rows_from_score
@@ -45,3 +46,34 @@ def test_a_system_score_round_trips(db: Database, system_score: SystemScore) -> 
     assert values[(None, "rejected_steps")] == len(system_score.rejected)
     assert {r["stage"] for r in stored["scores"]} == {"4kmh"}
     assert {r["scorer_version"] for r in stored["scores"]} == {system_score.software_version}
+
+
+def test_the_bootstrap_intervals_are_stored_with_the_score_set(
+    db: Database, system_score: SystemScore
+) -> None:
+    session_id = db.create_session(
+        station_id=db.ensure_station("lab-1"),
+        system_id=db.ensure_mocap_system(MocapSystemInfo("walker", "mocapbench")),
+        subject_id=db.ensure_subject("SIM-4"),
+        operator="op",
+        protocol={"name": "short"},
+        config={},
+        software_version=system_score.software_version,
+    )
+    db.add_scores(session_id, rows_from_score(system_score))
+    (entry,) = db.results(session_id=session_id)
+    (stored,) = entry["score_sets"]
+    assert stored["parameters"]["bootstrap_resamples"] == 100
+    assert stored["parameters"]["bootstrap_seed"] == 0
+    rows = {(r["side"], r["measure"]): r for r in stored["scores"]}
+    intervals = system_score.intervals()
+    for side in ("left", "right", "mean"):
+        for measure in ("pca_efficiency", "entropy_bits", "sparc", "ldlj"):
+            row = rows[(side, measure)]
+            low, high = intervals[side][measure]
+            if measure == "pca_efficiency":  # 12 steps a side: too few for 10 components
+                assert np.isnan(low) and (row["low"], row["high"]) == (None, None)
+                continue
+            assert (row["low"], row["high"]) == (pytest.approx(low), pytest.approx(high))
+            assert row["low"] < row["value"] < row["high"], (side, measure)
+    assert rows[("left", "steps")]["low"] is None  # a count has no interval
