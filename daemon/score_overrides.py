@@ -10,10 +10,13 @@ from mocapbench.motion import MocapbenchError
 from mocapbench.scoring.params import JointNames, ScoringParameters
 
 _DEFAULTS = ScoringParameters()
+#: the fields ``ScoringParameters.paper()`` sets (``method=paper`` applies them all)
+PAPER_PRESET_FIELDS = ("method", "features", "entropy_reading", "canonical_frames")
 _CHOICES = {
     "event_method": ("zeni", "oconnor"),
-    "entropy_reading": ("pooled-joint-mm", "per-dimension", "fixed-width-mm"),
+    "entropy_reading": ("pooled-joint-mm", "per-dimension", "fixed-width-mm", "paper-concatenated"),
     "features": ("rotations", "positions"),
+    "method": ("ours", "paper"),
 }
 
 
@@ -67,6 +70,9 @@ def parse_overrides(
         except ValueError:
             raise MocapbenchError(f"--param {key}: {text!r} is not a valid value") from None
     changes["joints"] = JointNames(**joints)
+    if changes.get("method") == "paper":  # the preset, then whatever else was asked for
+        preset = ScoringParameters.paper()
+        changes = {k: getattr(preset, k) for k in PAPER_PRESET_FIELDS} | changes
     try:
         return dataclasses.replace(base, **changes)
     except (TypeError, ValueError) as exc:

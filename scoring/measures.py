@@ -27,7 +27,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -155,6 +155,7 @@ class Histograms:
     width_sensitivity: FloatArray = field(default_factory=lambda: np.zeros(0))
     bin_factor: float = 0.0  # B = ceil(bin_factor * max|x|) (0: B = fixed_bins)
     fixed_bins: int = 0  # B when the count does not follow the values (0: a fixed width)
+    concatenated: bool = False  # one entropy over the bins of all histograms (the paper's)
 
     def bin_width(self, low: FloatArray, high: FloatArray) -> FloatArray:
         """Bin width of histograms whose values span [low, high] under this reading's rule
@@ -180,6 +181,9 @@ class Histograms:
         sums = np.bincount(
             self.histogram_of_bin, weights=counts * np.log2(counts), minlength=len(self.spread)
         )
+        if self.concatenated:  # one distribution over every histogram's bins
+            total = n_samples * len(self.spread)
+            return np.array([math.log2(total) - sums.sum() / total])
         # H = -sum (c/N) log2 (c/N) = log2 N - sum(c log2 c) / N
         return np.where(self.spread, math.log2(n_samples) - sums / n_samples, 0.0)
 
@@ -236,10 +240,27 @@ def _histograms(
     )
 
 
-def entropy_histograms(steps: Sequence[StepData], params: ScoringParameters) -> Histograms:
-    """The histograms of ``params.entropy_reading`` over ``steps`` (bins fixed by all steps)."""
+PAPER_READING = "paper-concatenated"
+
+
+def entropy_histograms(
+    steps: Sequence[StepData], params: ScoringParameters, recorded_steps: int | None = None
+) -> Histograms:
+    """The histograms of ``params.entropy_reading`` over ``steps`` (bins fixed by all steps).
+
+    ``recorded_steps``: the system's steps of both sides (the paper's "number of recorded
+    steps"; ``len(steps)`` when not given), used by the ``paper-concatenated`` reading only.
+    """
     n_steps = len(steps)
     reading = params.entropy_reading
+    if reading == PAPER_READING:
+        # every dimension of the §3.2 step vectors in its own histogram of
+        # ceil(1.5 * recorded steps * max|x|) bins over [min, max]; one entropy over them all
+        vectors = feature_matrix(steps, "rotations")
+        factor = params.entropy_bin_factor * (recorded_steps or n_steps)
+        paper_bins = [max(1, math.ceil(factor * float(np.abs(c).max()))) for c in vectors.T]
+        histograms = _histograms([c[:, None] for c in vectors.T], paper_bins, reading, 1)
+        return replace(histograms, concatenated=True, width_sensitivity=np.zeros(1))
     if reading == "per-dimension":
         scaled, _ = standardise(feature_matrix(steps, params.features), params.near_constant_std)
         bins = math.ceil(params.entropy_bin_factor * n_steps)
@@ -260,16 +281,19 @@ def entropy_histograms(steps: Sequence[StepData], params: ScoringParameters) -> 
     return _histograms(columns, bin_counts, reading, positions_mm.shape[1] * 3, factor)
 
 
-def entropy(steps: Sequence[StepData], params: ScoringParameters) -> EntropyResult:
-    histograms = entropy_histograms(steps, params)
+def entropy(
+    steps: Sequence[StepData], params: ScoringParameters, recorded_steps: int | None = None
+) -> EntropyResult:
+    histograms = entropy_histograms(steps, params, recorded_steps)
     return entropy_result(histograms, len(steps))
 
 
 def entropy_result(histograms: Histograms, n_steps: int) -> EntropyResult:
     per_histogram = histograms.per_histogram_bits()
+    pooled = len(histograms.spread) if histograms.concatenated else 1
     return EntropyResult(
         float(per_histogram.mean()),
-        math.log2(n_steps * histograms.samples_per_step),
+        math.log2(n_steps * histograms.samples_per_step * pooled),
         int(np.median(histograms.bin_counts)),
         histograms.reading,
         tuple(float(v) for v in per_histogram),

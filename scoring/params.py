@@ -6,7 +6,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 EventMethod = Literal["zeni", "oconnor"]
-EntropyReading = Literal["pooled-joint-mm", "per-dimension", "fixed-width-mm"]
+EntropyReading = Literal["pooled-joint-mm", "per-dimension", "fixed-width-mm", "paper-concatenated"]
+Method = Literal["ours", "paper"]
 FeatureSet = Literal["rotations", "positions"]
 
 
@@ -52,6 +53,9 @@ class ScoringParameters:
       before scaling to unit variance (they would only amplify rounding noise).
       ``entropy_reading``/``entropy_bin_factor``/``entropy_bin_width_mm``: see scoring.measures.
       ``min_steps_per_side``: fewer usable steps is an error, not a score.
+    Method
+      ``method``: ``ours`` (the defaults) or ``paper``, the literal reading of Manns et al.
+      2016 (:meth:`paper`): set by the preset, stored with every score.
     Uncertainty (scoring.uncertainty)
       ``bootstrap_resamples`` delete-d subsets of each side's steps (0: no intervals), drawn
       from ``bootstrap_seed`` (with the system and side names, so a score is reproducible), in
@@ -88,5 +92,22 @@ class ScoringParameters:
     bootstrap_level: float = 0.95
     bootstrap_block_steps: int = 1
 
+    method: Method = "ours"
+
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def paper(cls, **changes: Any) -> ScoringParameters:
+        """The paper's method read literally (docs/scoring.md has each choice and its phrase):
+        the §3.2 step vectors (root position and joint quaternions), entropy of every
+        dimension of those vectors in ceil(1.5 * recorded steps * max|x|) bins, the bins of
+        all dimensions concatenated into one entropy, native timing (no resampling to a common
+        length); selectivity is the paper's per-system statistic in every comparison."""
+        preset: dict[str, Any] = {
+            "method": "paper",
+            "features": "rotations",
+            "entropy_reading": "paper-concatenated",
+            "canonical_frames": None,
+        }
+        return cls(**{**preset, **changes})

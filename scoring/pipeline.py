@@ -197,8 +197,9 @@ def score_system(
                 f"(and {len(rejected)} rejected) in {len(takes)} take(s); at least "
                 f"{params.min_steps_per_side} per side are needed"
             )
+    recorded = sum(len(per_side[side]) for side in SIDES)
     sides: dict[str, SideScore] = {
-        side: _score_side(system, side, per_side[side], params) for side in SIDES
+        side: _score_side(system, side, per_side[side], params, recorded) for side in SIDES
     }
     speeds: dict[str, list[float | None]] = {
         s: [st.belt_speed_kmh for st in per_side[s]] for s in SIDES
@@ -230,13 +231,13 @@ def _check_same_skeleton(system: str, takes: Sequence[tuple[str, Take]]) -> None
 
 
 def _score_side(
-    system: str, side: str, steps: list[StepData], params: ScoringParameters
+    system: str, side: str, steps: list[StepData], params: ScoringParameters, recorded: int
 ) -> SideScore:
     signed = align_quaternion_signs(steps, params.sign_iterations)
     registration = register_steps(signed, params)
     warped = list(registration.steps)
     pca, gram = pca_with_gram(feature_matrix(warped, params.features), params)
-    histograms = entropy_histograms(warped, params)
+    histograms = entropy_histograms(warped, params, recorded)
     entropy = entropy_result(histograms, len(warped))
     sparcs, ldljs = smoothness_per_step(signed)
     sparc_value, ldlj_value = _nanmean(sparcs), _nanmean(ldljs)

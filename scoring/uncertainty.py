@@ -106,6 +106,10 @@ def entropy_replicates(histograms: Histograms, selections: Selections) -> FloatA
         sums = np.bincount(
             histograms.histogram_of_bin, weights=table[counts], minlength=n_histograms
         )
+        if histograms.concatenated:
+            total = n_samples * n_histograms
+            out[r] = math.log2(total) - sums.sum() / total
+            continue
         bits = np.where(histograms.spread, math.log2(n_samples) - sums / n_samples, 0.0)
         out[r] = (bits + _bin_width_change(histograms, rows)).mean()
     return out

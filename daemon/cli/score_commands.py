@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Annotated
@@ -36,11 +37,21 @@ EventOption = Annotated[
     str, typer.Option("--events", help="Toe-off detection: zeni (default) or oconnor.")
 ]
 EntropyOption = Annotated[
-    str,
+    str | None,
     typer.Option(
-        "--entropy", help="Entropy reading: pooled-joint-mm, per-dimension, fixed-width-mm."
+        "--entropy",
+        help="Entropy reading: pooled-joint-mm (default), per-dimension, fixed-width-mm, "
+        "paper-concatenated (the default of --method paper).",
     ),
 ]
+MethodOption = Annotated[
+    str,
+    typer.Option(
+        "--method",
+        help="ours (default) or paper: the paper's method read literally (docs/scoring.md).",
+    ),
+]
+ENTROPY_READINGS = ("pooled-joint-mm", "per-dimension", "fixed-width-mm", "paper-concatenated")
 
 
 ParamOption = Annotated[
@@ -54,7 +65,11 @@ ParamOption = Annotated[
 
 
 def build_parameters(
-    joints: list[str] | None, events: str, entropy: str, overrides: list[str] | None = None
+    joints: list[str] | None,
+    events: str,
+    entropy: str | None,
+    overrides: list[str] | None = None,
+    method: str = "ours",
 ) -> ScoringParameters:
     """The named options first, then every ``--param`` (one parser for score, compare and
     rescore: ``score_overrides.parse_overrides``)."""
@@ -68,12 +83,16 @@ def build_parameters(
         names[key] = value
     if events not in ("zeni", "oconnor"):
         raise MocapbenchError(f"--events must be zeni or oconnor, not {events!r}")
-    if entropy not in ("pooled-joint-mm", "per-dimension", "fixed-width-mm"):
+    if entropy is not None and entropy not in ENTROPY_READINGS:
         raise MocapbenchError(f"--entropy: unknown reading {entropy!r}")
-    named = ScoringParameters(
+    if method not in ("ours", "paper"):
+        raise MocapbenchError(f"--method must be ours or paper, not {method!r}")
+    named = ScoringParameters.paper() if method == "paper" else ScoringParameters()
+    named = dataclasses.replace(
+        named,
         joints=JointNames(**names),
         event_method=events,  # type: ignore[arg-type]
-        entropy_reading=entropy,  # type: ignore[arg-type]
+        entropy_reading=entropy or named.entropy_reading,  # type: ignore[arg-type]
     )
     return parse_overrides(overrides or [], base=named)
 
@@ -177,11 +196,12 @@ def score(
     report: ReportOption = None,
     joint: JointOption = None,
     events: EventOption = "zeni",
-    entropy: EntropyOption = "pooled-joint-mm",
+    entropy: EntropyOption = None,
     param: ParamOption = None,
+    method: MethodOption = "ours",
 ) -> None:
     """Score one system: PCA efficiency, entropy, SPARC and LDLJ per stance side."""
-    params = build_parameters(joint, events, entropy, param)
+    params = build_parameters(joint, events, entropy, param, method)
     systems = score_systems({system: files}, params, quiet=as_json)
     emit(systems, None, as_json, report)
 
@@ -195,8 +215,9 @@ def compare(
     report: ReportOption = None,
     joint: JointOption = None,
     events: EventOption = "zeni",
-    entropy: EntropyOption = "pooled-joint-mm",
+    entropy: EntropyOption = None,
     param: ParamOption = None,
+    method: MethodOption = "ours",
 ) -> None:
     """Score several systems and rank them, with the paper's selectivity and our pair statistic."""
     groups: dict[str, list[str]] = {}
@@ -207,6 +228,6 @@ def compare(
         groups.setdefault(name, []).append(pattern)
     if len(groups) < 2:
         raise MocapbenchError("compare needs at least two systems (--system A=... --system B=...)")
-    params = build_parameters(joint, events, entropy, param)
+    params = build_parameters(joint, events, entropy, param, method)
     systems = score_systems(groups, params, quiet=as_json)
     emit(systems, compare_systems(systems), as_json, report)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fixture_paths import BANDAI, require_fixtures
 
@@ -180,3 +181,22 @@ def test_a_bad_param_is_a_clear_error(tmp_path: Path, command: str) -> None:
     assert result.returncode == 2
     assert "unknown scoring parameter" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_method_paper_scores_with_the_preset_and_says_so(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 14), Stage(6.0, 14)))
+    write_bvh(synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4), tmp_path / "a.bvh")
+    result = run_cli("score", str(tmp_path / "a.bvh"), "--json", "--method", "paper")
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    parameters = document["parameters"]
+    assert parameters["method"] == "paper"
+    assert parameters["entropy_reading"] == "paper-concatenated"
+    assert parameters["canonical_frames"] is None
+    left = document["systems"]["system"]["measures"]["left"]
+    assert left["entropy_reading"] == "paper-concatenated"
+    # native timing: the canonical timeline is the median step length at 100 Hz, not 100 frames
+    durations = document["systems"]["system"]["steps"]["durations_s"]["left"]
+    assert abs(left["canonical_frames"] - 100 * np.median(durations)) <= 2
+    bad = run_cli("score", str(tmp_path / "a.bvh"), "--method", "literal")
+    assert bad.returncode == 2 and "--method must be ours or paper" in bad.stderr

@@ -292,3 +292,33 @@ def test_paper_selectivity_threshold_is_three_inclusive() -> None:
     result = paper_selectivity(_sides(values, "ldlj"))["ldlj"]
     assert result["a"]["ratio"] == pytest.approx(3.0) and result["a"]["selective"]
     assert result["b"]["ratio"] == float("inf") and result["b"]["selective"]
+
+
+def test_paper_entropy_concatenates_every_dimensions_bins_into_one_entropy() -> None:
+    """Worked by hand: two dimensions, four steps; each dimension in ceil(1.5 * recorded
+    steps * max|x|) bins over its [min, max]; one distribution over all six bins."""
+    from mocapbench.scoring.measures import _histograms
+
+    first = np.array([0.0, 0.0, 1.0, 1.0])  # 1.5 * 2 recorded steps * 1 -> 3 bins: counts 2, 0, 2
+    second = np.array([0.0, 0.25, 0.5, 0.5])  # 1.5 * 2 * 0.5 -> 2 bins: counts 1, 3
+    histograms = _histograms([first[:, None], second[:, None]], [3, 2], "paper-concatenated", 1)
+    from dataclasses import replace
+
+    histograms = replace(histograms, concatenated=True)
+    p = np.array([2, 2, 1, 3]) / 8.0
+    assert histograms.bits() == pytest.approx(float(-(p * np.log2(p)).sum()))
+
+
+def test_the_paper_preset_names_itself_and_reads_the_text() -> None:
+    from mocapbench.daemon.score_overrides import parse_overrides
+
+    paper = ScoringParameters.paper()
+    assert paper.as_dict()["method"] == "paper"
+    assert (paper.features, paper.entropy_reading, paper.canonical_frames) == (
+        "rotations",
+        "paper-concatenated",
+        None,
+    )
+    assert ScoringParameters().method == "ours"
+    assert parse_overrides(["method=paper"]) == paper
+    assert parse_overrides(["method=paper", "canonical_frames=100"]).canonical_frames == 100
