@@ -7,10 +7,14 @@ is below ``near_constant_std`` are dropped first, since scaling them would turn 
 into unit variance — then the cumulative explained variance of the first k components.
 
 Shannon entropy, readings (the paper's bin rule is garbled; research notes, scoring.md §6):
-* ``pooled-joint-mm`` (default): per joint, the aligned and warped global positions in
-  millimetres, each axis centred, all three axes of all frames of all steps pooled in one
-  histogram of B = ceil(1.5 * n_steps * max|x|) bins over [min, max]; H in bits, mean over
-  joints. With 200 steps the factor 1.5 * n_steps is the paper's "300".
+* ``pooled-joint-mm`` (default, ours): per joint, the aligned and warped global positions in
+  millimetres, each axis centred, all three axes of all frames of all steps of one side pooled
+  in one histogram of B = ceil(1.5 * n_side * max|x|) bins over [min, max]; H in bits, mean
+  over joints. n_side is the side's step count: under the protocol the factor is 150, not the
+  paper's 300 (1.5 * 200 recorded steps).
+* ``paper-concatenated`` (the paper's, ``--method paper``): every dimension of the §3.2 step
+  vectors in its own histogram of ceil(1.5 * recorded steps * max|x|) bins, all bins
+  concatenated into one distribution, one entropy.
 * ``per-dimension``: every feature column (as for PCA, unit variance) in its own histogram of
   B = ceil(1.5 * n_steps) bins, H averaged over columns.
 * ``fixed-width-mm``: as the default but with bins of a fixed width (``entropy_bin_width_mm``),

@@ -1,4 +1,5 @@
-"""The one frozen parameters object of the scoring pipeline; defaults are the paper's."""
+"""The one frozen parameters object of the scoring pipeline. Defaults follow the paper where its
+text decides a choice and are ours elsewhere (docs/scoring.md); ``paper()`` is the literal reading."""
 
 from __future__ import annotations
 
