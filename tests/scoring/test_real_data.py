@@ -124,3 +124,67 @@ def test_too_few_steps_and_mixed_skeletons_are_clear_errors() -> None:
     )
     with pytest.raises(ScoringError, match="different skeleton"):
         score_system("mixed", [(name, take), ("other", fewer)])
+
+
+def _with_noise(
+    take: Take, rotation_deg: float, position_mm: float, rng: np.random.Generator
+) -> Take:
+    """Gaussian rotation noise on every joint and frame, and position noise on the pelvis (the
+    fixtures carry the body's translation on Hips' position channels, joint 1)."""
+    out = take
+    if rotation_deg:
+        size = (take.rotation.size // 4, 3)
+        noise = Rotation.from_rotvec(rng.normal(scale=np.radians(rotation_deg), size=size))
+        rotation = quat_multiply(take.rotation, noise.as_quat().reshape(take.rotation.shape))
+        out = replace(out, rotation=rotation)
+    if position_mm and out.local_translation is not None:
+        moved = out.local_translation.copy()
+        moved[:, 1] += rng.normal(scale=position_mm / 1000.0, size=moved[:, 1].shape)
+        out = replace(out, local_translation=moved)
+    return out
+
+
+def _entropies(takes: list[tuple[str, Take]], readings: tuple[str, ...]) -> dict[str, float]:
+    """Every reading's entropy (mean of the sides) from one cut-align-warp of ``takes``."""
+    from mocapbench.scoring.align import align_quaternion_signs, extract_steps
+    from mocapbench.scoring.measures import entropy
+    from mocapbench.scoring.warp import register_steps
+
+    params = ScoringParameters(bootstrap_resamples=0)
+    per_side: dict[str, list] = {"left": [], "right": []}
+    for name, take in takes:
+        for step in extract_steps(take, cut_steps(take, params), name):
+            per_side[step.side].append(step)
+    out: dict[str, list[float]] = {r: [] for r in readings}
+    for steps in per_side.values():
+        warped = list(register_steps(align_quaternion_signs(steps, 3), params).steps)
+        for reading in readings:
+            out[reading].append(entropy(warped, replace(params, entropy_reading=reading)).bits)
+    return {r: float(np.mean(v)) for r, v in out.items()}
+
+
+QUALITY_READINGS = ("pooled-joint-mm", "fixed-width-mm")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_entropy_rises_with_rotation_and_position_noise_for_every_quality_reading(
+    seed: int,
+) -> None:
+    """Rotation noise 0.25-4° and pelvis position noise 1-10 mm on half the fixtures. The
+    per-dimension and paper-concatenated readings are not held to this: docs/scoring.md
+    shows where they fall, and they are marked there as not quality measures."""
+    takes = list(dataset2()[:12])
+    clean = _entropies(takes, QUALITY_READINGS)
+    for kind, levels in (("rotation", (0.25, 0.5, 1.0, 2.0, 4.0)), ("position", (1, 2, 5, 10))):
+        series = [clean]
+        for level in levels:
+            rng = np.random.default_rng([seed, int(level * 100)])
+            noisy = [
+                (name, _with_noise(t, level if kind == "rotation" else 0.0,
+                                   level if kind == "position" else 0.0, rng))
+                for name, t in takes
+            ]  # fmt: skip
+            series.append(_entropies(noisy, QUALITY_READINGS))
+        for reading in QUALITY_READINGS:
+            values = [s[reading] for s in series]
+            assert all(a < b for a, b in itertools.pairwise(values)), (kind, reading, values)
