@@ -49,7 +49,8 @@ class RunningQuality:
     def evaluate(self, take: Take) -> QualitySnapshot | None:
         """The snapshot for ``take``, or ``None`` while a side has too few steps. Pure (no
         state is changed), so it may run in a thread."""
-        params = self.params
+        # a running value has no interval (the snapshot shows none): skip the resampling
+        params = replace(self.params, bootstrap_resamples=0)
         needed = self.min_steps_per_side
         if params.min_steps_per_side < needed:
             params = replace(params, min_steps_per_side=needed)

@@ -1,5 +1,5 @@
 """The one frozen parameters object of the scoring pipeline. Defaults follow the paper where its
-text decides a choice and are ours elsewhere (docs/scoring.md); ``paper()`` is the literal reading."""
+text decides a choice and are ours elsewhere (docs/scoring.md); ``paper()`` reads it literally."""
 
 from __future__ import annotations
 
