@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 import typer
@@ -16,7 +16,7 @@ from rich.table import Table
 from mocapbench.daemon.cli import app, current_settings
 from mocapbench.daemon.results import expand_inputs, load_takes, score_document
 from mocapbench.daemon.score_overrides import parse_overrides
-from mocapbench.motion import MocapbenchError
+from mocapbench.motion import MocapbenchError, Take
 from mocapbench.scoring.params import JointNames, ScoringParameters
 from mocapbench.scoring.pipeline import Comparison, SystemScore, compare_systems, score_system
 
@@ -97,28 +97,44 @@ def build_parameters(
     return parse_overrides(overrides or [], base=named)
 
 
-def score_systems(
-    groups: dict[str, list[str]], params: ScoringParameters, quiet: bool
-) -> dict[str, SystemScore]:
-    """Read and score every system's files, with a progress bar on stderr."""
+def load_systems(groups: dict[str, list[str]], quiet: bool) -> dict[str, list[tuple[str, Take]]]:
+    """Every system's takes, read from its files, with a progress bar on stderr."""
     settings = current_settings()
     files = {name: expand_inputs(patterns) for name, patterns in groups.items()}
     total = sum(len(f) for f in files.values())
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
-    out: dict[str, SystemScore] = {}
     with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
         reading = bar.add_task("reading", total=total)
-        scoring = bar.add_task("cutting steps", total=total)
-        for name, paths in files.items():
-            takes = load_takes(
+        return {
+            name: load_takes(
                 paths,
                 name,
                 settings.bvh.units,
                 settings.bvh.up,
                 progress=lambda _: bar.advance(reading),
             )
-            out[name] = score_system(name, takes, params, progress=lambda _: bar.advance(scoring))
-    return out
+            for name, paths in files.items()
+        }
+
+
+def score_loaded(
+    takes: dict[str, list[tuple[str, Take]]], params: ScoringParameters, quiet: bool
+) -> dict[str, SystemScore]:
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
+    total = sum(len(t) for t in takes.values())
+    with Progress(*columns, console=err_console, transient=True, disable=quiet) as bar:
+        scoring = bar.add_task("cutting steps", total=total)
+        return {
+            name: score_system(name, system, params, progress=lambda _: bar.advance(scoring))
+            for name, system in takes.items()
+        }
+
+
+def score_systems(
+    groups: dict[str, list[str]], params: ScoringParameters, quiet: bool
+) -> dict[str, SystemScore]:
+    """Read and score every system's files, with progress bars on stderr."""
+    return score_loaded(load_systems(groups, quiet), params, quiet)
 
 
 def _with_interval(value: float, interval: list[float] | None, scale: float, digits: int) -> str:
@@ -170,17 +186,33 @@ def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) 
             )
 
 
+def print_sensitivity(sensitivity: dict[str, dict[str, dict[str, Any]]]) -> None:
+    console.print("[bold]sensitivity[/]: the ranking with one choice changed")
+    for choice, values in sensitivity.items():
+        for value, result in values.items():
+            if "error" in result:
+                console.print(f"  {choice}={value}: not scored ({result['error']})")
+                continue
+            changed = [m for m, same in result["same"].items() if not same]
+            verdict = f"changes {', '.join(changed)}" if changed else "no ranking changes"
+            console.print(f"  {choice}={value}: {verdict}")
+
+
 def emit(
     systems: dict[str, SystemScore],
     comparison: Comparison | None,
     as_json: bool,
     report: Path | None,
+    extra: dict[str, Any] | None = None,
 ) -> None:
     document = score_document(systems, comparison)
+    document.update(extra or {})
     if as_json:
         typer.echo(json.dumps(document, indent=2))
     else:
         print_table(systems, comparison)
+        if extra and "sensitivity" in extra:
+            print_sensitivity(extra["sensitivity"])
     if report is not None:
         from mocapbench.daemon.report import render_report  # matplotlib only when reporting
 
@@ -218,6 +250,14 @@ def compare(
     entropy: EntropyOption = None,
     param: ParamOption = None,
     method: MethodOption = "ours",
+    sensitivity: Annotated[
+        bool,
+        typer.Option(
+            "--sensitivity",
+            help="Score again with each named choice changed (docs/scoring.md) and say which "
+            "rankings change; several times slower.",
+        ),
+    ] = False,
 ) -> None:
     """Score several systems and rank them, with the paper's selectivity and our pair statistic."""
     groups: dict[str, list[str]] = {}
@@ -229,5 +269,12 @@ def compare(
     if len(groups) < 2:
         raise MocapbenchError("compare needs at least two systems (--system A=... --system B=...)")
     params = build_parameters(joint, events, entropy, param, method)
-    systems = score_systems(groups, params, quiet=as_json)
-    emit(systems, compare_systems(systems), as_json, report)
+    takes = load_systems(groups, quiet=as_json)
+    systems = score_loaded(takes, params, quiet=as_json)
+    comparison = compare_systems(systems)
+    extra = None
+    if sensitivity:
+        from mocapbench.scoring.sensitivity import ranking_sensitivity
+
+        extra = {"sensitivity": ranking_sensitivity(takes, params, comparison.ranking)}
+    emit(systems, comparison, as_json, report, extra)

@@ -200,3 +200,43 @@ def test_method_paper_scores_with_the_preset_and_says_so(tmp_path: Path) -> None
     assert abs(left["canonical_frames"] - 100 * np.median(durations)) <= 2
     bad = run_cli("score", str(tmp_path / "a.bvh"), "--method", "literal")
     assert bad.returncode == 2 and "--method must be ours or paper" in bad.stderr
+
+
+def test_compare_sensitivity_rescored_with_each_choice_changed(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 16), Stage(6.0, 16)))
+    for name in ("art", "captury"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+    systems = (
+        "--system",
+        f"art={tmp_path / 'art.bvh'}",
+        "--system",
+        f"captury={tmp_path / 'captury.bvh'}",
+    )
+    result = run_cli("compare", *systems, "--json", "--sensitivity")
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    sensitivity = document["sensitivity"]
+    assert set(sensitivity) == {
+        "method",
+        "entropy_reading",
+        "canonical_frames",
+        "features",
+        "event_method",
+    }
+    assert set(sensitivity["entropy_reading"]) == {
+        "per-dimension",
+        "fixed-width-mm",
+        "paper-concatenated",
+    }
+    for value, row in sensitivity["entropy_reading"].items():
+        # another entropy reading cannot move any other measure's ranking
+        for measure in ("pca_efficiency", "sparc", "ldlj"):
+            assert row["ranking"][measure] == document["ranking"][measure], (value, measure)
+            assert row["same"][measure]
+    assert sensitivity["method"]["paper"]["ranking"]["pca_efficiency"] in (
+        ["art", "captury"],
+        ["captury", "art"],
+    )
+    shown = run_cli("compare", *systems, "--sensitivity")
+    assert shown.returncode == 0 and "features=positions" in shown.stdout
