@@ -20,6 +20,7 @@ from .align import StepData, align_quaternion_signs, extract_steps
 from .gait import SIDES, RejectedStep, Side, StepCut, cut_steps
 from .measures import (
     EntropyResult,
+    Histograms,
     PCAResult,
     entropy_histograms,
     entropy_result,
@@ -118,8 +119,9 @@ class SystemScore:
         return out
 
     def side_replicates(self) -> dict[str, dict[str, np.ndarray]]:
-        """Re-centred bootstrap replicates per side and of the mean of the sides (the sides'
-        steps are resampled independently; replicate r of the mean is the mean of both r)."""
+        """Resampled values (estimate plus scaled deviations, scoring.uncertainty) per side and
+        of the mean of the sides (each side's steps are resampled on their own; replicate r of
+        the mean is the mean of both sides' r)."""
         out: dict[str, dict[str, np.ndarray]] = {
             side: self.sides[side].replicates.values for side in SIDES
         }
@@ -241,27 +243,9 @@ def _score_side(
     entropy = entropy_result(histograms, len(warped))
     sparcs, ldljs = smoothness_per_step(signed)
     sparc_value, ldlj_value = _nanmean(sparcs), _nanmean(ldljs)
-    replicates = Replicates({})
-    if params.bootstrap_resamples > 0:
-        rng = resample_seed(params.bootstrap_seed, system, side)
-        selections = block_subsets(
-            len(warped), params.bootstrap_resamples, params.bootstrap_block_steps, rng
-        )
-        raw = {
-            "pca_efficiency": (
-                pca.efficiency,
-                pca_replicates(gram, selections, params.n_components),
-            ),
-            "entropy_bits": (
-                entropy.bits,
-                entropy_replicates(histograms, selections),
-            ),
-            "sparc": (sparc_value, mean_replicates(sparcs, selections)),
-            "ldlj": (ldlj_value, mean_replicates(ldljs, selections)),
-        }
-        replicates = Replicates(
-            {m: spread_around(e, r, selections.scale) for m, (e, r) in raw.items()}
-        )
+    replicates = _replicates(
+        system, side, params, gram, histograms, (pca.efficiency, entropy.bits), sparcs, ldljs
+    )
     return SideScore(
         side=side,
         n_steps=len(steps),
@@ -273,6 +257,36 @@ def _score_side(
         registration=registration,
         replicates=replicates,
     )
+
+
+def _replicates(
+    system: str,
+    side: str,
+    params: ScoringParameters,
+    gram: np.ndarray,
+    histograms: Histograms,
+    pca_and_entropy: tuple[float, float],
+    sparcs: np.ndarray,
+    ldljs: np.ndarray,
+) -> Replicates:
+    """The side's resampled measures (scoring.uncertainty): after the per-step stages, only the
+    measures are computed again for every selection of steps."""
+    if params.bootstrap_resamples <= 0:
+        return Replicates({})
+    rng = resample_seed(params.bootstrap_seed, system, side)
+    selections = block_subsets(
+        len(histograms.starts) - 1, params.bootstrap_resamples, params.bootstrap_block_steps, rng
+    )
+    raw = {
+        "pca_efficiency": (
+            pca_and_entropy[0],
+            pca_replicates(gram, selections, params.n_components),
+        ),
+        "entropy_bits": (pca_and_entropy[1], entropy_replicates(histograms, selections)),
+        "sparc": (_nanmean(sparcs), mean_replicates(sparcs, selections)),
+        "ldlj": (_nanmean(ldljs), mean_replicates(ldljs, selections)),
+    }
+    return Replicates({m: spread_around(e, r, selections.scale) for m, (e, r) in raw.items()})
 
 
 def _nanmean(values: np.ndarray) -> float:
