@@ -93,6 +93,8 @@ def score_document(
     if comparison is not None:
         document["ranking"] = comparison.ranking
         document["selectivity"] = comparison.selectivity
+        document["selectivity_paper"] = comparison.selectivity_paper
+        document["superiority"] = comparison.superiority
     return dict(_clean(document))
 
 

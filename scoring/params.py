@@ -1,4 +1,5 @@
-"""The one frozen parameters object of the scoring pipeline; defaults are the paper's."""
+"""The one frozen parameters object of the scoring pipeline. Defaults follow the paper where its
+text decides a choice and are ours elsewhere (docs/scoring.md); ``paper()`` reads it literally."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 EventMethod = Literal["zeni", "oconnor"]
-EntropyReading = Literal["pooled-joint-mm", "per-dimension", "fixed-width-mm"]
+EntropyReading = Literal["pooled-joint-mm", "per-dimension", "fixed-width-mm", "paper-concatenated"]
+Method = Literal["ours", "paper"]
 FeatureSet = Literal["rotations", "positions"]
 
 
@@ -52,6 +54,14 @@ class ScoringParameters:
       before scaling to unit variance (they would only amplify rounding noise).
       ``entropy_reading``/``entropy_bin_factor``/``entropy_bin_width_mm``: see scoring.measures.
       ``min_steps_per_side``: fewer usable steps is an error, not a score.
+    Method
+      ``method``: ``ours`` (the defaults) or ``paper``, the literal reading of Manns et al.
+      2016 (:meth:`paper`): set by the preset, stored with every score.
+    Uncertainty (scoring.uncertainty)
+      ``bootstrap_resamples`` delete-d subsets of each side's steps (0: no intervals), drawn
+      from ``bootstrap_seed`` (with the system and side names, so a score is reproducible), in
+      blocks of ``bootstrap_block_steps`` consecutive steps (steps are not independent);
+      ``bootstrap_level``: the coverage of the intervals.
     """
 
     event_method: EventMethod = "zeni"
@@ -78,5 +88,27 @@ class ScoringParameters:
     entropy_bin_width_mm: float = 1.0
     min_steps_per_side: int = 5
 
+    bootstrap_resamples: int = 100
+    bootstrap_seed: int = 0
+    bootstrap_level: float = 0.95
+    bootstrap_block_steps: int = 1
+
+    method: Method = "ours"
+
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def paper(cls, **changes: Any) -> ScoringParameters:
+        """The paper's method read literally (docs/scoring.md has each choice and its phrase):
+        the §3.2 step vectors (root position and joint quaternions), entropy of every
+        dimension of those vectors in ceil(1.5 * recorded steps * max|x|) bins, the bins of
+        all dimensions concatenated into one entropy, native timing (no resampling to a common
+        length); selectivity is the paper's per-system statistic in every comparison."""
+        preset: dict[str, Any] = {
+            "method": "paper",
+            "features": "rotations",
+            "entropy_reading": "paper-concatenated",
+            "canonical_frames": None,
+        }
+        return cls(**{**preset, **changes})

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fixture_paths import BANDAI, require_fixtures
 
@@ -60,8 +61,12 @@ def test_score_json_document_has_the_documented_keys(tmp_path: Path) -> None:
             "ldlj",
         ):
             assert isinstance(measures[key], float | int), (side, key)
+        for key in ("pca_efficiency", "entropy_bits", "sparc", "ldlj"):
+            low, high = system["intervals"][side][key]
+            assert low < measures[key] < high, (side, key)
     html = report.read_text()
-    assert html.count("<svg") >= 3 and "Parameters" in html and "http" not in html.split("<svg")[0]
+    assert html.count("<svg") >= 4 and "Parameters" in html and "http" not in html.split("<svg")[0]
+    assert "Measures with their intervals over steps" in html and "jackknife" in html
 
 
 def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
@@ -83,6 +88,25 @@ def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
     assert document["ranking"]["entropy_bits"] == ["art", "captury"]
     row = document["selectivity"]["pca_efficiency"][0]
     assert row["system"] == "art" and row["next"] == "captury" and row["ratio"] > 1
+    measures = {n: document["systems"][n]["measures"] for n in ("art", "captury")}
+    for name, other in (("art", "captury"), ("captury", "art")):
+        paper = document["selectivity_paper"]["pca_efficiency"][name]
+        own = abs(
+            measures[name]["left"]["pca_efficiency"] - measures[name]["right"]["pca_efficiency"]
+        )
+        distance = abs(
+            measures[name]["mean"]["pca_efficiency"] - measures[other]["mean"]["pca_efficiency"]
+        )
+        assert paper["closest"] == other
+        assert paper["own_difference"] == pytest.approx(own)
+        assert paper["distance_to_closest"] == pytest.approx(distance)
+        assert paper["selective"] == (distance >= 3 * own)
+        assert len(paper["ratio_interval"]) == 2
+    for measure in ("pca_efficiency", "entropy_bits", "sparc", "ldlj"):
+        pair = document["superiority"][measure]
+        assert pair["art"]["captury"]["probability"] + pair["captury"]["art"][
+            "probability"
+        ] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize(
@@ -116,3 +140,103 @@ def test_bad_input_says_what_was_found_and_what_is_needed(
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_score_and_compare_take_param_overrides_like_rescore(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 14), Stage(6.0, 14)))
+    for name in ("art", "captury"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+    overrides = ("--param", "n_components=3", "--param", "canonical_frames=40")
+    scored = run_cli("score", str(tmp_path / "art.bvh"), "--json", *overrides)
+    assert scored.returncode == 0, scored.stderr
+    document = json.loads(scored.stdout)
+    assert document["parameters"]["n_components"] == 3
+    left = document["systems"]["system"]["measures"]["left"]
+    assert left["canonical_frames"] == 40
+    # the efficiency is the cumulative ratio of the first 3 components, not of 10
+    assert left["pca_efficiency"] == pytest.approx(sum(left["explained_variance_ratio"][:3]))
+    compared = run_cli(
+        "compare",
+        "--system",
+        f"art={tmp_path / 'art.bvh'}",
+        "--system",
+        f"captury={tmp_path / 'captury.bvh'}",
+        "--json",
+        "--events",
+        "oconnor",
+        "--param",
+        "entropy_reading=fixed-width-mm",
+    )
+    assert compared.returncode == 0, compared.stderr
+    parameters = json.loads(compared.stdout)["parameters"]
+    assert parameters["entropy_reading"] == "fixed-width-mm"
+    assert parameters["event_method"] == "oconnor"
+
+
+@pytest.mark.parametrize("command", ["score", "compare"])
+def test_a_bad_param_is_a_clear_error(tmp_path: Path, command: str) -> None:
+    systems = ["--system", "a=x.bvh", "--system", "b=y.bvh"] if command == "compare" else ["x"]
+    result = run_cli(command, *systems, "--param", "no_such=1")
+    assert result.returncode == 2
+    assert "unknown scoring parameter" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_method_paper_scores_with_the_preset_and_says_so(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 14), Stage(6.0, 14)))
+    write_bvh(synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4), tmp_path / "a.bvh")
+    result = run_cli("score", str(tmp_path / "a.bvh"), "--json", "--method", "paper")
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    parameters = document["parameters"]
+    assert parameters["method"] == "paper"
+    assert parameters["entropy_reading"] == "paper-concatenated"
+    assert parameters["canonical_frames"] is None
+    left = document["systems"]["system"]["measures"]["left"]
+    assert left["entropy_reading"] == "paper-concatenated"
+    # native timing: the canonical timeline is the median step length at 100 Hz, not 100 frames
+    durations = document["systems"]["system"]["steps"]["durations_s"]["left"]
+    assert abs(left["canonical_frames"] - 100 * np.median(durations)) <= 2
+    bad = run_cli("score", str(tmp_path / "a.bvh"), "--method", "literal")
+    assert bad.returncode == 2 and "--method must be ours or paper" in bad.stderr
+
+
+def test_compare_sensitivity_rescored_with_each_choice_changed(tmp_path: Path) -> None:
+    schedule = BeltSchedule((Stage(4.0, 16), Stage(6.0, 16)))
+    for name in ("art", "captury"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=100.0, seed=4, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+    systems = (
+        "--system",
+        f"art={tmp_path / 'art.bvh'}",
+        "--system",
+        f"captury={tmp_path / 'captury.bvh'}",
+    )
+    result = run_cli("compare", *systems, "--json", "--sensitivity")
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    sensitivity = document["sensitivity"]
+    assert set(sensitivity) == {
+        "method",
+        "entropy_reading",
+        "canonical_frames",
+        "features",
+        "event_method",
+    }
+    assert set(sensitivity["entropy_reading"]) == {
+        "per-dimension",
+        "fixed-width-mm",
+        "paper-concatenated",
+    }
+    for value, row in sensitivity["entropy_reading"].items():
+        # another entropy reading cannot move any other measure's ranking
+        for measure in ("pca_efficiency", "sparc", "ldlj"):
+            assert row["ranking"][measure] == document["ranking"][measure], (value, measure)
+            assert row["same"][measure]
+    assert sensitivity["method"]["paper"]["ranking"]["pca_efficiency"] in (
+        ["art", "captury"],
+        ["captury", "art"],
+    )
+    shown = run_cli("compare", *systems, "--sensitivity")
+    assert shown.returncode == 0 and "features=positions" in shown.stdout
