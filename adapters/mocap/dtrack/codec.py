@@ -5,7 +5,9 @@ an identifier (``fr``, ``ts``, ``6d`` ...) followed by counts and ``[...]`` bloc
 space-separated numbers. Values are kept exactly as DTrack sends them: millimetres, rotation
 matrices column-wise (``b0 b1 b2`` is the first column), quality in [0, 1] or -1 (not tracked).
 Like A.R.T.'s own parser, extra numbers inside a block and unknown line identifiers are ignored,
-so newer DTrack versions still decode. Anything else that does not fit raises
+so newer DTrack versions still decode. Text is printable ASCII with space-separated words and
+numbers in C decimal notation (no tabs or other control characters, no Python-only ``1_000``).
+Anything else that does not fit raises
 :class:`DTrackDecodeError` and only that.
 """
 
@@ -206,32 +208,37 @@ class _Blocks:
 
 def _floats(texts: list[str]) -> tuple[float, ...]:
     try:
-        return tuple(map(float, texts))
+        values = tuple(map(float, texts))
     except ValueError:
+        values = ()
+    if len(values) != len(texts) or any("_" in t for t in texts):
         bad = next(t for t in texts if not _is_float(t))
-        raise DTrackDecodeError(f"not a number: {bad!r:.30}") from None
+        raise DTrackDecodeError(f"not a number: {bad!r:.30}")
+    return values
 
 
+# Python's int() and float() also read "1_000"; DTrack numbers are C decimal text.
 def _is_float(text: str) -> bool:
     try:
         float(text)
     except ValueError:
         return False
-    return True
+    return "_" not in text
 
 
 def _int(text: str) -> int:
     try:
-        return int(text)
+        if "_" not in text:
+            return int(text)
     except ValueError:
-        raise DTrackDecodeError(f"not an integer: {text!r:.30}") from None
+        pass
+    raise DTrackDecodeError(f"not an integer: {text!r:.30}")
 
 
 def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise DTrackDecodeError(f"not a number: {text!r:.30}") from None
+    if not _is_float(text):
+        raise DTrackDecodeError(f"not a number: {text!r:.30}")
+    return float(text)
 
 
 def _count(text: str) -> int:
@@ -352,7 +359,7 @@ def _parse_6dj_exact(rest: str) -> tuple[int, tuple[Human, ...]] | None:
         return None
     text = "" if opener < 0 else rest[opener:]
     tokens = _bracket_tokens(text)
-    if calibrated < 0 or n_humans < 0:
+    if calibrated < 0 or n_humans < 0 or "_" in rest:
         return None
     at = 0
     humans = []
@@ -445,6 +452,12 @@ def _values(keyword: str, rest: str, n_values: int) -> list[str]:
     return values[:n_values]
 
 
+# DTrack writes printable ASCII, words separated by spaces, lines ended by CR/LF. Anything else
+# must not pass: str.split() would take a tab or "\x1f" for a space, splitlines() "\x1c" or
+# "\x0b" for a line end.
+_NOT_DTRACK_TEXT = re.compile(r"[^\x20-\x7e\r\n]")
+
+
 def _lines(payload: bytes) -> Iterator[str]:
     end = payload.find(b"\0")
     body = payload if end < 0 else payload[:end]
@@ -452,6 +465,12 @@ def _lines(payload: bytes) -> Iterator[str]:
         text = body.decode("ascii")
     except UnicodeDecodeError as exc:
         raise DTrackDecodeError(f"not ASCII at byte {exc.start}") from None
+    control = _NOT_DTRACK_TEXT.search(text)
+    if control is not None:
+        raise DTrackDecodeError(
+            f"control character {control.group()!r} at byte {control.start()} (DTrack writes "
+            "printable ASCII separated by spaces)"
+        )
     for line in text.splitlines():
         stripped = line.strip()
         if stripped:

@@ -122,6 +122,16 @@ def test_dtrack_precision_round_trip_is_close_and_stable(message: DTrackFrame) -
         (b"fr 1\nfr 2\n", "twice"),
         (b"fr 1\n\xe9\n", "not ASCII"),
         (b"6dj 1 1 [0 300][0 1.0][1 2 3 4 5 6][1 0 0 0 1 0 0 0 1]\n", "fewer blocks"),
+        # DTrack numbers are C decimal text: Python's "1_000" is not one
+        (b"fr 1_0\n", "not an integer"),
+        (b"3d 1 [0 1.0][1_0 2 3]\n", "not a number"),
+        (b"6dj 1 1 [0 1][0 1.0][1 2 3 4 5 6][1_0 0 0 0 1 0 0 0 1]\n", "not a number"),
+        # printable ASCII separated by spaces: str.split() would read these as spaces, and
+        # splitlines() "\x1c" and "\x0b" as line ends
+        (b"3d 1 [0\t1.0][1 2 3]\n", "control character"),
+        (b"3d 1 [0\x1f1.0][1 2 3]\n", "control character"),
+        (b"fr 1\x1c6d 0\n", "control character"),
+        (b"fr 1\x0b3d 0\n", "control character"),
     ],
 )
 def test_malformed_datagrams_name_the_cause(payload: bytes, cause: str) -> None:

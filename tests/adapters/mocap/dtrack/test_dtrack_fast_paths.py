@@ -1,15 +1,17 @@
-"""The codec's and the conversion's fast paths give what the straightforward versions give.
+"""The codec, fast paths included, reads and writes what A.R.T.'s documented grammar says.
 
-The oracle (tests/dtrack_reference_codec.py) is the codec as it was before its fast paths: for
-every input, the optimised codec must return an equal DTrackFrame or raise DTrackDecodeError
-with the same message, and encode to the same bytes.
+The oracle (tests/dtrack_grammar_oracle.py) is written from the documented line grammar, not
+from the codec: for every input, the codec must reject what the grammar rejects and give the
+values the grammar reads for everything else; what it encodes must read back, by the grammar,
+as the frame it was given (to DTrack's precision, or bit for bit with ``exact=True``).
 """
 
 from __future__ import annotations
 
+import math
 import random
 
-import dtrack_reference_codec as reference
+import dtrack_grammar_oracle as grammar
 import numpy as np
 import pytest
 from dtrack_motion import swinging_frames
@@ -33,16 +35,128 @@ from mocapbench.adapters.mocap.dtrack.frames import are_rotations, quaternions_f
 BODY = load_body()
 
 
-def outcome(decoder: object, payload: bytes) -> object:
+def lines_of(frame: DTrackFrame) -> dict[str, object]:
+    """The codec's frame in the oracle's shape: per line identifier, the values block by
+    block in the documented wire order."""
+    lines: dict[str, object] = {}
+    plain = {
+        "fr": frame.frame_counter,
+        "ts": frame.timestamp,
+        "6dcal": frame.bodies_calibrated,
+        "glcal": frame.hands_calibrated,
+    }
+    lines.update((key, (value,)) for key, value in plain.items() if value is not None)
+    if frame.timestamp2 is not None:
+        t = frame.timestamp2
+        lines["ts2"] = (t.seconds, t.microseconds, t.latency_us)
+    if frame.bodies is not None:
+        lines["6d"] = (
+            (len(frame.bodies),),
+            tuple(
+                ((b.id, b.quality), (*b.position, *(b.angles or ())), b.rotation)
+                for b in frame.bodies
+            ),
+        )
+    if frame.flysticks is not None:
+        lines["6df2"] = (
+            (frame.flysticks_calibrated, len(frame.flysticks)),
+            tuple(
+                (
+                    (s.id, s.quality, s.n_buttons, len(s.controllers)),
+                    s.position,
+                    s.rotation,
+                    (*s.buttons, *s.controllers),
+                )
+                for s in frame.flysticks
+            ),
+        )
+    if frame.tools is not None:
+        lines["6dmt"] = (
+            (len(frame.tools),),
+            tuple(((t.id, t.quality, t.buttons), t.position, t.rotation) for t in frame.tools),
+        )
+    if frame.hands is not None:
+        lines["gl"] = ((len(frame.hands),), tuple(_hand_blocks(h) for h in frame.hands))
+    if frame.humans is not None:
+        lines["6dj"] = (
+            (frame.humans_calibrated, len(frame.humans)),
+            tuple(_human_blocks(h) for h in frame.humans),
+        )
+    if frame.inertial is not None:
+        lines["6di"] = (
+            (len(frame.inertial),),
+            tuple(((b.id, b.state, b.error), b.position, b.rotation) for b in frame.inertial),
+        )
+    if frame.markers is not None:
+        lines["3d"] = (
+            (len(frame.markers),),
+            tuple(((m.id, m.quality), m.position) for m in frame.markers),
+        )
+    return lines
+
+
+# the documented third finger block: [ro lo alphaoi lm alphami li]
+FINGER_WIRE_ORDER = ("tip_radius", "outer_length", "outer_middle_angle")
+FINGER_WIRE_ORDER += ("middle_length", "middle_inner_angle", "inner_length")
+
+
+def _hand_blocks(hand: object) -> tuple[tuple[float, ...], ...]:
+    h = hand  # a codec Hand
+    blocks: list[tuple[float, ...]] = [
+        (h.id, h.quality, h.side, len(h.fingers)),  # type: ignore[attr-defined]
+        h.position,  # type: ignore[attr-defined]
+        h.rotation,  # type: ignore[attr-defined]
+    ]
+    for g in h.fingers:  # type: ignore[attr-defined]
+        blocks += [g.position, g.rotation, tuple(getattr(g, name) for name in FINGER_WIRE_ORDER)]
+    return tuple(blocks)
+
+
+def _human_blocks(human: Human) -> tuple[tuple[float, ...], ...]:
+    blocks: list[tuple[float, ...]] = [(human.id, len(human.joints))]
+    for j in human.joints:
+        blocks += [(j.id, j.quality), (*j.position, *j.angles), j.rotation]
+    return tuple(blocks)
+
+
+def codec_reading(payload: bytes) -> object:
     try:
-        return decoder(payload)  # type: ignore[operator]
-    except DTrackDecodeError as exc:
-        return ("error", str(exc))
+        frame = decode(payload)
+    except DTrackDecodeError:
+        return "rejected"
+    return sorted(lines_of(frame).items()), frame.ignored_lines
 
 
-def assert_same_decoding(payload: bytes) -> None:
+def grammar_reading(payload: bytes) -> object:
+    try:
+        datagram = grammar.read(payload)
+    except grammar.Rejected:
+        return "rejected"
+    return sorted(datagram.lines.items()), tuple(k[:32] for k in datagram.unknown)
+
+
+def assert_reads_as_the_grammar(payload: bytes) -> str:
+    """The codec's and the grammar's reading agree; returns "rejected" or "ok"."""
     # repr: exact for floats, and NaN equals NaN, -0.0 differs from 0.0
-    assert repr(outcome(decode, payload)) == repr(outcome(reference.decode, payload))
+    codec_result = codec_reading(payload)
+    assert repr(codec_result) == repr(grammar_reading(payload)), payload
+    return "rejected" if codec_result == "rejected" else "ok"
+
+
+def assert_close_at_dtrack_precision(read: object, sent: object, decimals: int = 3) -> None:
+    """Same shape and integers; reals as DTrack prints them (``decimals``; 6 in a rotation)."""
+    if isinstance(sent, tuple):
+        assert isinstance(read, tuple) and len(read) == len(sent), (read, sent)
+        is_rotation = len(sent) == 9 and all(isinstance(v, float) for v in sent)
+        for r, s in zip(read, sent, strict=True):
+            assert_close_at_dtrack_precision(r, s, 6 if is_rotation else decimals)
+    elif isinstance(sent, float):
+        assert math.isclose(read, sent, rel_tol=1e-12, abs_tol=0.50001 * 10**-decimals), (
+            read,
+            sent,
+        )
+    else:
+        assert read == sent
 
 
 def emulator_datagrams(n: int) -> list[bytes]:
@@ -51,32 +165,44 @@ def emulator_datagrams(n: int) -> list[bytes]:
 
 
 @settings(max_examples=200, deadline=None)
-@given(frames, st.booleans())
-def test_encode_and_decode_agree_with_the_reference(message: DTrackFrame, exact: bool) -> None:
-    wire = encode(message, exact=exact)
-    assert wire == reference.encode(message, exact=exact)
-    assert_same_decoding(wire)
+@given(frames)
+def test_exact_encoding_reads_back_bit_for_bit_by_the_grammar(message: DTrackFrame) -> None:
+    wire = encode(message, exact=True)
+    assert repr(sorted(grammar.read(wire).lines.items())) == repr(sorted(lines_of(message).items()))
+    assert_reads_as_the_grammar(wire)
+
+
+@settings(max_examples=200, deadline=None)
+@given(frames)
+def test_dtrack_precision_encoding_reads_back_by_the_grammar(message: DTrackFrame) -> None:
+    wire = encode(message)
+    read = grammar.read(wire).lines
+    sent = lines_of(message)
+    assert sorted(read) == sorted(sent)
+    for keyword, values in sent.items():
+        assert_close_at_dtrack_precision(read[keyword], values, 6 if keyword == "ts" else 3)
+    assert_reads_as_the_grammar(wire)
 
 
 @settings(max_examples=100, deadline=None)
 @given(st.lists(humans, min_size=1, max_size=3).map(tuple))
-def test_many_humans_decode_as_the_reference(people: tuple[Human, ...]) -> None:
+def test_many_humans_decode_as_the_grammar_reads_them(people: tuple[Human, ...]) -> None:
     message = DTrackFrame(frame_counter=1, humans_calibrated=len(people), humans=people)
-    assert_same_decoding(encode(message))
-    assert_same_decoding(encode(message, exact=True))
+    assert assert_reads_as_the_grammar(encode(message)) == "ok"
+    assert assert_reads_as_the_grammar(encode(message, exact=True)) == "ok"
 
 
-def test_emulator_output_decodes_as_the_reference() -> None:
+def test_emulator_output_decodes_as_the_grammar_reads_it() -> None:
     for datagram in emulator_datagrams(5):
-        assert decode(datagram) == reference.decode(datagram)
+        assert assert_reads_as_the_grammar(datagram) == "ok"
         assert decode(datagram).humans is not None
 
 
-def test_mutated_emulator_output_gives_the_same_frame_or_the_same_error() -> None:
+def test_mutated_emulator_output_gives_the_grammar_values_or_an_error() -> None:
     rng = random.Random(7)
     seeds = emulator_datagrams(3)
     alphabet = b"0123456789 .-+e[]\t\x1f\r\n\0_xnaif"
-    kinds = {"ok": 0, "error": 0}
+    kinds = {"ok": 0, "rejected": 0}
     for _ in range(3000):
         data = bytearray(rng.choice(seeds))
         for _ in range(rng.randint(1, 4)):
@@ -91,11 +217,8 @@ def test_mutated_emulator_output_gives_the_same_frame_or_the_same_error() -> Non
             else:
                 start = rng.randrange(len(data))
                 data[pos:pos] = data[start : start + rng.randint(1, 80)]
-        payload = bytes(data)
-        result = outcome(decode, payload)
-        assert repr(result) == repr(outcome(reference.decode, payload)), payload
-        kinds["error" if isinstance(result, tuple) else "ok"] += 1
-    assert kinds["ok"] > 100 and kinds["error"] > 100  # both paths were exercised
+        kinds[assert_reads_as_the_grammar(bytes(data))] += 1
+    assert kinds["ok"] > 100 and kinds["rejected"] > 100  # both paths were exercised
 
 
 # 6dj lines built token by token: blocks with the defined number of values or one more or
@@ -129,14 +252,16 @@ def six_dj_lines(draw: st.DrawFn) -> bytes:
 
 @settings(max_examples=1500, deadline=None)
 @given(six_dj_lines())
-def test_generated_6dj_lines_give_the_same_values_and_errors(payload: bytes) -> None:
-    assert_same_decoding(payload)
+def test_generated_6dj_lines_read_as_the_grammar_reads_them(payload: bytes) -> None:
+    assert_reads_as_the_grammar(payload)
 
 
-def test_encoder_writes_odd_joints_as_before() -> None:
+def test_encoder_writes_odd_joints_value_for_value() -> None:
     odd = HumanJoint(3, 1.0, (1.0, 2.0), (0.0, 0.0, 0.0, 4.0), (1.0,) * 9)  # type: ignore[arg-type]
     message = DTrackFrame(humans_calibrated=1, humans=(Human(0, (odd,)),))
-    assert encode(message) == reference.encode(message)
+    counts, (human,) = grammar.read(encode(message)).lines["6dj"]  # type: ignore[misc]
+    assert counts == (1, 1)
+    assert human == ((0, 1), (3, 1.0), (1.0, 2.0, 0.0, 0.0, 0.0, 4.0), (1.0,) * 9)
 
 
 # -- the conversion's vectorised quaternion table against the per-branch stack it replaced --
@@ -204,4 +329,5 @@ def test_empty_and_single_joint_humans(n_joints: int) -> None:
         for k in range(n_joints)
     )
     message = DTrackFrame(frame_counter=2, humans_calibrated=1, humans=(Human(4, joints),))
-    assert_same_decoding(encode(message))
+    assert assert_reads_as_the_grammar(encode(message)) == "ok"
+    assert decode(encode(message)) == message
