@@ -45,6 +45,7 @@ from .codec import (
     decode_body,
     encode,
     packet_length,
+    sdk_frame_number,
 )
 from .frames import SubjectModel, segments_to_frame, subject_model
 
@@ -76,7 +77,7 @@ REQUIRED_TYPES = frozenset({ObjectType.SUBJECT_INFO, ObjectType.GLOBAL_SEGMENTS}
 class FramePacket:
     """What one frame packet said, after the static objects it refers to were merged in."""
 
-    frame_number: int
+    frame_number: int  # m_FrameID as on the wire
     global_segments: dict[int, GlobalSegments]
     local_segments: dict[int, LocalSegments]
     timecode: Timecode | None
@@ -339,7 +340,7 @@ class ViconSource(MocapSource):
         frame = segments_to_frame(
             packet.global_segments.get(self.model.subject_id),
             self.model,
-            packet.frame_number,
+            sdk_frame_number(packet.frame_number),  # the number Vicon's own tools show
             packet.frame_number / self.rate_hz if self.rate_hz else 0.0,
             host_time_ns,
         )

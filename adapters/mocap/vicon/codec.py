@@ -325,6 +325,9 @@ class SubjectTopology(_SegmentPoses):
 
 @dataclass(frozen=True, slots=True)
 class FrameInfo(VObject):
+    """``m_FrameID``, counted from 0 on the wire. The SDK's ``GetFrameNumber`` (and so Nexus,
+    Shogun and every SDK client) reports it plus one: see :func:`sdk_frame_number`."""
+
     type_id: ClassVar[int] = ObjectType.FRAME_INFO
     frame_number: int
 
@@ -334,6 +337,18 @@ class FrameInfo(VObject):
     @classmethod
     def read(cls, r: _Reader) -> FrameInfo:
         return cls(r.u32("FrameInfo"))
+
+
+def sdk_frame_number(frame_id: int) -> int:
+    """The frame number Vicon's SDK reports for wire ``m_FrameID`` (CoreClient.cpp:
+    ``o_rFrameNumber = m_LatestFrame.m_Frame.m_FrameID + 1``); the frame's time stays
+    ``m_FrameID`` frame periods."""
+    return frame_id + 1
+
+
+def wire_frame_id(frame_number: int) -> int:
+    """The ``m_FrameID`` that the SDK reports as ``frame_number``."""
+    return frame_number - 1
 
 
 @dataclass(frozen=True, slots=True)

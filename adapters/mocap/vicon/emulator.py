@@ -39,6 +39,7 @@ from .codec import (
     encode_object,
     pack_objects,
     packet_length,
+    wire_frame_id,
 )
 from .frames import frame_to_labeled_markers, frame_to_segments, subject_objects
 
@@ -102,7 +103,7 @@ class ViconEmulator:
         port: int = DEFAULT_PORT,
         rate_hz: float = 100.0,
         subject_name: str = "Walker",
-        first_frame_number: int = 1,
+        first_frame_number: int = 1,  # as Vicon's SDK reports it (the wire's m_FrameID + 1)
         latency_s: float = 0.0025,
         on_frame_sent: Callable[[int, int], None] | None = None,
         max_client_buffer: int = MAX_CLIENT_BUFFER,
@@ -185,7 +186,7 @@ class ViconEmulator:
         glob, local = frame_to_segments(frame, self.skeleton, self.subject_id)
         number = self.first_frame_number + frame.frame_number
         return {
-            ObjectType.FRAME_INFO: encode_object(FrameInfo(number)),
+            ObjectType.FRAME_INFO: encode_object(FrameInfo(wire_frame_id(number))),
             ObjectType.TIMECODE: encode_object(timecode_at(frame.source_time, self.rate_hz)),
             ObjectType.LATENCY_INFO: encode_object(
                 LatencyInfo((("Emulated Processing", self.latency_s),))

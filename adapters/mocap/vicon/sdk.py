@@ -231,5 +231,7 @@ class ViconSdkSource(MocapSource):
                 logger.warning("Vicon SDK: %s", exc)
                 time.sleep(0.01)
             return None
-        source_time = number / self.rate_hz if self.rate_hz else 0.0
+        # GetFrameNumber is m_FrameID + 1; the frame's time is m_FrameID periods, as the
+        # pure-Python source has it
+        source_time = (number - 1) / self.rate_hz if self.rate_hz else 0.0
         return Frame(number, source_time, host_time_ns, position, orientation, valid)

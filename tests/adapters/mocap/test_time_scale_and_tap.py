@@ -215,8 +215,9 @@ def test_two_seconds_of_session_time_arrive_in_a_quarter_of_the_wall_time(vendor
     times = np.array([f.source_time for f in frames])
     if vendor in STAMPED:  # the vendor's own timestamps tick at the nominal rate
         np.testing.assert_allclose(np.diff(times), 1.0 / RATE, atol=2e-6)
-    else:
-        np.testing.assert_allclose(times, numbers / RATE)
+    else:  # Vicon's SDK numbers frames m_FrameID + 1; the time is m_FrameID periods
+        periods = numbers - 1 if vendor == "vicon" else numbers
+        np.testing.assert_allclose(times, periods / RATE)
     wall_s = (frames[-1].host_time_ns - frames[0].host_time_ns) * 1e-9
     # 2 s of session time in ~0.5 s of wall time (bounds for a loaded machine)
     assert SESSION_S / K * 0.5 < wall_s < 1.2

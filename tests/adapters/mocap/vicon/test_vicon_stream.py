@@ -18,6 +18,7 @@ from mocapbench.adapters.mocap.vicon import ViconEmulator, ViconSource
 from mocapbench.adapters.mocap.vicon.codec import (
     FrameInfo,
     ObjectEnums,
+    StreamInfo,
     encode,
 )
 from mocapbench.motion import Frame
@@ -92,6 +93,8 @@ def test_client_receives_the_walker_with_its_skeleton(mode: str) -> None:
     expected = {f.frame_number + 1: f for f in itertools.islice(expected_stream, 2000)}
     for frame in frames:  # the emulator's frame numbers start at 1
         np.testing.assert_allclose(frame.position, expected[frame.frame_number].position, atol=1e-9)
+        # walker frame k is m_FrameID k on the wire: SDK number k + 1, time k periods
+        assert frame.source_time == pytest.approx(expected[frame.frame_number].source_time)
         assert frame.valid.all()
     numbers = [f.frame_number for f in frames]
     assert numbers == sorted(set(numbers))
@@ -206,8 +209,34 @@ def test_a_malformed_packet_is_counted_and_the_client_reconnects() -> None:
             return source, await take(source, 10)
 
     source, frames = asyncio.run(main())
-    assert [f.frame_number for f in frames] == list(range(10))
+    assert [f.frame_number for f in frames] == list(range(1, 11))  # m_FrameID + 1, as the SDK
     assert source.health.malformed == 1 and source.reconnects == 1 and connections == 2
+
+
+def test_frame_numbers_are_the_sdks_m_frame_id_plus_one_and_times_m_frame_id_periods() -> None:
+    """Vicon's SDK: GetFrameNumber() = m_FrameID + 1 (CoreClient.cpp); the frame period starts
+    at m_FrameID frame periods. Found by running the SDK's own test client on our emulator."""
+
+    async def server(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        from mocapbench.adapters.mocap.vicon.frames import frame_to_segments, subject_objects
+
+        skeleton, frames = walker(100.0)
+        info, topology = subject_objects(skeleton, 1, "W")
+        writer.write(encode([ObjectEnums(frozenset({1, 2, 5, 9, 28, 100004}))]))
+        writer.write(encode([StreamInfo.for_rate(100.0), info, topology]))
+        for frame_id, frame in zip((41, 42, 43), frames, strict=False):
+            glob, _ = frame_to_segments(frame, skeleton, 1)
+            writer.write(encode([FrameInfo(frame_id), glob]))
+        await writer.drain()
+        await asyncio.sleep(2)
+
+    async def main() -> list[Frame]:
+        async with fake_server(server) as port, ViconSource("127.0.0.1", port) as source:
+            return await take(source, 3)
+
+    frames = asyncio.run(main())
+    assert [f.frame_number for f in frames] == [42, 43, 44]
+    assert [f.source_time for f in frames] == pytest.approx([0.41, 0.42, 0.43])
 
 
 def test_the_client_reconnects_when_the_server_comes_back() -> None:
