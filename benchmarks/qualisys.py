@@ -9,8 +9,12 @@ emulated QTM at 1 kHz.
   qtm-rt's client (TCP, decoding the skeleton of every packet) take the stream side by side in
   the same run; loss = frames the emulator sent after the client's first frame that never
   reached it, and for ours p50/p99 of data received -> Frame out of the client.
-Run: ``python -m benchmarks qualisys [--seconds=S] [--quick]`` (60 s per client by default,
-5 s with ``--quick``).
+* Fuzz: mutated data packets of the walker (every component the emulator sends, alone and
+  together), an event and an XML parameters packet, through what the client runs on them: the
+  TCP packet splitter, the packet and data decoders and the conversion to Frame and 6D poses;
+  nothing but QtmDecodeError may escape.
+Run: ``python -m benchmarks qualisys [--seconds=S] [--cases=N] [--quick]`` (60 s per client
+and 100k fuzz cases by default, 5 s and 20k with ``--quick``).
 """
 
 from __future__ import annotations
@@ -24,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapbench.adapters.mocap.qualisys import QualisysSource
+from mocapbench.adapters.mocap.qualisys import QualisysSource, codec
 from mocapbench.adapters.mocap.qualisys.codec import SixDComponent, SkeletonComponent, decode_data
 from mocapbench.adapters.mocap.qualisys.emulator import QtmEmulator
 from mocapbench.adapters.mocap.qualisys.frames import SegmentIndex, segments_to_frame, six_d_poses
+from mocapbench.adapters.mocap.qualisys.parameters import parse_parameters
 
 RATE_HZ = 1000.0
 
@@ -187,10 +192,95 @@ async def qtm_rt_client(seconds: float) -> str:
     )
 
 
+def fuzz_seeds() -> tuple[QtmEmulator, list[bytes]]:
+    """Whole packets (header included): data packets with each component set the emulator
+    streams, an event and the XML parameters answer."""
+    from mocapbench.adapters.mocap.qualisys.parameters import parameters_xml
+
+    emulator, _ = walker_packets(3)
+    component_sets = [("global",), ("skeleton",), ("6d",), ("6dres",), ("global", "6dres")]
+    data = [emulator.data_packet(c) for c in component_sets]
+    xml = parameters_xml(
+        frequency_hz=RATE_HZ,
+        body_names=list(emulator.skeleton.names),
+        skeletons=[emulator.definition],
+    )
+    extra = [codec.encode_event(1), codec.encode_text(codec.PacketType.XML, xml)]
+    return emulator, data + extra
+
+
+def mutate(packet: bytes, rng: np.random.Generator) -> bytes:
+    data = bytearray(packet)
+    for _ in range(int(rng.integers(1, 7))):
+        where = int(rng.integers(len(data) + 1))
+        operation = int(rng.integers(5))
+        if operation == 0 and data:
+            data[min(where, len(data) - 1)] = int(rng.integers(256))
+        elif operation == 1:
+            del data[where : where + int(rng.integers(1, 24))]
+        elif operation == 2:
+            data[where:where] = rng.bytes(int(rng.integers(1, 9)))
+        elif operation == 3:  # a count, size or component type gone wild
+            data[where : where + 4] = int(rng.integers(2**32)).to_bytes(4, "little")
+        else:
+            del data[where:]
+    if len(data) >= 4 and rng.random() < 0.5:  # a consistent size reaches the body decoders
+        data[0:4] = len(data).to_bytes(4, "little")
+    return bytes(data)
+
+
+def _decode_as_the_client_does(packet: bytes, index: SegmentIndex) -> None:
+    """The TCP path (framing by the splitter) and the UDP path (one datagram, one packet),
+    then the body by its type, as far as the client takes it (Frame, 6D poses, parameters)."""
+    codec.PacketSplitter().feed(packet)
+    received = codec.decode_packet(packet)
+    if received.type == codec.PacketType.DATA:
+        decoded = decode_data(received.body)
+        skeleton = decoded.first(SkeletonComponent)
+        if skeleton is not None and skeleton.skeletons:
+            segments_to_frame(skeleton.skeletons[0], index, decoded.frame_number, 0.0, 0)
+        six_d = decoded.first(SixDComponent)
+        if six_d is not None:
+            six_d_poses(six_d)
+    elif received.type == codec.PacketType.EVENT:
+        codec.decode_event(received.body)
+    elif received.type == codec.PacketType.XML:
+        for skeleton_definition in parse_parameters(codec.decode_text(received.body)).skeletons:
+            skeleton_definition.to_skeleton()
+    else:
+        codec.decode_text(received.body)
+
+
+def fuzz(cases: int) -> str:
+    emulator, seeds = fuzz_seeds()
+    index = SegmentIndex(emulator.definition)
+    rng = np.random.default_rng(2016)
+    decoded = rejected = 0
+    escaped: list[str] = []
+    started = time.perf_counter()
+    for k in range(cases):
+        packet = mutate(seeds[k % len(seeds)], rng)
+        try:
+            _decode_as_the_client_does(packet, index)
+            decoded += 1
+        except codec.QtmDecodeError:
+            rejected += 1
+        except Exception as exc:  # the finding this run exists for
+            escaped.append(f"{type(exc).__name__}: {exc}")
+    elapsed = time.perf_counter() - started
+    first = f" (first: {escaped[0]})" if escaped else ""
+    return (
+        f"fuzz: {cases} mutated packets from {len(seeds)} seeds in {elapsed:.1f} s: {decoded} "
+        f"decoded, {rejected} QtmDecodeError, **{len(escaped)} other exceptions**{first}"
+    )
+
+
 def main(argv: list[str]) -> None:
     options = dict(a.lstrip("-").split("=", 1) for a in argv if "=" in a)
-    seconds = float(options.get("seconds", 5 if "--quick" in argv else 60))
+    quick = "--quick" in argv
+    seconds = float(options.get("seconds", 5 if quick else 60))
     logging.getLogger("mocapbench").setLevel(logging.ERROR)
+    print(fuzz(int(options.get("cases", 20_000 if quick else 100_000))), flush=True)
     decode_cost()
     print(f"stream: emulated QTM (own process) at {RATE_HZ:g} Hz for {seconds:g} s per client")
     print(asyncio.run(ours(seconds, udp=False)), flush=True)

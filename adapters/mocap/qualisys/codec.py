@@ -256,6 +256,13 @@ class PacketSplitter:
 # -- data packets -------------------------------------------------------------------------
 
 
+# A signalling-NaN float32 (any NaN bit pattern may arrive) becomes a quiet NaN in float64, the
+# "not measured" it stands for; numpy's "invalid value encountered in cast" warning is noise
+# there, and under -W error it would escape the decoder as a RuntimeWarning.
+def _quiet_nan_casts() -> np.errstate:
+    return np.errstate(invalid="ignore")
+
+
 def _records(payload: memoryview, offset: int, count: int, dtype: np.dtype, what: str) -> Any:
     if count < 0:
         raise QtmDecodeError(f"{what}: negative count {count}")
@@ -273,10 +280,11 @@ def _decode_six_d(payload: memoryview, with_residual: bool) -> SixDComponent:
     count, drop, out_of_sync = SIX_D_HEADER.unpack_from(payload)
     dtype = BODY_6D_RESIDUAL if with_residual else BODY_6D
     bodies, _ = _records(payload, SIX_D_HEADER.size, count, dtype, "6D component")
-    positions = bodies["position"].astype(np.float64)
-    # column by column on the wire: reshaped row-wise it is the transpose
-    rotations = bodies["rotation"].astype(np.float64).reshape(-1, 3, 3).transpose(0, 2, 1)
-    residuals = bodies["residual"].astype(np.float64) if with_residual else None
+    with _quiet_nan_casts():
+        positions = bodies["position"].astype(np.float64)
+        # column by column on the wire: reshaped row-wise it is the transpose
+        rotations = bodies["rotation"].astype(np.float64).reshape(-1, 3, 3).transpose(0, 2, 1)
+        residuals = bodies["residual"].astype(np.float64) if with_residual else None
     return SixDComponent(positions, rotations, residuals, drop, out_of_sync)
 
 
@@ -295,13 +303,14 @@ def _decode_skeletons(payload: memoryview) -> SkeletonComponent:
         segments, offset = _records(
             payload, offset + COUNT.size, n_segments, SEGMENT, f"skeleton {index}"
         )
-        skeletons.append(
-            SkeletonSegments(
-                segments["id"].astype(np.int64),
-                segments["position"].astype(np.float64),
-                segments["rotation"].astype(np.float64),
+        with _quiet_nan_casts():
+            skeletons.append(
+                SkeletonSegments(
+                    segments["id"].astype(np.int64),
+                    segments["position"].astype(np.float64),
+                    segments["rotation"].astype(np.float64),
+                )
             )
-        )
     return SkeletonComponent(tuple(skeletons))
 
 

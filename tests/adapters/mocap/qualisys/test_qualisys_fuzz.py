@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import struct
+import warnings
 
+import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from qualisys_testing import toy_skeleton
@@ -74,3 +77,33 @@ def test_mutated_parameters_raise_only_qtm_decode_error(position, text, cut):
         with contextlib.suppress(QtmDecodeError):
             for skeleton in parse_parameters(document).skeletons:
                 skeleton.to_skeleton()
+
+
+SIGNALLING_NAN_F32 = struct.pack("<I", 0x7FA00000)  # exponent all ones, quiet bit clear
+
+
+@pytest.mark.parametrize(
+    "component",
+    [
+        codec.SixDComponent(np.array([[7.5, 8.5, 9.5]]), np.eye(3)[None], None),
+        codec.SixDComponent(np.array([[7.5, 8.5, 9.5]]), np.eye(3)[None], np.array([0.5])),
+        codec.SkeletonComponent(
+            (codec.SkeletonSegments(np.array([1]), np.array([[7.5, 8.5, 9.5]]), np.eye(4)[3:]),)
+        ),
+    ],
+)
+def test_a_signalling_nan_reads_as_nan_without_a_warning(component: codec.Component) -> None:
+    """Any NaN bit pattern may arrive; numpy warns when it casts a signalling one, and under
+    ``-W error`` that warning escaped the decoder (found by the 100k-case fuzz run)."""
+    body = codec.encode_data(codec.DataPacket(5, 9, (component,)))[8:]
+    seven_and_a_half = struct.pack("<f", 7.5)
+    assert body.count(seven_and_a_half) == 1
+    body = body.replace(seven_and_a_half, SIGNALLING_NAN_F32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        (decoded,) = codec.decode_data(body).components
+    positions = decoded.positions if isinstance(decoded, codec.SixDComponent) else None
+    if positions is None:
+        assert isinstance(decoded, codec.SkeletonComponent)
+        positions = decoded.skeletons[0].positions
+    assert np.isnan(positions[0, 0]) and positions[0, 1] == 8.5
