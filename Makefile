@@ -30,6 +30,7 @@ $(UV): tools/uv-requirements.txt
 
 $(STAMP): pyproject.toml uv.lock $(UV)
 	@command -v tshark >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq tshark >/dev/null; } || echo "tshark missing: the capture tests that read files with it are skipped"
+	@docker compose version >/dev/null 2>&1 || command -v docker-compose >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null; } || echo "docker-compose missing: the test that validates docker-compose.yml with it is skipped"
 	@command -v chromium >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || echo "chromium missing: the web page's browser tests are skipped (they fail under CI)"
 	@$(UV) lock --check --quiet --python $(PYTHON) || { echo "$(LOCK_MISMATCH)" >&2; exit 1; }
 	@$(UV) sync --quiet --locked --python $(PYTHON) $(addprefix --extra ,$(EXTRAS))
