@@ -1,5 +1,7 @@
 """``mocapbench decode --vendor vicon``: DataStream packets (a TCP stream's bytes, one packet
-or many) as JSON-ready objects, values as on the wire (millimetres, row-major matrices)."""
+or many) as JSON-ready objects, values as on the wire (millimetres, row-major matrices). A
+packet's ``frame_number`` (and the summary's first/last frame) is Vicon's, the ``vicon``
+source's: the FrameInfo object's wire ``m_FrameID`` + 1."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from .codec import (
     VObject,
     decode_body,
     packet_length,
+    sdk_frame_number,
 )
 
 
@@ -73,7 +76,7 @@ class WireDecoder:
             name = object_name(obj)
             self.objects[name] += 1
             if isinstance(obj, FrameInfo):
-                frame_number = obj.frame_number
+                frame_number = sdk_frame_number(obj.frame_number)
             rows.append({"object": name, **to_jsonable(obj)})
         if frame_number is not None:
             if self.first_frame is None:

@@ -238,7 +238,8 @@ def test_decode_a_vicon_tcp_stream_file(tmp_path: Path) -> None:
     path = tmp_path / "vicon.bin"
     path.write_bytes(stream + stream[:5])  # and a packet cut short at the end
     objects, summary = decode_lines(path, "vicon")
-    assert [o["frame_number"] for o in objects] == [None, 10, 11, 13]
+    # m_FrameID 10, 11, 13 on the wire: the SDK's (and the vicon source's) frames 11, 12, 14
+    assert [o["frame_number"] for o in objects] == [None, 11, 12, 14]
     assert [o["object"] for o in objects[0]["objects"]] == ["subject_info", "subject_topology"]
     assert objects[0]["objects"][0]["name"] == "Toy"
     segments = objects[2]["objects"][1]

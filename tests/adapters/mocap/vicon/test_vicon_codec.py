@@ -55,6 +55,23 @@ def test_frame_info_packet_is_header_object_header_and_uint32() -> None:
     assert decode(expected) == [FrameInfo(12345)]
 
 
+def test_the_wire_dump_numbers_packets_as_the_sdk_does() -> None:
+    """``decode --vendor vicon``: the FrameInfo row keeps m_FrameID, the packet and the summary
+    give the SDK's frame number, m_FrameID + 1 (CoreClient.cpp GetFrameNumber)."""
+    from mocapbench.adapters.mocap.vicon import WireDecoder
+
+    decoder = WireDecoder()
+    frame_info = bytes.fromhex("0500000004000000") + struct.pack("<I", 41)
+    (first,) = decoder.feed(packet(frame_info))
+    (second,) = decoder.feed(
+        packet(frame_info.replace(struct.pack("<I", 41), struct.pack("<I", 42)))
+    )
+    assert (first["frame_number"], second["frame_number"]) == (42, 43)
+    assert first["objects"][0]["frame_number"] == 41
+    summary = decoder.summary()
+    assert (summary["first_frame"], summary["last_frame"]) == (42, 43)
+
+
 def test_global_segment_is_id_then_three_and_nine_doubles() -> None:
     rotation = np.arange(9.0).reshape(3, 3)
     payload = struct.pack("<II", 7, 1) + struct.pack("<I3d9d", 3, 10.0, 20.0, 30.0, *range(9))
