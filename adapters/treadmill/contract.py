@@ -82,6 +82,9 @@ class Treadmill(abc.ABC):
     has_device_ramp: bool = False
     #: the device's own comm-loss timeout once armed, in seconds (None: the device has none)
     watchdog_s: float | None = None
+    #: the device reads "running" once started, even at 0 km/h; False for a controller that
+    #: reports running only while the belt moves (profile key ``reports_running_at_rest``)
+    reports_running_at_rest: bool = True
 
     async def __aenter__(self) -> Self:
         await self.connect()

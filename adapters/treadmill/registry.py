@@ -114,4 +114,9 @@ def open_treadmill(name: str, profile: TreadmillProfile, **connection: Any) -> T
             f"profile {profile.name} is for protocol {profile.protocol!r}, "
             f"driver {name!r} speaks {cls.protocol!r}"
         )
-    return cls.from_profile(profile, **{k: v for k, v in connection.items() if v is not None})
+    driver = cls.from_profile(profile, **{k: v for k, v in connection.items() if v is not None})
+    at_rest = profile.settings.get("reports_running_at_rest", True)
+    if not isinstance(at_rest, bool):
+        raise TreadmillError(f"profile {profile.name}: reports_running_at_rest must be true/false")
+    driver.reports_running_at_rest = at_rest
+    return driver

@@ -47,6 +47,9 @@ from .contract import (
 
 logger = logging.getLogger(__name__)
 
+#: a belt read back this slow stands still (a drive may report "stopped" while it coasts)
+STILL_KMH = 0.05
+
 
 class SpeedCapExceeded(TreadmillError):
     """A requested speed above the configured cap (nothing was sent)."""
@@ -111,6 +114,7 @@ class SafeTreadmill:
         self._expect_running = False
         self._last_beat: float | None = None
         self._status_inflight: asyncio.Future[TreadmillStatus] | None = None
+        self._previous_state: BeltState | None = None
         self.last_status: TreadmillStatus | None = None
         #: when (this clock) ``last_status`` was read; a reading only ever gets older
         self.last_status_at: float | None = None
@@ -265,6 +269,7 @@ class SafeTreadmill:
         return status
 
     def _observe(self, status: TreadmillStatus) -> None:
+        self._previous_state = self.last_status.state if self.last_status else None
         self.last_status, self.last_status_at = status, self._clock()
         if self._latched is not None:
             return
@@ -278,7 +283,7 @@ class SafeTreadmill:
         elif status.state is BeltState.RUNNING and status.watchdog_armed is False:
             # someone started it without the comm-loss stop: a crash would leave it running
             self._latched = "belt running without the device's comm-loss watchdog"
-        elif self._expect_running and status.state is not BeltState.RUNNING:
+        elif self._expect_running and self._stopped_unasked(status):
             self._expect_running = False
             self._latched = (
                 f"the belt stopped without a stop command (reads {status.state.value} at "
@@ -294,6 +299,16 @@ class SafeTreadmill:
         else:
             return
         logger.error("%s: belt held until operator reset", self._latched)
+
+    def _stopped_unasked(self, status: TreadmillStatus) -> bool:
+        """A belt we drive that reads not running. A device that reads running only while
+        the belt moves may read stopped at rest: then only a stop from speed counts."""
+        if status.state is BeltState.RUNNING:
+            return False
+        if self.driver.reports_running_at_rest or status.state is not BeltState.STOPPED:
+            return True
+        previous = self._previous_state
+        return previous is BeltState.RUNNING and self._commanded_kmh > STILL_KMH
 
     def _setpoint_disagrees(self, status: TreadmillStatus) -> bool:
         if status.target_kmh is None:
@@ -353,7 +368,7 @@ class SafeTreadmill:
             if self._latched is not None:
                 await self._emergency_stop(self._latched)
                 raise BeltLatched(f"belt did not start: {self._latched}")
-            if status.state is BeltState.RUNNING:
+            if status.state is BeltState.RUNNING or self._started_at_rest(status):
                 self._expect_running = True
                 return
             if self._clock() > deadline:
@@ -363,6 +378,14 @@ class SafeTreadmill:
                     f"{status.state.value} after {self.limits.start_timeout_s:g} s"
                 )
             await asyncio.sleep(0.02)
+
+    def _started_at_rest(self, status: TreadmillStatus) -> bool:
+        """A start the device accepted, for a device that reads running only when moving."""
+        return (
+            not self.driver.reports_running_at_rest
+            and status.state is BeltState.STOPPED
+            and status.actual_kmh <= STILL_KMH
+        )
 
     async def set_speed(self, kmh: float) -> float:
         """Ramp the running belt to ``kmh``; returns the speed commanded at device resolution.
@@ -374,7 +397,8 @@ class SafeTreadmill:
         if self._latched is not None:
             raise BeltLatched(f"not changing speed: {self._latched}")
         status = await self._read_status()
-        if status.state is not BeltState.RUNNING:
+        started = self._expect_running and self._started_at_rest(status)
+        if status.state is not BeltState.RUNNING and not started:
             raise TreadmillError(f"belt is {status.state.value}: start it before setting a speed")
         if not math.isclose(target, kmh, abs_tol=1e-6):
             logger.info(

@@ -5,11 +5,17 @@ from __future__ import annotations
 import asyncio
 import re
 import time
+from dataclasses import replace
 
 import pytest
 from treadmill_helpers import max_acceleration_mps2, wait_for
 
-from mocapbench.adapters.treadmill.contract import KMH_PER_MPH, BeltState, TreadmillError
+from mocapbench.adapters.treadmill.contract import (
+    KMH_PER_MPH,
+    BeltState,
+    TreadmillError,
+    TreadmillStatus,
+)
 from mocapbench.adapters.treadmill.safety import (
     BeltLatched,
     SafeTreadmill,
@@ -260,3 +266,58 @@ def test_stopping_through_safe_treadmill_and_starting_again_is_allowed() -> None
             assert (await belt.status()).state is BeltState.RUNNING
 
     asyncio.run(scenario())
+
+
+# -- a controller that reads "running" only while the belt moves (issue 14) -------------------
+
+
+class MovingOnlySim(SimTreadmill):
+    """A drive whose running bit is set only while the belt moves."""
+
+    async def status(self) -> TreadmillStatus:
+        status = await super().status()
+        if status.state is BeltState.RUNNING and status.actual_kmh <= 0.05:
+            return replace(status, state=BeltState.STOPPED)
+        return status
+
+
+def test_a_drive_that_reads_running_only_when_moving_cannot_start_by_default() -> None:
+    async def scenario() -> None:
+        sim = MovingOnlySim(accel_mps2=20.0)
+        async with SafeTreadmill(sim, replace(FAST, start_timeout_s=0.3)) as belt:
+            with pytest.raises(TreadmillError, match="still reads stopped"):
+                await belt.start()
+
+    asyncio.run(scenario())
+
+
+def test_the_profile_choice_lets_such_a_drive_start_and_still_catches_an_unasked_stop() -> None:
+    async def scenario() -> None:
+        sim = MovingOnlySim(accel_mps2=20.0)
+        sim.reports_running_at_rest = False
+        async with SafeTreadmill(sim, FAST) as belt:
+            await belt.start()
+            await belt.set_speed(3.0)
+            await wait_for(lambda: sim.actual_kmh() > 2.9, timeout_s=2.0)
+            assert (await belt.status()).state is BeltState.RUNNING
+            await asyncio.sleep(0.2)
+            assert belt.latched is None
+            sim.belt.stop(sim._now())  # stopped at the console, from speed
+            await wait_for(lambda: belt.latched is not None, timeout_s=5.0)
+            assert "without a stop command" in (belt.latched or "")
+            with pytest.raises(BeltLatched):
+                await belt.start()
+
+    asyncio.run(scenario())
+
+
+def test_reports_running_at_rest_comes_from_the_profile() -> None:
+    from mocapbench.adapters.treadmill.registry import TreadmillProfile, open_treadmill
+
+    plain = TreadmillProfile("sim", "sim")
+    assert open_treadmill("sim", plain).reports_running_at_rest is True
+    moving = TreadmillProfile("sim", "sim", settings={"reports_running_at_rest": False})
+    assert open_treadmill("sim", moving).reports_running_at_rest is False
+    wrong = TreadmillProfile("sim", "sim", settings={"reports_running_at_rest": "no"})
+    with pytest.raises(TreadmillError, match="reports_running_at_rest"):
+        open_treadmill("sim", wrong)
