@@ -929,13 +929,17 @@ class SessionEngine:
         stream_watched.add(S.RAMP_DOWN)
         started = time.monotonic()
         last_poll = 0.0
+        previous = started
         while True:
             await asyncio.sleep(min(0.05, self.settings.belt_poll_s))
             state = self.machine.state
             if state.is_terminal:
                 return
             now = time.monotonic()
-            if state in stream_watched:
+            # woken this late, the silence is this process's own stall, not the stream's: the
+            # frames wait in the socket (and a belt we drive is latched by SafeTreadmill)
+            stalled, previous = now - previous > self.settings.stream_lost_s, now
+            if state in stream_watched and not stalled:
                 last = self._last_frame_wall or started
                 silent = now - last
                 if silent > self.settings.stream_lost_s:
