@@ -96,6 +96,27 @@ class BusSettings(BaseModel):
     silence_s: float = Field(default=2.0, gt=0)
 
 
+class ApiSettings(BaseModel):
+    """Limits of the HTTP API (daemon/api/guard.py, daemon/api/server.py; README "The HTTP
+    API under abuse")."""
+
+    model_config = ConfigDict(extra="forbid")
+    #: Host/Origin names accepted besides the loopback ones (a DNS-rebinding page is refused)
+    allowed_hosts: list[str] = Field(default_factory=list)
+    max_body_bytes: int = Field(default=65536, ge=0)
+    #: a request head (line and headers) must arrive within this from connect / its first byte
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    #: a request body must arrive within this from its head
+    body_timeout_s: float = Field(default=30.0, gt=0)
+    keep_alive_s: int = Field(default=30, ge=1)
+    max_header_bytes: int = Field(default=16384, ge=1024)
+    #: connections waiting for a request head beyond this: the one waiting longest is closed
+    max_waiting_connections: int = Field(default=256, ge=1)
+    #: wrong tokens per client address within ``token_window_s`` before it gets 429
+    token_failures: int = Field(default=10, ge=1)
+    token_window_s: float = Field(default=60.0, gt=0)
+
+
 class Settings(BaseSettings):
     """Every setting of a station; see config/default.toml for the documented defaults."""
 
@@ -113,6 +134,7 @@ class Settings(BaseSettings):
     treadmill: TreadmillSettings = Field(default_factory=TreadmillSettings)
     session: SessionSettings = Field(default_factory=SessionSettings)
     bus: BusSettings = Field(default_factory=BusSettings)
+    api: ApiSettings = Field(default_factory=ApiSettings)
     # options of each mocap source by registry name: [sources.dtrack] listen = "udp://..."
     sources: dict[str, dict[str, Any]] = Field(default_factory=dict)
 

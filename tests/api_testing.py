@@ -10,6 +10,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -316,3 +317,35 @@ class Operator:
         assert ready["state"] == "ready", ready["journal"][-1]
         assert self.post(f"/api/v1/sessions/{session}/confirm").status_code == 200
         return self.wait_state(session, {"recording"}, 60)
+
+
+def read_response(sock: socket.socket, timeout_s: float = 10.0) -> bytes:
+    """What the server sends until it closes the connection (or ``timeout_s`` passes)."""
+    sock.settimeout(timeout_s)
+    chunks = []
+    deadline = time.monotonic() + timeout_s
+    with contextlib.suppress(OSError):
+        while time.monotonic() < deadline:
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def status_of(response: bytes) -> int:
+    """The status code of a raw HTTP/1.1 response."""
+    assert response.startswith(b"HTTP/1.1 "), response[:200]
+    return int(response.split(b" ", 2)[1])
+
+
+def closed_by_server(sock: socket.socket) -> bool:
+    """Whether the server closed this non-blocking socket (what it sent first is read)."""
+    try:
+        while True:
+            if not sock.recv(65536):
+                return True
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True

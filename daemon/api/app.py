@@ -35,8 +35,10 @@ from starlette.concurrency import run_in_threadpool
 
 from mocapbench.motion import MocapbenchError
 
+from ..storage.database import SUBJECT_CODE
 from .events import KINDS, jsonable
-from .security import LeaseConflict, token_matches
+from .guard import HostPolicy, RequestGuard
+from .security import FailedTokens, LeaseConflict, token_matches
 from .state import ApiError, NotFound, SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
@@ -45,6 +47,8 @@ PREFIX = "/api/v1"
 LEASE_HEADER = "X-Control-Lease"
 #: text without control characters (a NUL cannot be stored by PostgreSQL, a newline not logged)
 PLAIN = r"^[^\x00-\x1f\x7f]*$"
+#: the storage's rule for a pseudonymous subject code, checked here to answer 422 (not 503)
+SUBJECT = f"^{SUBJECT_CODE.pattern}$"
 MAX_SESSION_ID = 2**31 - 1  # an INTEGER column
 FIGURES = ("pca", "entropy", "durations")
 SSE_KEEPALIVE_S = 15.0
@@ -75,7 +79,7 @@ class ControlOut(BaseModel):
 
 
 class SessionCreate(Strict):
-    subject: str = Field(min_length=1, max_length=64, pattern=PLAIN, examples=["S01"])
+    subject: str = Field(min_length=1, max_length=64, pattern=SUBJECT, examples=["S01"])
     operator: str = Field(min_length=1, max_length=100, pattern=PLAIN, examples=["operator"])
     system: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
     protocol: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
@@ -153,14 +157,33 @@ async def daemon_of(request: Request) -> StationView:
     return daemon
 
 
+class TooManyFailures(ApiError):
+    """429: this client address gave too many wrong tokens lately."""
+
+    status = 429
+
+    def __init__(self, retry_after_s: float) -> None:
+        self.retry_after_s = max(1, round(retry_after_s + 0.5))
+        super().__init__(
+            f"too many wrong tokens from this address: retry in {self.retry_after_s} s"
+        )
+
+
 async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> None:
     daemon = await daemon_of(request)
+    failures: FailedTokens = request.app.state.failed_tokens
+    address = request.client.host if request.client else "unknown"
+    retry_after_s = failures.retry_after_s(address)
+    if retry_after_s is not None:
+        raise TooManyFailures(retry_after_s)
     if credentials is None:
         raise ApiError("this endpoint needs 'Authorization: Bearer <token>'", 401)
     if daemon.token is None or not token_matches(daemon.token, credentials.credentials):
+        failures.record_failure(address)
+        logger.warning("wrong API token from %s", address)
         raise ApiError("wrong token", 403)
 
 
@@ -202,6 +225,7 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
                 await daemon.stop()
             app.state.executor.shutdown(wait=False, cancel_futures=True)
 
+    limits = daemon.settings.api
     app = FastAPI(
         title="mocapbench daemon",
         version=daemon.version,
@@ -211,7 +235,14 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
         redoc_url=None,
         lifespan=lifespan,
     )
+    app.add_middleware(
+        RequestGuard,
+        hosts=HostPolicy(limits.allowed_hosts),
+        max_body_bytes=limits.max_body_bytes,
+        body_timeout_s=limits.body_timeout_s,
+    )
     app.state.daemon = daemon
+    app.state.failed_tokens = FailedTokens(limits.token_failures, limits.token_window_s)
     # scoring and matplotlib: one worker thread (pyplot is not thread-safe)
     app.state.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="api-scoring")
     app.state.scores = {}
@@ -221,6 +252,8 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if isinstance(exc, TooManyFailures):
+            headers = {"Retry-After": str(exc.retry_after_s)}
         return JSONResponse({"detail": str(exc)}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(LeaseConflict)
@@ -233,10 +266,9 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
         for error in exc.errors():
             where = ".".join(str(p) for p in error.get("loc", ()))
             problems.append(f"{where}: {error.get('msg', 'invalid')}")
-        return JSONResponse(
-            {"detail": "; ".join(problems) or "invalid request", "errors": jsonable(exc.errors())},
-            status_code=422,
-        )
+        content = {"detail": "; ".join(problems) or "invalid request", "errors": exc.errors()}
+        # the input is echoed: a lone surrogate in it must not make the answer unencodable
+        return JSONResponse(_encodable(jsonable(content)), status_code=422)
 
     app.include_router(api_router(), prefix=PREFIX)
     try:  # the web page (helper J's mocapbench.daemon.web), when installed
@@ -246,6 +278,17 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
     if web is not None:
         app.include_router(web.web_router())
     return app
+
+
+def _encodable(value: Any) -> Any:
+    """``value`` with every string made UTF-8 encodable (lone surrogates escaped)."""
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {_encodable(k): _encodable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_encodable(v) for v in value]
+    return value
 
 
 async def _in_executor(request: Request, work: Callable[[], T]) -> T:

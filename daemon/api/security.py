@@ -9,6 +9,7 @@ import os
 import secrets
 import stat
 import time
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,3 +133,54 @@ class ControlLease:
     def expires_s(self) -> float:
         lease = self.current()
         return 0.0 if lease is None else max(0.0, lease.expires_at - self._clock())
+
+
+class FailedTokens:
+    """Wrong tokens per client address in a sliding window: at ``limit`` failures within
+    ``window_s`` the address is locked out until its oldest counted failure leaves the window.
+
+    While locked out a token is not even compared (guessing stops, not only slows down); a
+    request that needs no token is never affected, nor is another address. At most
+    ``max_addresses`` addresses are tracked (the stalest is forgotten first), so a flood from
+    many addresses cannot grow memory without bound.
+    """
+
+    def __init__(
+        self,
+        limit: int = 10,
+        window_s: float = 60.0,
+        *,
+        max_addresses: int = 10_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.limit = limit
+        self.window_s = window_s
+        self.max_addresses = max_addresses
+        self._clock = clock
+        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
+
+    def _recent(self, address: str) -> deque[float]:
+        times = self._failures.get(address)
+        if times is None:
+            return deque()
+        horizon = self._clock() - self.window_s
+        while times and times[0] <= horizon:
+            times.popleft()
+        if not times:
+            del self._failures[address]
+        return times
+
+    def retry_after_s(self, address: str) -> float | None:
+        """Seconds until ``address`` may try a token again; None when it may now."""
+        times = self._recent(address)
+        if len(times) < self.limit:
+            return None
+        return max(0.0, times[-self.limit] + self.window_s - self._clock())
+
+    def record_failure(self, address: str) -> None:
+        times = self._recent(address)
+        times.append(self._clock())
+        self._failures[address] = times
+        self._failures.move_to_end(address)
+        while len(self._failures) > self.max_addresses:
+            self._failures.popitem(last=False)

@@ -55,6 +55,7 @@ async def serve(config: dict[str, Any]) -> None:
     from ..settings import Settings
     from ..storage import Database
     from .app import create_app
+    from .server import uvicorn_config
     from .station_link import RemoteStation
 
     settings = Settings(**config["settings"])
@@ -69,17 +70,16 @@ async def serve(config: dict[str, Any]) -> None:
         lease_s=float(config["lease_s"]),
     )
     server = uvicorn.Server(
-        uvicorn.Config(
+        # api.keep_alive_s is 30 s by default: the process runs at a lower priority, and a
+        # keep-alive timer that fires while it waits for the CPU would close a connection a
+        # client is about to reuse
+        uvicorn_config(
             create_app(station),
+            settings.api,
             host=config["host"],
             port=int(config["port"]),
             log_level=settings.log_level.lower(),
             timeout_graceful_shutdown=3,
-            # the process runs at a lower priority: a keep-alive timer that fires while it
-            # waits for the CPU would close a connection a client is about to reuse
-            timeout_keep_alive=30,
-            ws="websockets",
-            lifespan="on",
         )
     )
     url = f"http://{config['host']}:{config['port']}"

@@ -111,12 +111,22 @@ def serve(
                 "them (every client then needs the API token)"
             )
         token = read_token(path)  # never generated for a remote bind: refuse without one
+        settings = _accept_bind_address(settings, host)
     db = open_database(settings)
     try:
         serve_with = _serve_single_process if single_process else _serve
         asyncio.run(serve_with(settings, db, token, host, port, lease_s))
     finally:
         db.close()
+
+
+def _accept_bind_address(settings: Any, host: str) -> Any:
+    """Clients of a remote bind call the daemon by the address it binds (a DNS-rebinding page
+    cannot make a browser send an IP address as its Host); a wildcard names no host."""
+    if host in ("0.0.0.0", "::", "") or host in settings.api.allowed_hosts:
+        return settings
+    api = settings.api.model_copy(update={"allowed_hosts": [*settings.api.allowed_hosts, host]})
+    return settings.model_copy(update={"api": api})
 
 
 def _announce(path: Path, token: str) -> None:
@@ -272,19 +282,17 @@ async def _serve_single_process(
     settings: Any, db: Any, token: str, host: str, port: int, lease_s: float
 ) -> None:
     """The API and the station in one process and one loop (``--single-process``)."""
-    import uvicorn
-
     from mocapbench.daemon.api import Daemon, create_app
+    from mocapbench.daemon.api.server import uvicorn_config
 
     daemon = Daemon(settings, db, token=token, lease_s=lease_s)
-    config = uvicorn.Config(
+    config = uvicorn_config(
         create_app(daemon),
+        settings.api,
         host=host,
         port=port,
         log_level=settings.log_level.lower(),
         timeout_graceful_shutdown=3,
-        ws="websockets",
-        lifespan="on",
     )
     server = DaemonServer(config, daemon, asyncio.get_running_loop())
     async with republishing(daemon):

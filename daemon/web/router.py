@@ -57,7 +57,7 @@ class ApiClient:
 
     async def get(self, path: str, **params: Any) -> Any:
         query = {k: v for k, v in params.items() if v not in (None, "", [])}
-        async with httpx.AsyncClient(transport=self._transport, base_url="http://daemon") as c:
+        async with httpx.AsyncClient(transport=self._transport, base_url="http://localhost") as c:
             response = await c.get(API + path, params=query)
         if response.status_code >= 400:
             try:

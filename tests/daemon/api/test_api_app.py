@@ -75,7 +75,7 @@ def station(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[StationV
 
 @pytest.fixture
 def client(station: StationView) -> Iterator[TestClient]:
-    with TestClient(create_app(station)) as test_client:
+    with TestClient(create_app(station), base_url="http://127.0.0.1:8765") as test_client:
         yield test_client
 
 

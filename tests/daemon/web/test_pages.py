@@ -104,7 +104,7 @@ def app(daemon: Daemon) -> FastAPI:
 
 
 def client(app: FastAPI, address: tuple[str, int] = LOOPBACK) -> TestClient:
-    return TestClient(app, client=address)
+    return TestClient(app, client=address, base_url="http://localhost")
 
 
 def test_the_token_is_in_the_page_for_loopback_only(app: FastAPI) -> None:
