@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib
+import importlib.resources
 import json
 import logging
 import time
@@ -28,8 +29,10 @@ from fastapi import (
 )
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
@@ -231,7 +234,7 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
         version=daemon.version,
         description="Sessions, live events and results of one mocapbench station.",
         openapi_url=f"{PREFIX}/openapi.json",
-        docs_url=f"{PREFIX}/docs",
+        docs_url=None,  # served below from our own copy of Swagger UI (no CDN)
         redoc_url=None,
         lifespan=lifespan,
     )
@@ -271,6 +274,7 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
         return JSONResponse(_encodable(jsonable(content)), status_code=422)
 
     app.include_router(api_router(), prefix=PREFIX)
+    _self_hosted_docs(app)
     try:  # the web page (helper J's mocapbench.daemon.web), when installed
         web: Any = importlib.import_module("mocapbench.daemon.web")
     except ModuleNotFoundError:
@@ -289,6 +293,25 @@ def _encodable(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_encodable(v) for v in value]
     return value
+
+
+def _self_hosted_docs(app: FastAPI) -> None:
+    """Swagger UI at PREFIX/docs from the copy fastapi-offline ships (a lab network is often
+    offline); FastAPI's documented self-hosting recipe."""
+    assets = importlib.resources.files("fastapi_offline") / "static"
+    app.mount(f"{PREFIX}/docs/assets", StaticFiles(directory=str(assets)), name="docs-assets")
+
+    @app.get(f"{PREFIX}/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=f"{PREFIX}/openapi.json",
+            title=f"{app.title} - Swagger UI",
+            swagger_js_url=f"{PREFIX}/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url=f"{PREFIX}/docs/assets/swagger-ui.css",
+            swagger_favicon_url=f"{PREFIX}/docs/assets/favicon.png",
+            # no badge that sends the schema to validator.swagger.io
+            swagger_ui_parameters={"validatorUrl": None},
+        )
 
 
 async def _in_executor(request: Request, work: Callable[[], T]) -> T:

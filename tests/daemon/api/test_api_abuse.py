@@ -17,6 +17,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -339,3 +340,31 @@ def test_bad_query_and_path_values_get_a_4xx(serve: DaemonProcess) -> None:
     ):
         response = httpx.get(serve.url + path, timeout=10)
         assert 400 <= response.status_code < 500, (path, response.status_code, response.text)
+
+
+# -- the docs -------------------------------------------------------------------------------
+
+
+class _References(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.urls: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self.urls += [v for k, v in attrs if k in ("src", "href") and v]
+
+
+def test_the_docs_page_loads_nothing_from_another_host(serve: DaemonProcess) -> None:
+    page = httpx.get(serve.url + "/api/v1/docs", timeout=10)
+    assert page.status_code == 200
+    references = _References()
+    references.feed(page.text)
+    script_urls = re.findall(r"url: ['\"]([^'\"]+)['\"]", page.text)
+    urls = [*references.urls, *script_urls]
+    assert any(u.endswith("swagger-ui-bundle.js") for u in urls), urls
+    assert re.findall(r"https?://", page.text) == [], "the page names another host"
+    for url in urls:
+        assert not urlsplit(url).netloc, url
+        asset = httpx.get(serve.url + url, timeout=10)
+        assert asset.status_code == 200 and len(asset.content) > 0, url
+    assert '"validatorUrl": null' in page.text  # no badge fetched from validator.swagger.io
