@@ -41,7 +41,7 @@ from mocapbench.motion import MocapbenchError
 from ..storage.database import SUBJECT_CODE
 from .events import KINDS, jsonable
 from .guard import HostPolicy, RequestGuard
-from .security import FailedTokens, LeaseConflict, token_matches
+from .security import FailedTokens, LeaseConflict, client_key, token_matches
 from .state import ApiError, NotFound, SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
@@ -178,7 +178,7 @@ async def require_token(
 ) -> None:
     daemon = await daemon_of(request)
     failures: FailedTokens = request.app.state.failed_tokens
-    address = request.client.host if request.client else "unknown"
+    address = client_key(request.client.host if request.client else "unknown")
     retry_after_s = failures.retry_after_s(address)
     if retry_after_s is not None:
         raise TooManyFailures(retry_after_s)

@@ -135,6 +135,20 @@ class ControlLease:
         return 0.0 if lease is None else max(0.0, lease.expires_at - self._clock())
 
 
+def client_key(address: str) -> str:
+    """Whose wrong tokens these are: an IPv4 address, or an IPv6 address's /64 (one host
+    usually holds a whole /64 and can pick a new address in it for every guess)."""
+    try:
+        ip = ipaddress.ip_address(address)
+    except ValueError:
+        return address
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.ip_network(f"{ip}/64", strict=False))
+    return str(ip)
+
+
 class FailedTokens:
     """Wrong tokens per client address in a sliding window: at ``limit`` failures within
     ``window_s`` the address is locked out until its oldest counted failure leaves the window.

@@ -13,7 +13,7 @@ from api_testing import closed_by_server, read_response, status_of
 from live_api_testing import AUTH, live_api
 
 from mocapbench.daemon.api.guard import HostPolicy, host_name
-from mocapbench.daemon.api.security import FailedTokens
+from mocapbench.daemon.api.security import FailedTokens, client_key
 from mocapbench.daemon.settings import ApiSettings
 
 SHORT = ApiSettings(
@@ -56,6 +56,15 @@ def test_the_wrong_token_record_is_bounded() -> None:
     assert len(failures._failures) == 100
     assert failures.retry_after_s("10.0.39.15") is not None  # the latest is remembered
     assert failures.retry_after_s("10.0.0.0") is None  # the stalest was forgotten
+
+
+def test_an_ipv6_host_is_one_client_whatever_address_of_its_64_it_uses() -> None:
+    assert client_key("2001:db8:1:2:aaaa::1") == client_key("2001:db8:1:2:bbbb::7")
+    assert client_key("2001:db8:1:2::1") == "2001:db8:1:2::/64"
+    assert client_key("2001:db8:1:3::1") != client_key("2001:db8:1:2::1")
+    assert client_key("::ffff:10.0.0.1") == "10.0.0.1" == client_key("10.0.0.1")
+    assert client_key("10.0.0.1") != client_key("10.0.0.2")
+    assert client_key("testclient") == "testclient"
 
 
 @pytest.mark.parametrize(
