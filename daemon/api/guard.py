@@ -111,7 +111,7 @@ class RequestGuard:
             client = (scope.get("client") or ("?",))[0]
             logger.warning("refused %s from %s: %s", scope["path"], client, detail)
             if scope["type"] == "websocket":  # before accept: the client sees HTTP 403
-                await send({"type": "websocket.close", "code": 1008, "reason": detail})
+                await send({"type": "websocket.close", "code": 1008})
             else:
                 await _send_error(send, status, detail)
             return
