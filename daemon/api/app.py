@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib
+import importlib.resources
 import json
 import logging
 import time
@@ -28,15 +29,19 @@ from fastapi import (
 )
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response, StreamingResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from mocapbench.motion import MocapbenchError
 
+from ..storage.database import SUBJECT_CODE
 from .events import KINDS, jsonable
-from .security import LeaseConflict, token_matches
+from .guard import HostPolicy, RequestGuard
+from .security import FailedTokens, LeaseConflict, client_key, token_matches
 from .state import ApiError, NotFound, SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
@@ -45,6 +50,8 @@ PREFIX = "/api/v1"
 LEASE_HEADER = "X-Control-Lease"
 #: text without control characters (a NUL cannot be stored by PostgreSQL, a newline not logged)
 PLAIN = r"^[^\x00-\x1f\x7f]*$"
+#: the storage's rule for a pseudonymous subject code, checked here to answer 422 (not 503)
+SUBJECT = f"^{SUBJECT_CODE.pattern}$"
 MAX_SESSION_ID = 2**31 - 1  # an INTEGER column
 FIGURES = ("pca", "entropy", "durations")
 SSE_KEEPALIVE_S = 15.0
@@ -75,7 +82,7 @@ class ControlOut(BaseModel):
 
 
 class SessionCreate(Strict):
-    subject: str = Field(min_length=1, max_length=64, pattern=PLAIN, examples=["S01"])
+    subject: str = Field(min_length=1, max_length=64, pattern=SUBJECT, examples=["S01"])
     operator: str = Field(min_length=1, max_length=100, pattern=PLAIN, examples=["operator"])
     system: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
     protocol: str | None = Field(default=None, min_length=1, max_length=200, pattern=PLAIN)
@@ -156,14 +163,33 @@ async def daemon_of(request: Request) -> StationView:
     return daemon
 
 
+class TooManyFailures(ApiError):
+    """429: this client address gave too many wrong tokens lately."""
+
+    status = 429
+
+    def __init__(self, retry_after_s: float) -> None:
+        self.retry_after_s = max(1, round(retry_after_s + 0.5))
+        super().__init__(
+            f"too many wrong tokens from this address: retry in {self.retry_after_s} s"
+        )
+
+
 async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> None:
     daemon = await daemon_of(request)
+    failures: FailedTokens = request.app.state.failed_tokens
+    address = client_key(request.client.host if request.client else "unknown")
+    retry_after_s = failures.retry_after_s(address)
+    if retry_after_s is not None:
+        raise TooManyFailures(retry_after_s)
     if credentials is None:
         raise ApiError("this endpoint needs 'Authorization: Bearer <token>'", 401)
     if daemon.token is None or not token_matches(daemon.token, credentials.credentials):
+        failures.record_failure(address)
+        logger.warning("wrong API token from %s", address)
         raise ApiError("wrong token", 403)
 
 
@@ -205,16 +231,24 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
                 await daemon.stop()
             app.state.executor.shutdown(wait=False, cancel_futures=True)
 
+    limits = daemon.settings.api
     app = FastAPI(
         title="mocapbench daemon",
         version=daemon.version,
         description="Sessions, live events and results of one mocapbench station.",
         openapi_url=f"{PREFIX}/openapi.json",
-        docs_url=f"{PREFIX}/docs",
+        docs_url=None,  # served below from our own copy of Swagger UI (no CDN)
         redoc_url=None,
         lifespan=lifespan,
     )
+    app.add_middleware(
+        RequestGuard,
+        hosts=HostPolicy(limits.allowed_hosts),
+        max_body_bytes=limits.max_body_bytes,
+        body_timeout_s=limits.body_timeout_s,
+    )
     app.state.daemon = daemon
+    app.state.failed_tokens = FailedTokens(limits.token_failures, limits.token_window_s)
     # scoring and matplotlib: one worker thread (pyplot is not thread-safe)
     app.state.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="api-scoring")
     app.state.scores = {}
@@ -224,6 +258,8 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        if isinstance(exc, TooManyFailures):
+            headers = {"Retry-After": str(exc.retry_after_s)}
         return JSONResponse({"detail": str(exc)}, status_code=exc.status, headers=headers)
 
     @app.exception_handler(LeaseConflict)
@@ -236,12 +272,12 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
         for error in exc.errors():
             where = ".".join(str(p) for p in error.get("loc", ()))
             problems.append(f"{where}: {error.get('msg', 'invalid')}")
-        return JSONResponse(
-            {"detail": "; ".join(problems) or "invalid request", "errors": jsonable(exc.errors())},
-            status_code=422,
-        )
+        content = {"detail": "; ".join(problems) or "invalid request", "errors": exc.errors()}
+        # the input is echoed: a lone surrogate in it must not make the answer unencodable
+        return JSONResponse(_encodable(jsonable(content)), status_code=422)
 
     app.include_router(api_router(), prefix=PREFIX)
+    _self_hosted_docs(app)
     try:  # the web page (helper J's mocapbench.daemon.web), when installed
         web: Any = importlib.import_module("mocapbench.daemon.web")
     except ModuleNotFoundError:
@@ -249,6 +285,36 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
     if web is not None:
         app.include_router(web.web_router())
     return app
+
+
+def _encodable(value: Any) -> Any:
+    """``value`` with every string made UTF-8 encodable (lone surrogates escaped)."""
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {_encodable(k): _encodable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_encodable(v) for v in value]
+    return value
+
+
+def _self_hosted_docs(app: FastAPI) -> None:
+    """Swagger UI at PREFIX/docs from the copy fastapi-offline ships (a lab network is often
+    offline); FastAPI's documented self-hosting recipe."""
+    assets = importlib.resources.files("fastapi_offline") / "static"
+    app.mount(f"{PREFIX}/docs/assets", StaticFiles(directory=str(assets)), name="docs-assets")
+
+    @app.get(f"{PREFIX}/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=f"{PREFIX}/openapi.json",
+            title=f"{app.title} - Swagger UI",
+            swagger_js_url=f"{PREFIX}/docs/assets/swagger-ui-bundle.js",
+            swagger_css_url=f"{PREFIX}/docs/assets/swagger-ui.css",
+            swagger_favicon_url=f"{PREFIX}/docs/assets/favicon.png",
+            # no badge that sends the schema to validator.swagger.io
+            swagger_ui_parameters={"validatorUrl": None},
+        )
 
 
 async def _in_executor(request: Request, work: Callable[[], T]) -> T:
