@@ -349,6 +349,20 @@ def api_router() -> APIRouter:
         """The belt as last read back (the heartbeat reads it a few times a second)."""
         return dict(jsonable(daemon.treadmill_status()))
 
+    @router.post(
+        "/treadmill/reset",
+        response_model=TreadmillOut,
+        dependencies=[Authorized],
+        responses=ERRORS,
+        tags=["session actions"],
+    )
+    async def reset_treadmill(daemon: DaemonDep, controller: Controller) -> dict[str, Any]:
+        """The operator's reset of a held belt (a fault, an e-stop, a stall of the station, a
+        stop nobody asked for), after checking the subject and the cause; 409 while a session
+        runs or while the device still reports its fault."""
+        logger.warning("treadmill reset requested by %r", controller)
+        return dict(jsonable(await daemon.reset_treadmill()))
+
     @router.get("/protocols", response_model=list[ProtocolOut], tags=["protocols"])
     def protocols(daemon: DaemonDep) -> list[dict[str, Any]]:
         """The measuring protocols a session can run."""

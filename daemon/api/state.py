@@ -114,6 +114,10 @@ class StationView(ABC):
     @abstractmethod
     def treadmill_status(self) -> dict[str, Any]: ...
 
+    @abstractmethod
+    async def reset_treadmill(self) -> dict[str, Any]:
+        """The operator's reset of a held belt (fault, e-stop, stall, unasked stop)."""
+
     def ensure_alive(self) -> None:  # noqa: B027 - an in-process station always answers
         """Raise :class:`Unavailable` when the station cannot answer."""
 
@@ -572,6 +576,19 @@ class Daemon(StationView):
 
     async def confirm_session(self, session_id: int) -> SessionHandle:
         return self._act(session_id, lambda e: e.confirm())
+
+    async def reset_treadmill(self) -> dict[str, Any]:
+        active = self.active
+        if active is not None and active.started and not active.finished:
+            raise Conflict(f"session {active.id} is running: abort it before a treadmill reset")
+        treadmill = await self.ensure_treadmill()
+        held = treadmill.latched
+        try:
+            await treadmill.reset()
+        except MocapbenchError as exc:
+            raise Conflict(f"treadmill reset refused: {exc}") from None
+        logger.warning("treadmill reset by the operator (was held: %s)", held)
+        return self.treadmill_status()
 
     async def pause_session(self, session_id: int) -> SessionHandle:
         return self._act(session_id, lambda e: e.pause())

@@ -169,6 +169,8 @@ class StationServer:
             ref = await daemon.abort_session(int(args["session_id"]), str(args["reason"]))
         elif method in ("start_session", "confirm_session", "pause_session", "resume_session"):
             ref = await getattr(daemon, method)(int(args["session_id"]))
+        elif method == "reset_treadmill":
+            return await daemon.reset_treadmill()
         else:
             raise ApiError(f"unknown command {method!r}", 400)
         return {"id": ref.id, "state": ref.state}
@@ -286,6 +288,9 @@ class RemoteStation(StationView):
 
     async def confirm_session(self, session_id: int) -> SessionHandle:
         return await self._action("confirm_session", session_id=session_id)
+
+    async def reset_treadmill(self) -> dict[str, Any]:
+        return dict(await self._call("reset_treadmill"))
 
     async def pause_session(self, session_id: int) -> SessionHandle:
         return await self._action("pause_session", session_id=session_id)

@@ -211,3 +211,43 @@ def test_a_session_without_a_stream_fails_its_checks_and_the_belt_never_starts(
     assert detail["state"] == "aborted"
     assert "no stream" in detail["journal"][-1]["reason"]
     assert client.get("/api/v1/treadmill").json()["state"] == "stopped"
+
+
+@pytest.mark.parametrize("layout", ["one process", "linked"])
+def test_a_held_belt_is_reset_by_the_operator_only(layout: str, tmp_path: Path) -> None:
+    """A latched belt (here the sim's e-stop) stays held between sessions until an operator
+    with the lease resets it: POST /treadmill/reset (issue 14: resuming needs the operator)."""
+    settings = station_settings(tmp_path)
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+    daemon = Daemon(settings, db, token=TOKEN, lease_s=30.0, source_retry_s=0.2)
+    linked = LinkedStation(daemon) if layout == "linked" else None
+    station: StationView = linked.start() if linked is not None else daemon
+    try:
+        with TestClient(create_app(station), base_url="http://127.0.0.1:8765") as client:
+            assert client.get("/api/v1/treadmill").json()["connected"]
+            assert daemon.treadmill is not None
+            sim = daemon.treadmill.driver
+            sim.belt.trip(time.monotonic(), estop=True)  # type: ignore[attr-defined]
+
+            def held() -> dict[str, object] | None:
+                status = client.get("/api/v1/treadmill").json()
+                return status if status["latched"] else None
+
+            deadline = time.monotonic() + 5.0
+            while (status := held()) is None:
+                assert time.monotonic() < deadline, "the e-stop was never latched"
+                time.sleep(0.05)
+            assert "estop" in str(status["latched"])
+            # the token alone is not enough: the reset needs the control lease
+            refused = client.post("/api/v1/treadmill/reset", headers=AUTH)
+            assert refused.status_code == 409, refused.text
+            reset = client.post("/api/v1/treadmill/reset", headers=take_control(client))
+            assert reset.status_code == 200, reset.text
+            assert reset.json()["latched"] is None
+            assert client.get("/api/v1/treadmill").json()["latched"] is None
+    finally:
+        if linked is not None:
+            linked.stop()
+            station.db.close()
+        db.close()
