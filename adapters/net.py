@@ -3,8 +3,12 @@ receiving sockets that join a multicast group when HOST is one."""
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
+import os
 import socket
+from collections.abc import Callable
+from pathlib import Path
 from urllib.parse import urlsplit
 
 from mocapbench.motion import MocapbenchError
@@ -56,6 +60,31 @@ def open_udp_receiver(host: str, port: int, interface: str | None = None) -> soc
         raise EndpointError(f"cannot listen on udp://{host}:{port}: {exc}") from None
     sock.setblocking(False)
     return sock
+
+
+def socket_drop_counter(sock: socket.socket) -> Callable[[], int] | None:
+    """A function that reads how many datagrams the kernel discarded for ``sock`` because
+    its receive buffer was full (Linux: the ``drops`` column of /proc/net/udp); None where
+    the platform does not tell."""
+    tables = [Path("/proc/net/udp"), Path("/proc/net/udp6")]
+    if not tables[0].exists():
+        return None
+    inode = str(os.fstat(sock.fileno()).st_ino)
+    drops_so_far = 0
+
+    def drops() -> int:
+        nonlocal drops_so_far
+        for table in tables:
+            with contextlib.suppress(OSError), table.open() as lines:
+                next(lines, None)  # the header
+                for line in lines:
+                    fields = line.split()
+                    if len(fields) > 12 and fields[9] == inode:
+                        drops_so_far = int(fields[-1])
+                        return drops_so_far
+        return drops_so_far  # the socket is closed: its last count stands
+
+    return drops
 
 
 def open_udp_sender(target: tuple[str, int], interface: str | None = None) -> socket.socket:

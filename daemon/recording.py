@@ -26,6 +26,8 @@ logger = logging.getLogger(__name__)
 
 FRAMES_FILE = "frames.mcf"
 PCAPNG_FILE = "stream.pcapng"
+#: the frames-file mark before the first frame of a new numbering (the server restarted)
+SEGMENT_MARK = "stream segment"
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,9 @@ class SessionRecorder:
         self.datagrams = 0
         self._stage: str | None = None
         self._pending_marks: list[tuple[str, dict[str, Any]]] = []
+        self._last_frame_number: int | None = None
+        #: numberings the frames file holds after the first (a restart of the server)
+        self.segments = 0
         # every source has the tap; only UDP sources call it (the pcapng opens on the first)
         source.datagram_tap = self.on_datagram
 
@@ -86,6 +91,17 @@ class SessionRecorder:
         writer = self._frames or self._open_frames()
         if writer is None:
             return  # no skeleton yet: nothing a frame could be read back against
+        last = self._last_frame_number
+        if last is not None and frame.frame_number <= last:
+            # a restarted server numbers anew: readers must not join the two numberings
+            self.segments += 1
+            writer.mark(
+                SEGMENT_MARK,
+                segment=self.segments,
+                first_frame=frame.frame_number,
+                previous_frame=last,
+            )
+        self._last_frame_number = frame.frame_number
         writer.write(frame)
 
     def mark(self, label: str, **info: Any) -> None:

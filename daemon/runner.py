@@ -424,7 +424,7 @@ class SessionRunner:
         summaries: list[RecordingSummary],
         source: MocapSource,
     ) -> None:
-        health = source.health.snapshot().__dict__
+        health = source.health.snapshot().as_dict()
         for summary in summaries:
             row = frames_row
             if summary.format != "mcf":

@@ -26,13 +26,14 @@ import contextlib
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.mocap.source import HealthSnapshot, HealthWindow, MocapSource
 from mocapbench.adapters.treadmill.contract import KMH_PER_MPS, BeltState, TreadmillError
 from mocapbench.adapters.treadmill.safety import SafeTreadmill
 from mocapbench.adapters.treadmill.steady import SteadyStateDetector
@@ -48,6 +49,8 @@ from .steps import LiveStep, LiveStepCounter
 logger = logging.getLogger(__name__)
 
 S = SessionState
+#: wall seconds over which frames lost on this host are judged by ``max_drop_fraction``
+HOST_LOSS_WINDOW_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -133,58 +136,10 @@ class _Abort(Exception):
     """Raised inside the plan to end the session in ABORTED with this reason."""
 
 
-@dataclass
-class _CheckWindow:
-    """What the stream delivered while checking.
-
-    The rate is the least-squares slope of receive time over frame number, so the jitter of
-    single datagrams (and of an emulator that sends in bursts) does not move it much.
-    """
-
-    frames: int = 0
-    first: Frame | None = None
-    last: Frame | None = None
-    _first_host_ns: int = 0
-    _sums: list[float] = field(default_factory=lambda: [0.0] * 5)  # x, y, xx, xy, (unused)
-
-    def observe(self, frame: Frame, host_ns: int) -> None:
-        if self.first is None:
-            self.first, self._first_host_ns = frame, host_ns
-        self.last = frame
-        self.frames += 1
-        x = float(frame.frame_number - self.first.frame_number)
-        y = (host_ns - self._first_host_ns) * 1e-9
-        sums = self._sums
-        sums[0] += x
-        sums[1] += y
-        sums[2] += x * x
-        sums[3] += x * y
-
-    @property
-    def host_rate_hz(self) -> float:
-        """Frame numbers per wall second (dropped frames do not lower it)."""
-        n = self.frames
-        if n < 2:
-            return 0.0
-        sx, sy, sxx, sxy, _ = self._sums
-        var = sxx - sx * sx / n
-        cov = sxy - sx * sy / n
-        return var / cov if var > 0 and cov > 0 else 0.0
-
-    @property
-    def drop_fraction(self) -> float:
-        if self.first is None or self.last is None:
-            return 0.0
-        expected = self.last.frame_number - self.first.frame_number + 1
-        return max(0.0, 1.0 - self.frames / expected) if expected > 0 else 0.0
-
-    def source_rate_hz(self) -> float | None:
-        """The nominal rate the source's own numbering and clock imply."""
-        if self.first is None or self.last is None:
-            return None
-        frames = self.last.frame_number - self.first.frame_number
-        seconds = self.last.source_time - self.first.source_time
-        return frames / seconds if frames > 0 and seconds > 0 else None
+def session_rate_hz(rate_hz: float, clock: str, time_scale: float) -> float:
+    """A stream rate in frames per session second: a rate measured on the source's own clock
+    already is; one from receive times runs ``time_scale`` times faster."""
+    return rate_hz if clock == "source" else rate_hz / time_scale
 
 
 @dataclass
@@ -201,6 +156,9 @@ class _StageRecording:
     steps: list[LiveStep] = field(default_factory=list)
     last_step_frame: int | None = None
     step_gap_reported: bool = False
+    #: stream health when the last step (or the recording) began: what a gap is judged by
+    health_at_last_step: HealthSnapshot | None = None
+    wall_at_last_step: float = 0.0
 
     def side_counts(self) -> dict[str, int]:
         counts = {"left": 0, "right": 0}
@@ -252,7 +210,6 @@ class SessionEngine:
         self._confirmed = asyncio.Event()
         self._resumed = asyncio.Event()
         self._started = False
-        self._check: _CheckWindow | None = None
         self._recording: _StageRecording | None = None
         self._counter: LiveStepCounter | None = None
         self._counting = False
@@ -370,19 +327,17 @@ class SessionEngine:
         return (time.monotonic() - self._t0) * self.settings.time_scale
 
     def health(self) -> dict[str, Any]:
+        """The source's stream health (:meth:`HealthSnapshot.as_dict`, the one computation
+        the API and the pre-flight list show too), with the nominal rate and how long the
+        engine itself has seen no frame."""
         snap = self.source.health.snapshot()
-        return {
-            "frames": snap.frames,
-            "dropped": snap.dropped,
-            "drop_fraction": snap.drop_fraction,
-            "malformed": snap.malformed,
-            "rate_hz": snap.rate_hz / self.settings.time_scale,
-            "nominal_rate_hz": self.nominal_rate_hz,
-            "latency_s": snap.latency_s,
-            "silent_s": None
-            if self._last_frame_wall is None
-            else time.monotonic() - self._last_frame_wall,
-        }
+        data = snap.as_dict()
+        data["rate_hz"] = session_rate_hz(snap.rate_hz, snap.rate_clock, self.settings.time_scale)
+        data["nominal_rate_hz"] = self.nominal_rate_hz
+        data["silent_s"] = (
+            None if self._last_frame_wall is None else time.monotonic() - self._last_frame_wall
+        )
+        return data
 
     def progress(self) -> dict[str, Any]:
         """State, stage, steps per side, belt target/actual, stream health, latest quality."""
@@ -531,12 +486,13 @@ class SessionEngine:
     # -- checks -------------------------------------------------------------------------------
 
     async def _run_checks(self) -> list[str]:
-        window = _CheckWindow()
-        self._check = window
-        try:
-            await asyncio.sleep(self.settings.check_duration_s)
-        finally:
-            self._check = None
+        deadline = time.monotonic() + self.settings.check_duration_s
+        start = self.source.health.snapshot()
+        while start.last_frame_number is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)  # the window starts at a frame: rates need two ends
+            start = self.source.health.snapshot()
+        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+        window = self.source.health.snapshot().since(start)
         failures: list[str] = []
         if self.source.skeleton is None:
             failures.append("no skeleton description from the source")
@@ -545,24 +501,7 @@ class SessionEngine:
                 f"{window.frames} frame(s) in {self.settings.check_duration_s:g} s: no stream"
             )
         else:
-            nominal = (
-                self.settings.nominal_rate_hz or self.source.rate_hz or window.source_rate_hz()
-            )
-            measured = window.host_rate_hz / self.settings.time_scale
-            if not nominal:
-                failures.append("nominal frame rate unknown (set nominal_rate_hz)")
-            else:
-                self.nominal_rate_hz = float(nominal)
-                if abs(measured / nominal - 1.0) > self.settings.rate_tolerance:
-                    failures.append(
-                        f"frame rate {measured:.1f} Hz is not within "
-                        f"{self.settings.rate_tolerance:.0%} of the nominal {nominal:g} Hz"
-                    )
-            drop = window.drop_fraction
-            if drop >= self.settings.max_drop_fraction:
-                failures.append(
-                    f"{drop:.1%} of frames dropped (limit {self.settings.max_drop_fraction:.0%})"
-                )
+            failures += self._stream_check_failures(window)
         try:
             status = await self.treadmill.status()
         except TreadmillError as exc:
@@ -573,6 +512,32 @@ class SessionEngine:
                 failures.append(f"treadmill held: {self.treadmill.latched}")
             elif status.state is not BeltState.STOPPED:
                 failures.append(f"treadmill belt is {status.state.value}, not stopped")
+        return failures
+
+    def _stream_check_failures(self, window: HealthWindow) -> list[str]:
+        """Rate and drops over the check, from the source's frame numbers and clock (a
+        backlog delivered at once moves neither)."""
+        failures: list[str] = []
+        measured = session_rate_hz(window.rate_hz, window.rate_clock, self.settings.time_scale)
+        source_rate = measured if window.rate_clock == "source" and measured > 0 else None
+        nominal = self.settings.nominal_rate_hz or self.source.rate_hz or source_rate
+        if not nominal:
+            failures.append("nominal frame rate unknown (set nominal_rate_hz)")
+        else:
+            self.nominal_rate_hz = float(nominal)
+            if abs(measured / nominal - 1.0) > self.settings.rate_tolerance:
+                failures.append(
+                    f"frame rate {measured:.1f} Hz is not within "
+                    f"{self.settings.rate_tolerance:.0%} of the nominal {nominal:g} Hz"
+                )
+        if window.restarted:
+            failures.append("the stream's frame numbering restarted during the check")
+        elif window.drop_fraction >= self.settings.max_drop_fraction:
+            failures.append(
+                f"{window.drop_fraction:.1%} of frames dropped "
+                f"(limit {self.settings.max_drop_fraction:.0%})"
+                + (" on this host: it is overloaded" if window.host_lost_fraction > 0 else "")
+            )
         return failures
 
     # -- one stage ----------------------------------------------------------------------------
@@ -693,8 +658,6 @@ class SessionEngine:
                 now_ns = time.monotonic_ns()
                 self._last_frame_wall = now_ns * 1e-9
                 self.frames_received += 1
-                if self._check is not None:
-                    self._check.observe(frame, frame.host_time_ns or now_ns)
                 rec = self._recording
                 if rec is not None and rec.done.is_set():
                     rec = None
@@ -729,15 +692,20 @@ class SessionEngine:
         self, rec: _StageRecording, frame: Frame, new_steps: list[LiveStep]
     ) -> None:
         assert self.nominal_rate_hz is not None
+        if rec.frames and frame.frame_number <= rec.frames[-1].frame_number:
+            self._abort_for_restart(rec, frame)
+            return
         rec.frames.append(frame)
         rec.belt_kmh.append(self._belt_kmh if self._belt_kmh is not None else float("nan"))
         if rec.last_step_frame is None:
             rec.last_step_frame = frame.frame_number
+            self._note_step_health(rec)
         first = rec.frames[0].frame_number
         for step in new_steps:
             if step.start_frame < first:
                 continue  # began while settling
             rec.last_step_frame = max(rec.last_step_frame, step.stop_frame)
+            self._note_step_health(rec)
             warmup = len(rec.warmup) < rec.spec.warmup_steps
             (rec.warmup if warmup else rec.steps).append(step)
             self._publish(
@@ -763,13 +731,39 @@ class SessionEngine:
         gap_s = (frame.frame_number - rec.last_step_frame) / self.nominal_rate_hz
         if gap_s > self.settings.max_step_gap_s and not rec.step_gap_reported:
             rec.step_gap_reported = True
-            reason = (
+            reason = self._stream_loss_reason(rec) or (
                 f"step detection failing: no step for {gap_s:.1f} s in stage {rec.spec.name}"
                 + self._rejections_since(rec.last_step_frame)
             )
             task = asyncio.create_task(self._abort_for_step_gap(reason), name="session-step-gap")
             self._side_tasks.add(task)
             task.add_done_callback(self._side_tasks.discard)
+
+    def _note_step_health(self, rec: _StageRecording) -> None:
+        rec.health_at_last_step = self.source.health.snapshot()
+        rec.wall_at_last_step = time.monotonic()
+
+    def _stream_loss_reason(self, rec: _StageRecording) -> str | None:
+        """Frames lost since the last step, when they are more than ``max_drop_fraction``:
+        the cause of the missing steps, named as stream health (never "step detection")."""
+        if rec.health_at_last_step is None:
+            return None
+        window = self.source.health.snapshot().since(rec.health_at_last_step)
+        if window.drop_fraction < self.settings.max_drop_fraction:
+            return None
+        seconds = time.monotonic() - rec.wall_at_last_step
+        return f"{window.describe_loss(seconds)} in stage {rec.spec.name} (no step meanwhile)"
+
+    def _abort_for_restart(self, rec: _StageRecording, frame: Frame) -> None:
+        """Frame numbers went back: the mocap server restarted, the stage is cut in two."""
+        if rec.step_gap_reported:
+            return
+        rec.step_gap_reported = True
+        self.abort(
+            f"the mocap stream restarted during stage {rec.spec.name} (frame numbers began "
+            f"again at {frame.frame_number} after {rec.frames[-1].frame_number}); "
+            "record the session again"
+        )
 
     def _rejections_since(self, frame_number: int) -> str:
         """What the step counter threw away since ``frame_number`` (the operator's first clue)."""
@@ -873,6 +867,7 @@ class SessionEngine:
         stream_watched.add(S.RAMP_DOWN)
         started = time.monotonic()
         last_poll = 0.0
+        history: deque[tuple[float, HealthSnapshot]] = deque()
         while True:
             await asyncio.sleep(min(0.05, self.settings.belt_poll_s))
             state = self.machine.state
@@ -884,6 +879,10 @@ class SessionEngine:
                 silent = now - last
                 if silent > self.settings.stream_lost_s:
                     self.abort(f"stream lost: no frame for {silent:.2f} s")
+                    return
+                overload = self._host_overload(history, now)
+                if overload is not None and state is S.RECORDING:
+                    self.abort(overload)
                     return
             # while checking, the check reads the belt; while scoring, it is stopped and done with
             belt_watched = state not in (S.CHECKING, S.SCORING)
@@ -898,6 +897,25 @@ class SessionEngine:
                 if self.treadmill.latched:
                     self.abort(f"treadmill: {self.treadmill.latched}")
                     return
+
+    def _host_overload(
+        self, history: deque[tuple[float, HealthSnapshot]], now: float
+    ) -> str | None:
+        """The abort reason when this host lost more than ``max_drop_fraction`` of the frames
+        over the last ``HOST_LOSS_WINDOW_S`` (its receive buffer or queue overflowed)."""
+        if not history or now - history[-1][0] >= 0.25:
+            history.append((now, self.source.health.snapshot()))
+        while len(history) > 2 and now - history[1][0] >= HOST_LOSS_WINDOW_S:
+            history.popleft()
+        (then, earlier), (_, latest) = history[0], history[-1]
+        if now - then < HOST_LOSS_WINDOW_S:
+            return None
+        window = latest.since(earlier)
+        limit = self.settings.max_drop_fraction
+        # judged on frames missing; the host's own counters only say where they went
+        if window.drop_fraction < limit or window.host_lost_fraction < limit:
+            return None
+        return window.describe_loss(now - then)
 
     async def _publish_progress(self) -> None:
         period = 1.0 / self.settings.progress_hz

@@ -7,8 +7,11 @@ Modelled on python-can: a small abstract base with template methods (``frames`` 
 from __future__ import annotations
 
 import abc
+import asyncio
+import contextlib
 import logging
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -51,7 +54,20 @@ class TakeControl(Protocol):
 
 @dataclass(frozen=True)
 class HealthSnapshot:
-    """Stream health at one moment (what an operator and the protocol engine look at)."""
+    """Stream health at one moment (what an operator and the protocol engine look at).
+
+    Counters are totals since the source was opened. ``dropped``: frame numbers that never
+    reached the client (gaps in the server's numbering within one segment, whatever lost
+    them); ``socket_overflows``: of those, datagrams the kernel discarded because the socket
+    buffer was full (where the platform tells); ``queue_overflows``: frames the client
+    received but discarded because the consumer fell behind. Both overflows are losses on
+    this host (:attr:`host_lost`). ``out_of_order``: frames that arrived after a later one
+    (put back in place within the reorder window); ``late``: of those, the ones too late for
+    that, discarded (not dropped: they arrived). ``segments``: numberings seen (a restarted
+    server starts a new one). ``rate_hz``: frame numbers per second of the source's own clock
+    over the last ``RATE_WINDOW_S`` of arrivals (receive times only where the source sends no
+    clock), so a backlog delivered at once does not move it, nor do dropped frames.
+    """
 
     frames: int
     dropped: int
@@ -60,71 +76,424 @@ class HealthSnapshot:
     malformed: int
     rate_hz: float
     latency_s: float | None
+    late: int = 0
+    queue_overflows: int = 0
+    socket_overflows: int = 0
+    segments: int = 0
+    #: the newest frame's number, source time and receive time (``time.monotonic_ns()``)
+    last_frame_number: int | None = None
+    last_source_time: float | None = None
+    last_host_ns: int | None = None
+    #: "source": ``rate_hz`` is per second of the source's clock; "host": of receive times
+    rate_clock: str = "source"
+
+    @property
+    def host_lost(self) -> int:
+        return self.queue_overflows + self.socket_overflows
 
     @property
     def drop_fraction(self) -> float:
+        """Frames the consumer did not get, of those the source numbered."""
         expected = self.frames + self.dropped
-        return self.dropped / expected if expected else 0.0
+        return (self.dropped + self.queue_overflows) / expected if expected else 0.0
+
+    def age_s(self, now_ns: int | None = None) -> float | None:
+        """Wall seconds since the newest frame arrived (None: none yet)."""
+        if self.last_host_ns is None:
+            return None
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        return max(0.0, (now - self.last_host_ns) * 1e-9)
+
+    def since(self, earlier: HealthSnapshot) -> HealthWindow:
+        """What the stream delivered between ``earlier`` and this snapshot."""
+        same_segment = self.segments == earlier.segments
+        rate, clock = 0.0, "source"
+        if same_segment and earlier.last_frame_number is not None:
+            numbers = (self.last_frame_number or 0) - earlier.last_frame_number
+            rate = _rate(numbers, earlier.last_source_time, self.last_source_time)
+            if not rate and earlier.last_host_ns is not None and self.last_host_ns is not None:
+                rate, clock = _rate(numbers, earlier.last_host_ns, self.last_host_ns) * 1e9, "host"
+        return HealthWindow(
+            frames=self.frames - earlier.frames,
+            dropped=self.dropped - earlier.dropped,
+            queue_overflows=self.queue_overflows - earlier.queue_overflows,
+            socket_overflows=self.socket_overflows - earlier.socket_overflows,
+            restarted=not same_segment,
+            rate_hz=rate,
+            rate_clock=clock,
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON the API, the journal and the pre-flight list show (one computation)."""
+        return {
+            "frames": self.frames,
+            "dropped": self.dropped,
+            "drop_fraction": self.drop_fraction,
+            "duplicates": self.duplicates,
+            "out_of_order": self.out_of_order,
+            "late": self.late,
+            "queue_overflows": self.queue_overflows,
+            "socket_overflows": self.socket_overflows,
+            "malformed": self.malformed,
+            "segments": self.segments,
+            "rate_hz": self.rate_hz,
+            "rate_clock": self.rate_clock,
+            "latency_s": self.latency_s,
+            "silent_s": self.age_s(),
+        }
+
+
+@dataclass(frozen=True)
+class HealthWindow:
+    """What a stream delivered over an interval (see :meth:`HealthSnapshot.since`)."""
+
+    frames: int
+    dropped: int
+    queue_overflows: int
+    socket_overflows: int
+    restarted: bool
+    rate_hz: float
+    rate_clock: str = "source"
+
+    @property
+    def expected(self) -> int:
+        return self.frames + self.dropped
+
+    @property
+    def drop_fraction(self) -> float:
+        """Frames the consumer did not get, of those the source numbered."""
+        missing = self.dropped + self.queue_overflows
+        return min(1.0, missing / self.expected) if self.expected > 0 else 0.0
+
+    @property
+    def host_lost_fraction(self) -> float:
+        """Frames lost on this host (socket buffer or queue full), of those numbered."""
+        lost = self.queue_overflows + self.socket_overflows
+        return min(1.0, lost / self.expected) if self.expected > 0 else 0.0
+
+    def describe_loss(self, seconds: float) -> str:
+        """ "host overloaded: 12 % of frames dropped in 2 s" (or "stream dropping ..." when
+        the frames were lost before they reached this host)."""
+        share = f"{self.drop_fraction:.0%} of frames dropped in {seconds:.2g} s"
+        missing = self.dropped + self.queue_overflows
+        on_host = min(missing, self.queue_overflows + self.socket_overflows)
+        if missing and on_host >= missing / 2:
+            return (
+                f"host overloaded: {share} ({on_host} of {missing} lost on this host: "
+                "its receive buffer or queue overflowed)"
+            )
+        return f"stream dropping frames: {share} (lost before they reached this host)"
+
+
+def _rate(numbers: int, start: float | None, stop: float | None) -> float:
+    if start is None or stop is None or numbers <= 0 or not stop > start:
+        return 0.0
+    return numbers / (stop - start)
+
+
+RATE_WINDOW_S = 2.0
+#: frames that may arrive before a missing earlier one, which is then still put in place
+REORDER_WINDOW = 8
+#: wall seconds frames are held back waiting for a missing earlier one
+REORDER_HOLD_S = 0.02
+#: a frame number this far below the newest starts a new segment (a restarted server)
+RESTART_JUMP = 100
+_RECENT_NUMBERS = 256  # frame numbers remembered to tell a duplicate from a late frame
+#: a segment callback: ``(first frame number, last number of the previous segment)``
+SegmentListener = Callable[[int, int | None], None]
 
 
 class StreamHealth:
-    """Counts what a stream delivered, from source frame numbers and host receive times."""
+    """Counts what a stream delivered, from source frame numbers, the source clock and
+    receive times, and puts frames that arrive a little out of order back in place.
 
-    def __init__(self, rate_window: int = 240) -> None:
+    Clients hand every decoded frame to :meth:`observe_frame` (True: deliver it) or, where
+    datagrams can overtake each other (UDP), to :meth:`sequence`, which returns the frames to
+    deliver, in frame-number order. A number far below the newest one, or one after
+    :meth:`expect_restart` (a reconnect) that does not continue the old numbering, starts a
+    new segment: a restarted server's numbering, never a flood of "late" frames.
+    """
+
+    def __init__(
+        self,
+        *,
+        reorder_window: int = REORDER_WINDOW,
+        reorder_hold_s: float = REORDER_HOLD_S,
+        restart_jump: int = RESTART_JUMP,
+    ) -> None:
         self.frames = 0
         self.dropped = 0
         self.duplicates = 0
         self.out_of_order = 0
+        self.late = 0
         self.malformed = 0
+        self.segments = 0
+        self.queue_overflows = 0
+        #: the receiving socket's own count of datagrams it discarded (Linux: the kernel's)
+        self.socket_overflow_probe: Callable[[], int] | None = None
+        self.reorder_window = reorder_window
+        self.reorder_hold_ns = round(reorder_hold_s * 1e9)
+        self.restart_jump = restart_jump
         self._last_frame: int | None = None
-        self._rate_window = rate_window
-        self._recent_host_ns: list[int] = []
+        self._restart_expected = False
+        self._recent: deque[int] = deque(maxlen=_RECENT_NUMBERS)
+        self._recent_set: set[int] = set()
+        self._missing: set[int] = set()  # recent numbers counted as dropped
+        self._held: dict[int, Frame] = {}
+        self._held_since_ns: int | None = None
+        self._clock: deque[tuple[int, float | None, int]] = deque()  # number, source s, host ns
         self._latency_s: float | None = None
+        self._segment_listeners: list[SegmentListener] = []
+
+    # -- segments -----------------------------------------------------------------------------
+
+    def expect_restart(self) -> None:
+        """The connection was made again: a number that does not continue the old numbering
+        starts a new segment instead of counting as late, duplicate or a gap."""
+        self._restart_expected = True
+
+    def add_segment_listener(self, listener: SegmentListener) -> None:
+        self._segment_listeners.append(listener)
+
+    def _restarts_at(self, frame_number: int) -> bool:
+        last = self._last_frame
+        if last is None:
+            return False
+        if self._restart_expected and not last < frame_number <= last + self.restart_jump:
+            return True
+        return frame_number < last - self.restart_jump
+
+    def _start_segment(self, frame_number: int) -> None:
+        previous = self._last_frame
+        self.segments += 1
+        self._last_frame = None
+        self._recent.clear()
+        self._recent_set.clear()
+        self._missing.clear()
+        self._clock.clear()
+        if previous is not None:
+            logger.info(
+                "stream segment %d: frame numbers restarted at %d (were at %d)",
+                self.segments,
+                frame_number,
+                previous,
+            )
+        for listener in list(self._segment_listeners):
+            listener(frame_number, previous)
+
+    # -- frames -------------------------------------------------------------------------------
 
     def observe_frame(
-        self, frame_number: int, host_time_ns: int, latency_s: float | None = None
+        self,
+        frame_number: int,
+        host_time_ns: int,
+        latency_s: float | None = None,
+        source_time: float | None = None,
     ) -> bool:
-        """Record one frame; returns False for a duplicate or out-of-order frame (drop it)."""
+        """Count one frame in arrival order; False for a duplicate or a frame older than the
+        newest (too late to deliver in order: counted as late, not as dropped)."""
         last = self._last_frame
-        if last is not None and frame_number == last:
+        if last is None or self._restarts_at(frame_number):
+            self._start_segment(frame_number)
+        elif frame_number in self._recent_set:
             self.duplicates += 1
             return False
-        if last is not None and frame_number < last:
+        elif frame_number < last:
             self.out_of_order += 1
+            self.late += 1
+            if frame_number in self._missing:
+                self._missing.discard(frame_number)
+                self.dropped -= 1  # it did arrive: the stream did not lose it
+            self._remember(frame_number)
             return False
-        if last is not None and frame_number > last + 1:
+        elif frame_number > last + 1:
             self.dropped += frame_number - last - 1
+            self._missing.update(range(max(last + 1, frame_number - _RECENT_NUMBERS), frame_number))
+        self._restart_expected = False
+        self._accept(frame_number, host_time_ns, latency_s, source_time)
+        return True
+
+    def _remember(self, frame_number: int) -> None:
+        if len(self._recent) == self._recent.maxlen:
+            oldest = self._recent[0]
+            self._recent_set.discard(oldest)
+            if self._missing:
+                self._missing = {n for n in self._missing if n > oldest}
+        self._recent.append(frame_number)
+        self._recent_set.add(frame_number)
+
+    def _accept(
+        self, frame_number: int, host_ns: int, latency_s: float | None, source_time: float | None
+    ) -> None:
         self._last_frame = frame_number
+        self._remember(frame_number)
         self.frames += 1
-        self._recent_host_ns.append(host_time_ns)
-        if len(self._recent_host_ns) > self._rate_window:
-            del self._recent_host_ns[0]
+        clock = self._clock
+        clock.append((frame_number, source_time, host_ns))
+        while len(clock) > 2 and host_ns - clock[0][2] > RATE_WINDOW_S * 1e9:
+            clock.popleft()
         if latency_s is not None:
             # exponential average: robust to one late datagram, follows a real change
             prev = self._latency_s
             self._latency_s = latency_s if prev is None else prev + 0.05 * (latency_s - prev)
-        return True
+
+    def sequence(self, frame: Frame, latency_s: float | None = None) -> list[Frame]:
+        """The frames to deliver now, in frame-number order: ``frame`` and any held ones.
+
+        A frame after a gap is held until the missing frames arrive, ``reorder_window``
+        frames are held, or ``reorder_hold_s`` passed (the owner then calls
+        :meth:`release_held`); what is still missing then counts as dropped."""
+        number = frame.frame_number
+        last = self._last_frame
+        if last is not None and number > last + 1 and not self._restarts_at(number):
+            if number in self._held:
+                self.duplicates += 1
+                return []
+            if self._held and number < max(self._held):
+                self.out_of_order += 1  # it came after a later one
+            self._held[number] = frame
+            if self._held_since_ns is None:
+                self._held_since_ns = frame.host_time_ns
+            return self.release_held() if len(self._held) > self.reorder_window else []
+        ready = self.release_held() if self._held and self._restarts_at(number) else []
+        if self.observe_frame(number, frame.host_time_ns, latency_s, frame.source_time):
+            if self._held and number < max(self._held):
+                self.out_of_order += 1  # it came after a later one and fills the gap
+            ready.append(frame)
+        return ready + self._release_consecutive()
+
+    def _release_consecutive(self) -> list[Frame]:
+        ready: list[Frame] = []
+        while self._last_frame is not None and self._last_frame + 1 in self._held:
+            frame = self._held.pop(self._last_frame + 1)
+            self._accept(frame.frame_number, frame.host_time_ns, None, frame.source_time)
+            ready.append(frame)
+        if not self._held:
+            self._held_since_ns = None
+        return ready
+
+    @property
+    def holding(self) -> bool:
+        """Frames are held back waiting for a missing earlier one."""
+        return bool(self._held)
+
+    def hold_expired(self, now_ns: int) -> bool:
+        since = self._held_since_ns
+        return since is not None and now_ns - since >= self.reorder_hold_ns
+
+    def release_held(self) -> list[Frame]:
+        """Stop waiting: the held frames in order (what is still missing counts as dropped)."""
+        ready: list[Frame] = []
+        for number in sorted(self._held):
+            frame = self._held.pop(number)
+            if self.observe_frame(number, frame.host_time_ns, None, frame.source_time):
+                ready.append(frame)
+        self._held_since_ns = None
+        return ready
 
     def observe_malformed(self) -> None:
         self.malformed += 1
 
+    def observe_queue_overflow(self, frames: int = 1) -> None:
+        """Frames this host received but could not hand on (the consumer's queue was full)."""
+        self.queue_overflows += frames
+
+    # -- judgement ----------------------------------------------------------------------------
+
     @property
     def rate_hz(self) -> float:
-        stamps = self._recent_host_ns
-        if len(stamps) < 2 or stamps[-1] <= stamps[0]:
-            return 0.0
-        return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
+        """Frame numbers per source second over the recent window (per receive second where
+        the source sends no clock); 0.0 while unknown."""
+        return self._rate()[0]
+
+    def _rate(self) -> tuple[float, str]:
+        clock = self._clock
+        if len(clock) < 2:
+            return 0.0, "source"
+        (n0, s0, h0), (n1, s1, h1) = clock[0], clock[-1]
+        rate = _rate(n1 - n0, s0, s1)
+        return (rate, "source") if rate else (_rate(n1 - n0, h0, h1) * 1e9, "host")
 
     def snapshot(self) -> HealthSnapshot:
+        socket_overflows = 0
+        probe = self.socket_overflow_probe
+        if probe is not None:
+            with contextlib.suppress(OSError):  # a diagnostic: the stream goes on without it
+                socket_overflows = probe()
+        number, source_s, host_ns = self._clock[-1] if self._clock else (None, None, None)
+        rate, rate_clock = self._rate()
         return HealthSnapshot(
             frames=self.frames,
             dropped=self.dropped,
             duplicates=self.duplicates,
             out_of_order=self.out_of_order,
             malformed=self.malformed,
-            rate_hz=self.rate_hz,
+            rate_hz=rate,
             latency_s=self._latency_s,
+            late=self.late,
+            queue_overflows=self.queue_overflows,
+            socket_overflows=socket_overflows,
+            segments=self.segments,
+            last_frame_number=number,
+            last_source_time=source_s,
+            last_host_ns=host_ns,
+            rate_clock=rate_clock,
         )
+
+
+class FrameQueue:
+    """The hand-off from a receiving protocol to the consumer of ``frames()``: frames go in
+    frame-number order through ``health`` (:meth:`StreamHealth.sequence`), into a bounded
+    queue that keeps the newest frames when the consumer is slow (the ones it discards are
+    counted in ``health.queue_overflows``). Call from the event loop's thread."""
+
+    def __init__(self, health: StreamHealth, maxsize: int) -> None:
+        self.health = health
+        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=maxsize)
+        self._release_timer: asyncio.TimerHandle | None = None
+
+    @property
+    def overflows(self) -> int:
+        return self.health.queue_overflows
+
+    def put(self, frame: Frame, latency_s: float | None = None) -> None:
+        for ready in self.health.sequence(frame, latency_s):
+            self._put(ready)
+        if self.health.holding and self._release_timer is None:
+            hold_s = self.health.reorder_hold_ns * 1e-9
+            self._release_timer = asyncio.get_running_loop().call_later(hold_s, self._release)
+
+    def put_in_order(self, frame: Frame) -> None:
+        """A frame ``health`` already accepted (streams that cannot reorder: TCP)."""
+        self._put(frame)
+
+    def end(self) -> None:
+        """The stream ended: held frames go on, then the end marker."""
+        if self._release_timer is not None:
+            self._release_timer.cancel()
+            self._release_timer = None
+        for ready in self.health.release_held():
+            self._put(ready)
+        self._put(None)
+
+    async def get(self) -> Frame | None:
+        return await self._queue.get()
+
+    def empty(self) -> bool:
+        return self._queue.empty()
+
+    def _release(self) -> None:
+        """The hold ran out: the missing frames count as dropped, the held ones go on."""
+        self._release_timer = None
+        for ready in self.health.release_held():
+            self._put(ready)
+
+    def _put(self, item: Frame | None) -> None:
+        if self._queue.full():  # the consumer is too slow: keep the newest frames
+            self._queue.get_nowait()
+            if item is not None:
+                self.health.observe_queue_overflow()
+        self._queue.put_nowait(item)
 
 
 class MocapSource(abc.ABC):

@@ -15,10 +15,10 @@ import logging
 import time
 from typing import Any, ClassVar
 
-from mocapbench.adapters.net import open_udp_receiver, parse_udp_url
+from mocapbench.adapters.net import open_udp_receiver, parse_udp_url, socket_drop_counter
 from mocapbench.motion import Frame
 
-from .source import MocapSource
+from .source import FrameQueue, MocapSource
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +52,7 @@ class UdpMocapSource(MocapSource):
         super().__init__()
         self.host, self.port = parse_udp_url(listen)
         self.interface = interface
-        self.queue_overflows = 0
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
+        self._queue = FrameQueue(self.health, queue_size)
         self._transport: asyncio.DatagramTransport | None = None
         self._warned_malformed = False
 
@@ -74,6 +73,7 @@ class UdpMocapSource(MocapSource):
         loop = asyncio.get_running_loop()
         receiver = _Receiver(self)
         self._transport, _ = await loop.create_datagram_endpoint(lambda: receiver, sock=sock)
+        self.health.socket_overflow_probe = socket_drop_counter(sock)
         logger.info("%s: listening on udp://%s:%d", self.label, *self.local_address)
 
     async def _close(self) -> None:
@@ -89,19 +89,18 @@ class UdpMocapSource(MocapSource):
             self._transport = None
 
     def _end_stream(self) -> None:
-        self._put(None)
+        self._queue.end()
 
     def deliver(self, frame: Frame, latency_s: float | None = None) -> None:
-        """Hand ``frame`` to the consumer unless stream health drops it (duplicate, late)."""
-        if self.health.observe_frame(frame.frame_number, frame.host_time_ns, latency_s):
-            self._put(frame)
+        """Hand ``frame`` to the consumer in frame-number order (datagrams that overtook each
+        other are put back in place); duplicates and frames too late for that are counted
+        and dropped."""
+        self._queue.put(frame, latency_s)
 
-    def _put(self, item: Frame | None) -> None:
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            if item is not None:
-                self.queue_overflows += 1
-        self._queue.put_nowait(item)
+    @property
+    def queue_overflows(self) -> int:
+        """Frames discarded because the consumer fell behind (also in ``health``)."""
+        return self._queue.overflows
 
     def count_malformed(self, exc: Exception) -> None:
         """A datagram the codec refused: counted, and logged once (a bad sender would flood)."""

@@ -16,6 +16,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import Any
 
 from mocapbench.adapters.mocap.source import DatagramTap, MocapSource, StreamHealth
@@ -24,6 +25,8 @@ from mocapbench.motion import Frame, Skeleton
 logger = logging.getLogger(__name__)
 
 FrameListener = Callable[[Frame], None]
+#: a source whose last frame is older than this (wall seconds) is shown as not connected
+STALE_AFTER_S = 2.0
 #: frames a view holds for a consumer that is behind (10 s at 250 Hz, scaled 4x: ~2.5 s)
 VIEW_QUEUE_FRAMES = 10_000
 
@@ -114,7 +117,12 @@ class SourceHub:
     """One reader of the configured source (``opener()`` makes a new, unconnected source)."""
 
     def __init__(
-        self, name: str, opener: Callable[[], MocapSource], *, retry_s: float = 2.0
+        self,
+        name: str,
+        opener: Callable[[], MocapSource],
+        *,
+        retry_s: float = 2.0,
+        stale_after_s: float = STALE_AFTER_S,
     ) -> None:
         self.name = name
         self._opener = opener
@@ -125,6 +133,9 @@ class SourceHub:
         self.frames = 0
         self.connects = 0
         self.last_frame_monotonic: float | None = None
+        #: wall-clock time (ISO 8601, UTC) of the last frame, for the operator
+        self.last_frame_at: str | None = None
+        self.stale_after_s = stale_after_s
         self._views: set[HubSourceView] = set()
         self._listeners: list[FrameListener] = []
         self._tap: DatagramTap | None = None
@@ -207,6 +218,8 @@ class SourceHub:
             count = 0
             async for frame in source.frames():
                 self.last_frame_monotonic = time.monotonic()
+                if count % 32 == 0:  # a wall-clock stamp for people; cheap enough this often
+                    self.last_frame_at = datetime.now(UTC).isoformat(timespec="milliseconds")
                 self.frames += 1
                 for view in list(self._views):
                     view.offer(frame)
@@ -229,28 +242,29 @@ class SourceHub:
         last = self.last_frame_monotonic
         return None if last is None else time.monotonic() - last
 
+    def is_connected(self) -> bool:
+        """The source is open and its last frame is recent (a client that says it reconnected
+        but delivers nothing is not connected)."""
+        silent = self.silent_s()
+        return self.connected and silent is not None and silent <= self.stale_after_s
+
     def status(self, time_scale: float = 1.0) -> dict[str, Any]:
-        """What GET /sources shows: connection, skeleton, stream health."""
+        """What GET /sources shows: connection, last frame, skeleton, stream health."""
         source = self.source
         skeleton = source.skeleton if source is not None else None
         health: dict[str, Any] | None = None
         if source is not None:
             snap = source.health.snapshot()
-            health = {
-                "frames": snap.frames,
-                "dropped": snap.dropped,
-                "duplicates": snap.duplicates,
-                "out_of_order": snap.out_of_order,
-                "malformed": snap.malformed,
-                "drop_fraction": snap.drop_fraction,
-                "rate_hz": snap.rate_hz / time_scale,
-                "nominal_rate_hz": source.rate_hz,
-                "latency_s": snap.latency_s,
-                "silent_s": self.silent_s(),
-            }
+            health = snap.as_dict()
+            if snap.rate_clock != "source":  # receive times run time_scale faster
+                health["rate_hz"] = snap.rate_hz / time_scale
+            health["nominal_rate_hz"] = source.rate_hz
+            health["silent_s"] = self.silent_s()
         return {
             "name": self.name,
-            "connected": self.connected,
+            "connected": self.is_connected(),
+            "open": self.connected,
+            "last_frame_at": self.last_frame_at,
             "error": self.error,
             "skeleton": None
             if skeleton is None

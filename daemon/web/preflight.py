@@ -9,9 +9,7 @@ view before that, and the engine's verdict is shown beside it.
 
 from __future__ import annotations
 
-import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -45,37 +43,6 @@ class Limits:
     stream_lost_s: float = 1.0
 
 
-class RateMeter:
-    """The stream's frame rate over the last few seconds of polls, from the source's frame
-    count (received + dropped, so drops do not lower it) — steadier than the instantaneous
-    window rate of the health snapshot on a loaded machine. ``time_scale`` as the engine's."""
-
-    def __init__(
-        self,
-        span_s: float = 4.0,
-        min_span_s: float = 0.8,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.span_s = span_s
-        self.min_span_s = min_span_s
-        self._clock = clock
-        self._samples: deque[tuple[float, int]] = deque()
-
-    def observe(self, numbered: int, time_scale: float = 1.0) -> float | None:
-        now = self._clock()
-        samples = self._samples
-        if samples and numbered < samples[-1][1]:
-            samples.clear()  # the source reconnected: its count began again
-        samples.append((now, numbered))
-        while len(samples) > 2 and now - samples[1][0] >= self.span_s:
-            samples.popleft()
-        first_t, first_n = samples[0]
-        span = now - first_t
-        if span < self.min_span_s:
-            return None
-        return (numbered - first_n) / span / time_scale
-
-
 def skeleton_from_json(data: Mapping[str, Any]) -> Skeleton:
     """A Skeleton from the API's skeleton description (names and parents; offsets optional)."""
     names = [str(n) for n in data.get("names") or data.get("joints") or []]
@@ -100,11 +67,10 @@ def _num(value: Any) -> float | None:
     return float(value) if isinstance(value, int | float) else None
 
 
-def source_items(
-    source: Mapping[str, Any] | None, limits: Limits, rate_hz: float | None = None
-) -> list[CheckItem]:
-    """Stream present, rate, drops, skeleton recognised, feet found. ``rate_hz`` (e.g. from
-    a :class:`RateMeter`) replaces the health snapshot's rate."""
+def source_items(source: Mapping[str, Any] | None, limits: Limits) -> list[CheckItem]:
+    """Stream present, rate, drops, skeleton recognised, feet found: the stream health the
+    API reports (the source's own computation, which the session engine's checks use too:
+    rate on the source's clock, drops from its frame numbers)."""
     if source is None:
         reason = "the daemon has no mocap source configured"
         fix = "set [source] in the lab profile and restart mocapbench serve"
@@ -119,8 +85,6 @@ def source_items(
     health = source.get("health") or {}
     frames = int(health.get("frames") or 0)
     rate = _num(health.get("rate_hz")) or 0.0
-    if rate_hz is not None and rate > 0:
-        rate = rate_hz
     silent = _num(health.get("silent_s"))
     connected = bool(source.get("connected"))
     present = (
@@ -326,12 +290,11 @@ def preflight(
     sources: Sequence[Mapping[str, Any]],
     treadmill: Mapping[str, Any] | None,
     limits: Limits | None = None,
-    rate_hz: float | None = None,
 ) -> list[CheckItem]:
     """The whole check list: the first source's items, then the treadmill's."""
     limits = limits or Limits()
     source = sources[0] if sources else None
-    return [*source_items(source, limits, rate_hz), *treadmill_items(treadmill)]
+    return [*source_items(source, limits), *treadmill_items(treadmill)]
 
 
 def all_green(items: Sequence[CheckItem]) -> bool:

@@ -29,7 +29,7 @@ from mocapbench.daemon.results import side_by_side
 from mocapbench.motion import SOFTWARE_VERSION
 
 from . import data
-from .preflight import Limits, RateMeter, all_green, preflight
+from .preflight import Limits, all_green, preflight
 
 logger = logging.getLogger(__name__)
 
@@ -135,7 +135,6 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
     templates.env.filters["fmt"] = data.fmt
     templates.env.globals["version"] = SOFTWARE_VERSION
     router = APIRouter(include_in_schema=False)
-    meter = RateMeter()
 
     def page_token(request: Request) -> str | None:
         client = request.client.host if request.client else None
@@ -196,14 +195,7 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         api = ApiClient(request)
         sources = await api.get_or("/sources", [])
         treadmill = await api.get_or("/treadmill", None)
-        rate = None
-        health = (sources[0].get("health") if sources else None) or {}
-        if health:
-            settings = _settings(request)
-            scale = float(getattr(getattr(settings, "session", None), "time_scale", 1.0) or 1.0)
-            numbered = int(health.get("frames") or 0) + int(health.get("dropped") or 0)
-            rate = meter.observe(numbered, scale)
-        items = preflight(sources, treadmill, _limits(request), rate)
+        items = preflight(sources, treadmill, _limits(request))
         return JSONResponse(
             {
                 "items": [item.as_dict() for item in items],

@@ -558,11 +558,12 @@ class CapturySource(MocapSource):
         latency = None
         if self.clock_offset_us is not None:
             latency = (host_time_ns / 1000 + self.clock_offset_us - pose.timestamp_us) * 1e-6
-        if not self.health.observe_frame(number, host_time_ns, latency):
+        if not self.health.observe_frame(number, host_time_ns, latency, pose.timestamp_us * 1e-6):
             return
         self._last_number, self._last_host_ns = number, host_time_ns
         frame = pose_to_frame(pose, actor.num_joints, number, host_time_ns)
         if self._queue.full():  # the consumer is too slow: keep the newest frames
             self._queue.get_nowait()
             self.queue_overflows += 1
+            self.health.observe_queue_overflow()
         self._queue.put_nowait(frame)

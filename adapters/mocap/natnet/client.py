@@ -25,6 +25,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from mocapbench.adapters.mocap.source import (
+    FrameQueue,
     MocapSource,
     SourceError,
     StreamHealth,
@@ -126,26 +127,14 @@ def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list
 class NatNetStreamHealth(StreamHealth):
     """Stream health that follows a restart of the frame numbering.
 
-    Motive restarts its frame numbers when a looped take starts over or Motive restarts;
-    a plain out-of-order rule would then drop every later frame. A jump back by more than
-    :data:`RESTART_JUMP` frames is counted as a restart and numbering resumes from there.
+    Motive restarts its frame numbers when a looped take starts over or Motive restarts; a
+    jump back by more than ``RESTART_JUMP`` frames starts a new segment (the base class's
+    rule), and ``restarts`` counts them.
     """
 
-    RESTART_JUMP = 100
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.restarts = 0
-
-    def observe_frame(
-        self, frame_number: int, host_time_ns: int, latency_s: float | None = None
-    ) -> bool:
-        last = self._last_frame
-        if last is not None and frame_number < last - self.RESTART_JUMP:
-            self.restarts += 1
-            self._last_frame = None
-            logger.info("NatNet: frame numbers restarted at %d (were at %d)", frame_number, last)
-        return super().observe_frame(frame_number, host_time_ns, latency_s)
+    @property
+    def restarts(self) -> int:
+        return max(0, self.segments - 1)
 
 
 class NatNetSource(MocapSource):
@@ -204,9 +193,8 @@ class NatNetSource(MocapSource):
         self.model_definitions: ModelDefinitions | None = None
         self.skeleton_id: int | None = None
         self.frames_without_skeleton = 0
-        self.queue_overflows = 0
         self.clock_offset_ns: int | None = None  # server clock minus host clock
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(queue_size)
+        self._queue = FrameQueue(self.health, queue_size)
         self._command: asyncio.DatagramTransport | None = None
         self._data: asyncio.DatagramTransport | None = None
         self._server_info_future: asyncio.Future[ServerInfo] | None = None
@@ -223,6 +211,12 @@ class NatNetSource(MocapSource):
         self._closed = False
 
     # -- MocapSource ------------------------------------------------------------------------
+
+    @property
+    def queue_overflows(self) -> int:
+        """Frames discarded because the consumer fell behind (also in ``health``)."""
+        return self._queue.overflows
+
     async def _connect(self) -> None:
         loop = asyncio.get_running_loop()
         command_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -292,11 +286,7 @@ class NatNetSource(MocapSource):
         for future in (self._server_info_future, self._models_future, *self._responses):
             if future is not None and not future.done():
                 future.cancel()
-        try:
-            self._queue.put_nowait(None)
-        except asyncio.QueueFull:
-            self._queue.get_nowait()
-            self._queue.put_nowait(None)
+        self._queue.end()
 
     async def _next_frame(self) -> Frame | None:
         if self._closed and self._queue.empty():
@@ -504,17 +494,8 @@ class NatNetSource(MocapSource):
         valid = (rows["params"] & codec.TRACKING_VALID) != 0
         if self.version is not None and self.version < (2, 6):
             valid = np.ones(n, dtype=bool)  # no tracking flag before 2.6
-        if not self.health.observe_frame(
-            frame.frame_number, host_ns, self._latency_s(frame, host_ns)
-        ):
-            return
         item = Frame(frame.frame_number, frame.timestamp, host_ns, positions, rotations, valid)
-        try:
-            self._queue.put_nowait(item)
-        except asyncio.QueueFull:
-            self.queue_overflows += 1  # the consumer is too slow: keep the newest
-            self._queue.get_nowait()
-            self._queue.put_nowait(item)
+        self._queue.put(item, self._latency_s(frame, host_ns))
 
     def _reorder(self, bones: codec.Records, ids: np.ndarray, n: int) -> codec.Records | None:
         """Bones in skeleton order when the server sent them in another order or incomplete."""

@@ -424,11 +424,14 @@ class QualisysSource(MocapSource):
             packet.timestamp_us * 1e-6,
             host_time_ns,
         )
-        if not self.health.observe_frame(frame.frame_number, host_time_ns):
+        if not self.health.observe_frame(
+            frame.frame_number, host_time_ns, source_time=frame.source_time
+        ):
             return
         if self._queue.full():  # the consumer is too slow: keep the newest frames
             self._queue.get_nowait()
             self.queue_overflows += 1
+            self.health.observe_queue_overflow()
         self._queue.put_nowait(frame)
 
     def _source_frame_number(self, qtm_frame_number: int) -> int:

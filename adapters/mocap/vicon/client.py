@@ -312,6 +312,7 @@ class ViconSource(MocapSource):
                 logger.info("Vicon: reconnect failed (%s); next try in %.1f s", exc, backoff)
                 continue
             self.reconnects += 1
+            self.health.expect_restart()  # a restarted server numbers its frames anew
             self._outstanding = 0  # an order placed on the old connection is lost
             logger.info("Vicon: reconnected to %s:%d", self.host, self.port)
             self._pull_answered.set()  # a pull lost with the old connection: ask again
@@ -348,11 +349,14 @@ class ViconSource(MocapSource):
             self.repeated_pulls += 1  # asked before the server had a newer frame: not a fault
             return
         self._last_pulled = packet.frame_number
-        if not self.health.observe_frame(frame.frame_number, host_time_ns, packet.latency_s):
+        if not self.health.observe_frame(
+            frame.frame_number, host_time_ns, packet.latency_s, frame.source_time
+        ):
             return
         if self._queue.full():  # the consumer is too slow: keep the newest frames
             self._queue.get_nowait()
             self.queue_overflows += 1
+            self.health.observe_queue_overflow()
         self._queue.put_nowait(frame)
 
     def merge_packet(self, objects: list[VObject]) -> FramePacket | None:

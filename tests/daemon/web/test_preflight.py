@@ -9,7 +9,6 @@ import pytest
 from mocapbench.daemon.web.data import is_loopback
 from mocapbench.daemon.web.preflight import (
     Limits,
-    RateMeter,
     all_green,
     preflight,
     skeleton_from_json,
@@ -85,9 +84,6 @@ def test_rate_and_drops_are_judged_against_the_session_limits() -> None:
     assert "network" in lossy["drops"].fix
     unknown = by_key(preflight([source(nominal_rate_hz=None)], TREADMILL))
     assert unknown["rate"].ok is None and "frame_rate_hz" in unknown["rate"].fix
-    # a steadier measured rate (the page's RateMeter) replaces the snapshot's
-    measured = by_key(preflight([source(rate_hz=300.0)], TREADMILL, rate_hz=121.0))
-    assert measured["rate"].ok is True and "121.0 Hz" in measured["rate"].detail
 
 
 def test_skeleton_missing_or_without_feet() -> None:
@@ -128,22 +124,6 @@ def test_treadmill_items(
     red = items["treadmill"] if treadmill_ok is False else items["belt"]
     assert words in red.fix.lower() or words in red.fix
     assert not all_green(list(items.values()))
-
-
-def test_rate_meter_counts_frames_over_its_span() -> None:
-    now = [0.0]
-    meter = RateMeter(span_s=4.0, min_span_s=0.8, clock=lambda: now[0])
-    assert meter.observe(0, 4.0) is None  # one sample: no span yet
-    now[0] = 0.5
-    assert meter.observe(240, 4.0) is None
-    now[0] = 1.0
-    assert meter.observe(480, 4.0) == pytest.approx(120.0)  # 480 frames/s wall at 4x
-    for t in range(2, 10):
-        now[0] = float(t)
-        rate = meter.observe(480 * t, 4.0)
-    assert rate == pytest.approx(120.0)
-    now[0] = 10.0
-    assert meter.observe(5, 4.0) is None  # the source reconnected: its count began again
 
 
 @pytest.mark.parametrize(

@@ -68,14 +68,14 @@ def wire(counter: int) -> bytes:
     return encode(dtrack_message(frame, BODY, counter, 1_765_000_000.0 + counter))
 
 
-def test_malformed_duplicate_and_out_of_order_datagrams_are_counted_and_skipped() -> None:
+def test_malformed_and_duplicate_datagrams_are_skipped_and_a_late_one_put_in_place() -> None:
     datagrams = [
         wire(1),
         b"6d 1 [0 1.0][oops",  # malformed
         wire(2),
         wire(2),  # duplicate
-        wire(5),  # 3 and 4 dropped
-        wire(4),  # out of order
+        wire(5),  # 3 dropped
+        wire(4),  # overtaken by 5: put back before it
         encode(DTrackFrame(frame_counter=6, markers=())),  # no human: not a Frame
         wire(7),
     ]
@@ -83,13 +83,14 @@ def test_malformed_duplicate_and_out_of_order_datagrams_are_counted_and_skipped(
     async def main() -> tuple[list[int], DTrackSource]:
         async with DTrackSource("udp://127.0.0.1:0") as source:
             send_all(source.local_address, datagrams)
-            frames = await collect(source, 4)
+            frames = await collect(source, 5)
             return [f.frame_number for f in frames], source
 
     numbers, source = asyncio.run(main())
-    assert numbers == [1, 2, 5, 7]
+    assert numbers == [1, 2, 4, 5, 7]
     h = source.health.snapshot()
-    assert (h.malformed, h.duplicates, h.out_of_order, h.dropped) == (1, 1, 1, 3)
+    # 3 never came; 6 carried no human, so no frame of it either
+    assert (h.malformed, h.duplicates, h.out_of_order, h.late, h.dropped) == (1, 1, 1, 0, 2)
     assert source.without_human == 1
 
 
