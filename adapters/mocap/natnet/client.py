@@ -20,6 +20,7 @@ import logging
 import socket
 import sys
 import time
+from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -32,6 +33,7 @@ from mocapbench.adapters.mocap.source import (
     TakeControlError,
     register_source,
 )
+from mocapbench.adapters.net import socket_drop_counter
 from mocapbench.motion import Frame, Skeleton
 
 from . import codec
@@ -195,6 +197,7 @@ class NatNetSource(MocapSource):
         self.frames_without_skeleton = 0
         self.clock_offset_ns: int | None = None  # server clock minus host clock
         self._queue = FrameQueue(self.health, queue_size)
+        self._drop_counters: list[Callable[[], int]] = []
         self._command: asyncio.DatagramTransport | None = None
         self._data: asyncio.DatagramTransport | None = None
         self._server_info_future: asyncio.Future[ServerInfo] | None = None
@@ -231,6 +234,7 @@ class NatNetSource(MocapSource):
         self._command, _ = await loop.create_datagram_endpoint(
             lambda: _Channel(self), sock=command_socket
         )
+        self._watch_socket_drops(command_socket)  # unicast frames come on it
         try:
             await self._handshake()
         except BaseException:
@@ -370,6 +374,16 @@ class NatNetSource(MocapSource):
         self._data, _ = await loop.create_datagram_endpoint(
             lambda: _Channel(self, data_socket=True), sock=sock
         )
+        self._watch_socket_drops(sock)
+
+    def _watch_socket_drops(self, sock: socket.socket) -> None:
+        """Count what the kernel discards for ``sock`` in ``health`` (summed over sockets)."""
+        counter = socket_drop_counter(sock)
+        if counter is None:
+            return
+        counters = [*self._drop_counters, counter]
+        self._drop_counters = counters
+        self.health.socket_overflow_probe = lambda: sum(count() for count in counters)
 
     async def _keepalive_loop(self) -> None:
         while True:

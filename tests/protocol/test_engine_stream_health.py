@@ -1,0 +1,66 @@
+"""Frames lost to host load are stream health, never "step detection failing" (issue 15).
+
+The stall is real: the session's event loop is blocked (``time.sleep`` in a callback) again and
+again while recording, as a host too loaded to run it would; the emulated server shares the
+loop, falls behind and sends its backlog at once, and the client's receive buffer (made small,
+as a busy host's fills) overflows in the kernel. Nothing here is mocked: the frames that go
+missing are lost on a real loopback socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import socket
+import time
+
+from session_testing import SETTINGS, Session, confirm_when_ready, run, run_session
+
+from mocapbench.protocol.engine import SessionEvent
+from mocapbench.protocol.states import SessionState
+
+STALL_S = 0.3  # wall seconds the loop is blocked ...
+EVERY_S = 0.45  # ... this often: no 0.6 s stretch of session time (K=4) without a gap
+
+
+def shrink_receive_buffer(session: Session) -> None:
+    transport = session.engine.source._command  # type: ignore[attr-defined]
+    sock: socket.socket = transport.get_extra_info("socket")
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+
+
+def stall_while_recording(session: Session, event: SessionEvent) -> None:
+    confirm_when_ready(session, event)
+    if event.kind != "transition" or event.data["target"] != SessionState.RECORDING.value:
+        return
+    shrink_receive_buffer(session)
+    loop = asyncio.get_running_loop()
+
+    def block() -> None:
+        if session.engine.machine.state.is_terminal:
+            return
+        time.sleep(STALL_S)  # the host is busy elsewhere
+        loop.call_later(EVERY_S - STALL_S, block)
+
+    loop.call_soon(block)
+
+
+def test_frames_lost_on_a_stalled_host_abort_as_host_overload_not_step_detection() -> None:
+    """Before: drops were judged only in the checks, so this session lost about half its
+    recorded frames and was scored as if nothing had happened (or, where no step survived,
+    aborted as "step detection failing")."""
+    settings = dataclasses.replace(SETTINGS, max_step_gap_s=3.0, max_drop_fraction=0.05)
+    session = run(
+        run_session(
+            settings=settings,
+            script=stall_while_recording,
+            timeout_s=60.0,
+        )
+    )
+    outcome = session.outcome
+    assert outcome is not None and outcome.state is SessionState.ABORTED
+    assert outcome.reason.startswith("host overloaded: "), outcome.reason
+    assert "% of frames dropped in " in outcome.reason
+    assert "step detection" not in outcome.reason
+    health = session.engine.source.health.snapshot()
+    assert health.socket_overflows > 0 and health.dropped > 0
