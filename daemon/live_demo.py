@@ -35,10 +35,14 @@ from .storage import Database
 logger = logging.getLogger(__name__)
 
 DEMO_SYSTEMS = ("art", "vicon", "optitrack", "captury")
-STATION_START_TIMEOUT_S = 30.0
-#: the session process decodes, counts steps and records every frame in Python: the demo keeps
-#: each system's frames per wall second under this, slowing a fast system's time scale
-DEMO_MAX_FRAMES_PER_S = 800.0
+#: the station imports numpy/scipy and plans the gait before it says it is ready: about 2 s of
+#: CPU, which a machine loaded 13 on 2 cores (other test runs) stretched to 40 s (measured)
+STATION_START_TIMEOUT_S = 120.0
+#: the session process decodes, counts steps and records every frame in Python (about 0.55 ms
+#: of CPU per DTrack frame, 0.4 of it decoding), the station makes and encodes it (0.45 ms): at
+#: 800 frames/s the session needed 44 % of a core, all it gets beside two busy processes on two
+#: cores, and fell behind until its receive buffer overflowed. 400/s leaves it half its share.
+DEMO_MAX_FRAMES_PER_S = 400.0
 
 
 def system_time_scale(key: str, time_scale: float) -> float:

@@ -182,7 +182,10 @@ class HealthWindow:
                 f"host overloaded: {share} ({on_host} of {missing} lost on this host: "
                 "its receive buffer or queue overflowed)"
             )
-        return f"stream dropping frames: {share} (lost before they reached this host)"
+        return (
+            f"stream dropping frames: {share} (lost before they reached this host, or skipped "
+            "by the server for a client that reads too slowly)"
+        )
 
 
 def _rate(numbers: int, start: float | None, stop: float | None) -> float:
