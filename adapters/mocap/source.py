@@ -199,8 +199,10 @@ RATE_WINDOW_S = 2.0
 REORDER_WINDOW = 8
 #: wall seconds frames are held back waiting for a missing earlier one
 REORDER_HOLD_S = 0.02
-#: a frame number this far below the newest starts a new segment (a restarted server)
+#: a frame number this far below the newest starts a new segment (a restarted server) ...
 RESTART_JUMP = 100
+#: ... as does any number not above the newest after this long without frames (wall ns)
+RESTART_SILENCE_NS = 500_000_000
 _RECENT_NUMBERS = 256  # frame numbers remembered to tell a duplicate from a late frame
 #: a segment callback: ``(first frame number, last number of the previous segment)``
 SegmentListener = Callable[[int, int | None], None]
@@ -238,6 +240,7 @@ class StreamHealth:
         self.reorder_hold_ns = round(reorder_hold_s * 1e9)
         self.restart_jump = restart_jump
         self._last_frame: int | None = None
+        self._last_host_ns = 0
         self._restart_expected = False
         self._recent: deque[int] = deque(maxlen=_RECENT_NUMBERS)
         self._recent_set: set[int] = set()
@@ -258,12 +261,14 @@ class StreamHealth:
     def add_segment_listener(self, listener: SegmentListener) -> None:
         self._segment_listeners.append(listener)
 
-    def _restarts_at(self, frame_number: int) -> bool:
+    def _restarts_at(self, frame_number: int, host_time_ns: int) -> bool:
         last = self._last_frame
         if last is None:
             return False
         if self._restart_expected and not last < frame_number <= last + self.restart_jump:
             return True
+        if frame_number <= last and host_time_ns - self._last_host_ns > RESTART_SILENCE_NS:
+            return True  # no duplicate or reordered datagram comes this long after
         return frame_number < last - self.restart_jump
 
     def _start_segment(self, frame_number: int) -> None:
@@ -296,7 +301,7 @@ class StreamHealth:
         """Count one frame in arrival order; False for a duplicate or a frame older than the
         newest (too late to deliver in order: counted as late, not as dropped)."""
         last = self._last_frame
-        if last is None or self._restarts_at(frame_number):
+        if last is None or self._restarts_at(frame_number, host_time_ns):
             self._start_segment(frame_number)
         elif frame_number in self._recent_set:
             self.duplicates += 1
@@ -329,6 +334,7 @@ class StreamHealth:
         self, frame_number: int, host_ns: int, latency_s: float | None, source_time: float | None
     ) -> None:
         self._last_frame = frame_number
+        self._last_host_ns = host_ns
         self._remember(frame_number)
         self.frames += 1
         clock = self._clock
@@ -348,7 +354,8 @@ class StreamHealth:
         :meth:`release_held`); what is still missing then counts as dropped."""
         number = frame.frame_number
         last = self._last_frame
-        if last is not None and number > last + 1 and not self._restarts_at(number):
+        restarts = self._restarts_at(number, frame.host_time_ns)
+        if last is not None and number > last + 1 and not restarts:
             if number in self._held:
                 self.duplicates += 1
                 return []
@@ -358,7 +365,7 @@ class StreamHealth:
             if self._held_since_ns is None:
                 self._held_since_ns = frame.host_time_ns
             return self.release_held() if len(self._held) > self.reorder_window else []
-        ready = self.release_held() if self._held and self._restarts_at(number) else []
+        ready = self.release_held() if self._held and restarts else []
         if self.observe_frame(number, frame.host_time_ns, latency_s, frame.source_time):
             if self._held and number < max(self._held):
                 self.out_of_order += 1  # it came after a later one and fills the gap
