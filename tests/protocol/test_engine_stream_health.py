@@ -46,9 +46,9 @@ def stall_while_recording(session: Session, event: SessionEvent) -> None:
 
 
 def test_frames_lost_on_a_stalled_host_abort_as_host_overload_not_step_detection() -> None:
-    """Before: drops were judged only in the checks, so this session lost about half its
-    recorded frames and was scored as if nothing had happened (or, where no step survived,
-    aborted as "step detection failing")."""
+    """Before: drops were judged only in the checks, so this session ended done and was
+    scored on whatever frames were left (or, where no step survived, aborted as "step
+    detection failing")."""
     settings = dataclasses.replace(SETTINGS, max_step_gap_s=3.0, max_drop_fraction=0.05)
     session = run(
         run_session(
