@@ -15,8 +15,9 @@ the session itself.
 
 Time: the stream's *session time* is frame number / nominal rate. With ``time_scale`` k the
 emulated hardware runs k times faster than the wall clock, so the engine measures settle hold
-times as wall * k, ramps at the protocol's acceleration in session time and judges the stream
-rate as host rate / k. Safety timeouts (stream lost) stay in wall seconds.
+times as wall * k and ramps at the protocol's acceleration in session time; the stream's rate
+is the source health's, on the source's own clock (receive-time rates only where the source
+sends no clock, divided by k). Safety timeouts (stream lost) stay in wall seconds.
 """
 
 from __future__ import annotations
