@@ -64,3 +64,20 @@ def test_frames_lost_on_a_stalled_host_abort_as_host_overload_not_step_detection
     assert "step detection" not in outcome.reason
     health = session.engine.source.health.snapshot()
     assert health.socket_overflows > 0 and health.dropped > 0
+
+
+def test_a_backlog_delivered_during_the_checks_does_not_fail_the_rate_check() -> None:
+    """Issue 15 item 2: the checks measured the rate on receive times, so frames held up by a
+    busy host and delivered at once failed "frame rate 134.9 Hz is not within 5 %"."""
+
+    def stall_in_checks(session: Session, event: SessionEvent) -> None:
+        confirm_when_ready(session, event)
+        if event.kind == "transition" and event.data["target"] == SessionState.CHECKING.value:
+            # the host is busy as the checks begin: frames pile up, then arrive at once
+            asyncio.get_running_loop().call_soon(time.sleep, 0.6)
+
+    settings = dataclasses.replace(SETTINGS, rate_tolerance=0.05, check_duration_s=1.5)
+    session = run(run_session(settings=settings, script=stall_in_checks, timeout_s=90.0))
+    journal = session.engine.machine.journal
+    checks = next(t for t in journal if t.source is SessionState.CHECKING)
+    assert checks.target is SessionState.READY, checks.reason

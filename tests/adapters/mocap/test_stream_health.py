@@ -214,10 +214,10 @@ def test_a_backlog_delivered_at_once_does_not_change_the_rate_or_count_drops() -
 
     got, relay, source = asyncio.run(relayed_stream({"seed": 1}, 700, 100.0, 1.0, during=stall))
     assert len(got) == 700 and len(relay.forwarded) == 700
-    health = source.health.snapshot()
-    assert (health.dropped, health.out_of_order, health.late) == (0, 0, 0)
     ((before, snapshot),) = after_burst
     assert snapshot.rate_hz == pytest.approx(100.0, rel=1e-3)
+    health = source.health.snapshot()
+    assert (health.dropped, health.out_of_order, health.late) == (0, 0, 0)
     burst = snapshot.since(before)
     # receive times now say whatever pace this host decoded the backlog at; the source's
     # clock still says 100 Hz

@@ -44,10 +44,10 @@ def test_connected_goes_false_when_the_last_frame_is_old_and_true_again_with_fra
         return seen
 
     before, streaming, quiet, again = asyncio.run(main())
-    assert before["open"] is True and before["connected"] is False
+    assert before["connected"] is False and before["open"] is True
     assert streaming["connected"] is True
+    assert quiet["connected"] is False and quiet["open"] is True
     assert datetime.fromisoformat(str(streaming["last_frame_at"])).tzinfo is not None
-    assert quiet["open"] is True and quiet["connected"] is False
     health = quiet["health"]
     assert isinstance(health, dict) and health["silent_s"] >= 0.5
     assert again["connected"] is True  # a restarted sender (numbers from 1 again)
