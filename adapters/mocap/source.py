@@ -378,14 +378,20 @@ class StreamHealth:
             frame = self._held.pop(self._last_frame + 1)
             self._accept(frame.frame_number, frame.host_time_ns, None, frame.source_time)
             ready.append(frame)
-        if not self._held:
-            self._held_since_ns = None
+        if ready:  # what is still held waits from its own arrival
+            held = self._held.values()
+            self._held_since_ns = min((f.host_time_ns for f in held), default=None)
         return ready
 
     @property
     def holding(self) -> bool:
         """Frames are held back waiting for a missing earlier one."""
         return bool(self._held)
+
+    @property
+    def held_since_ns(self) -> int | None:
+        """Receive time of the oldest frame held back (None: none is)."""
+        return self._held_since_ns
 
     def hold_expired(self, now_ns: int) -> bool:
         since = self._held_since_ns
@@ -493,9 +499,20 @@ class FrameQueue:
         return self._queue.empty()
 
     def _release(self) -> None:
-        """The hold ran out: the missing frames count as dropped, the held ones go on."""
+        """The hold ran out: the missing frames count as dropped, the held ones go on (a hold
+        that began after the timer was set waits its own time)."""
         self._release_timer = None
-        for ready in self.health.release_held():
+        health = self.health
+        if not health.holding:
+            return
+        now = time.monotonic_ns()
+        if not health.hold_expired(now):
+            wait_ns = health.reorder_hold_ns - (now - (health.held_since_ns or now))
+            self._release_timer = asyncio.get_running_loop().call_later(
+                wait_ns * 1e-9, self._release
+            )
+            return
+        for ready in health.release_held():
             self._put(ready)
 
     def _put(self, item: Frame | None) -> None:
