@@ -498,6 +498,10 @@ class FrameQueue:
     def empty(self) -> bool:
         return self._queue.empty()
 
+    def qsize(self) -> int:
+        """Frames waiting for the consumer."""
+        return self._queue.qsize()
+
     def _release(self) -> None:
         """The hold ran out: the missing frames count as dropped, the held ones go on (a hold
         that began after the timer was set waits its own time)."""
