@@ -137,12 +137,6 @@ class _Abort(Exception):
     """Raised inside the plan to end the session in ABORTED with this reason."""
 
 
-def session_rate_hz(rate_hz: float, clock: str, time_scale: float) -> float:
-    """A stream rate in frames per session second: a rate measured on the source's own clock
-    already is; one from receive times runs ``time_scale`` times faster."""
-    return rate_hz if clock == "source" else rate_hz / time_scale
-
-
 @dataclass
 class _StageRecording:
     """The frames and steps of the stage being recorded (one attempt)."""
@@ -333,7 +327,7 @@ class SessionEngine:
         engine itself has seen no frame."""
         snap = self.source.health.snapshot()
         data = snap.as_dict()
-        data["rate_hz"] = session_rate_hz(snap.rate_hz, snap.rate_clock, self.settings.time_scale)
+        data["rate_hz"] = snap.session_rate_hz(self.settings.time_scale)
         data["nominal_rate_hz"] = self.nominal_rate_hz
         data["silent_s"] = (
             None if self._last_frame_wall is None else time.monotonic() - self._last_frame_wall
@@ -519,7 +513,7 @@ class SessionEngine:
         """Rate and drops over the check, from the source's frame numbers and clock (a
         backlog delivered at once moves neither)."""
         failures: list[str] = []
-        measured = session_rate_hz(window.rate_hz, window.rate_clock, self.settings.time_scale)
+        measured = window.session_rate_hz(self.settings.time_scale)
         source_rate = measured if window.rate_clock == "source" and measured > 0 else None
         nominal = self.settings.nominal_rate_hz or self.source.rate_hz or source_rate
         if not nominal:

@@ -91,6 +91,9 @@ class HealthSnapshot:
     def host_lost(self) -> int:
         return self.queue_overflows + self.socket_overflows
 
+    def session_rate_hz(self, time_scale: float = 1.0) -> float:
+        return session_rate_hz(self.rate_hz, self.rate_clock, time_scale)
+
     @property
     def drop_fraction(self) -> float:
         """Frames the consumer did not get, of those the source numbered."""
@@ -159,6 +162,9 @@ class HealthWindow:
     def expected(self) -> int:
         return self.frames + self.dropped
 
+    def session_rate_hz(self, time_scale: float = 1.0) -> float:
+        return session_rate_hz(self.rate_hz, self.rate_clock, time_scale)
+
     @property
     def drop_fraction(self) -> float:
         """Frames the consumer did not get, of those the source numbered."""
@@ -186,6 +192,12 @@ class HealthWindow:
             f"stream dropping frames: {share} (lost before they reached this host, or skipped "
             "by the server for a client that reads too slowly)"
         )
+
+
+def session_rate_hz(rate_hz: float, clock: str, time_scale: float) -> float:
+    """A stream rate in frames per session second: one measured on the source's own clock
+    already is; one from receive times runs ``time_scale`` times faster (an emulator at K)."""
+    return rate_hz if clock == "source" else rate_hz / time_scale
 
 
 def _rate(numbers: int, start: float | None, stop: float | None) -> float:

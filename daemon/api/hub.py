@@ -256,8 +256,7 @@ class SourceHub:
         if source is not None:
             snap = source.health.snapshot()
             health = snap.as_dict()
-            if snap.rate_clock != "source":  # receive times run time_scale faster
-                health["rate_hz"] = snap.rate_hz / time_scale
+            health["rate_hz"] = snap.session_rate_hz(time_scale)
             health["nominal_rate_hz"] = source.rate_hz
             health["silent_s"] = self.silent_s()
         return {
