@@ -216,8 +216,6 @@ RESTART_JUMP = 100
 #: ... as does any number not above the newest after this long without frames (wall ns)
 RESTART_SILENCE_NS = 500_000_000
 _RECENT_NUMBERS = 256  # frame numbers remembered to tell a duplicate from a late frame
-#: a segment callback: ``(first frame number, last number of the previous segment)``
-SegmentListener = Callable[[int, int | None], None]
 
 
 class StreamHealth:
@@ -261,7 +259,6 @@ class StreamHealth:
         self._held_since_ns: int | None = None
         self._clock: deque[tuple[int, float | None, int]] = deque()  # number, source s, host ns
         self._latency_s: float | None = None
-        self._segment_listeners: list[SegmentListener] = []
 
     # -- segments -----------------------------------------------------------------------------
 
@@ -269,9 +266,6 @@ class StreamHealth:
         """The connection was made again: a number that does not continue the old numbering
         starts a new segment instead of counting as late, duplicate or a gap."""
         self._restart_expected = True
-
-    def add_segment_listener(self, listener: SegmentListener) -> None:
-        self._segment_listeners.append(listener)
 
     def _restarts_at(self, frame_number: int, host_time_ns: int) -> bool:
         last = self._last_frame
@@ -298,8 +292,6 @@ class StreamHealth:
                 frame_number,
                 previous,
             )
-        for listener in list(self._segment_listeners):
-            listener(frame_number, previous)
 
     # -- frames -------------------------------------------------------------------------------
 
