@@ -37,6 +37,8 @@ logger = logging.getLogger(__name__)
 
 FRAMES_FILE = "frames.mcf"
 PCAPNG_FILE = "stream.pcapng"
+#: the frames-file mark before the first frame of a new numbering (the server restarted)
+SEGMENT_MARK = "stream segment"
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,9 @@ class SessionRecorder:
         self.failure: str | None = None
         #: called once, with :attr:`failure`, when a write fails
         self.on_failure: Callable[[str], None] | None = None
+        self._last_frame_number: int | None = None
+        #: numberings the frames file holds after the first (a restart of the server)
+        self.segments = 0
         # every source has the tap; only UDP sources call it (the pcapng opens on the first)
         source.datagram_tap = self.on_datagram
 
@@ -150,6 +155,17 @@ class SessionRecorder:
             writer = self._frames or self._open_frames()
             if writer is None:
                 return  # no skeleton yet: nothing a frame could be read back against
+            last = self._last_frame_number
+            if last is not None and frame.frame_number <= last:
+                # a restarted server numbers anew: readers must not join the two numberings
+                self.segments += 1
+                writer.mark(
+                    SEGMENT_MARK,
+                    segment=self.segments,
+                    first_frame=frame.frame_number,
+                    previous_frame=last,
+                )
+            self._last_frame_number = frame.frame_number
             writer.write(frame)
         except (FrameFileError, OSError) as exc:
             self._failed(FRAMES_FILE, exc)

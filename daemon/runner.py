@@ -525,7 +525,7 @@ class SessionRunner:
         summaries: list[RecordingSummary],
         source: MocapSource,
     ) -> None:
-        health = source.health.snapshot().__dict__
+        health = source.health.snapshot().as_dict()
         for summary in summaries:
 
             def finish(db: Database, summary: RecordingSummary = summary) -> None:
