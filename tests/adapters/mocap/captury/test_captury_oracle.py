@@ -83,8 +83,13 @@ def test_remotecaptury_receives_our_actor_and_poses() -> None:
         client.stop_streaming()
         packed = list(poses)
     finally:
-        client.disconnect()
+        # remotecaptury's disconnect joins its receiving thread while holding the GIL; a pose
+        # callback still pending in that thread waits for the GIL: a deadlock (seen under
+        # load). So the server goes first, and this thread sleeps (GIL released) until the
+        # receiving thread has delivered what was in flight.
         server.stop()
+        time.sleep(0.5)
+        client.disconnect()
 
     assert [(a["id"], a["name"], a["numJoints"]) for a in actors] == [(1000, "walker", 29)]
     assert len(plain) >= 50
