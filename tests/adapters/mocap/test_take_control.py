@@ -274,9 +274,13 @@ def test_remotecaptury_sets_the_shot_and_records_on_our_emulator():
         time.sleep(0.1)
         client.stop_streaming()
     finally:
-        client.disconnect()
+        # remotecaptury's disconnect joins its receiving thread holding the GIL, so our server
+        # (a Python thread) could not answer that thread meanwhile: a deadlock seen under
+        # load. The server goes first; the client's thread then sees its connection closed.
         state["loop"].call_soon_threadsafe(stop_holder["stop"].set)
         thread.join(10)
+        time.sleep(0.2)
+        client.disconnect()
     # start_recording() waits 100 ms for capturyStartRecordingAck2 holding the GIL, so an
     # emulator in this process cannot answer in time: its return value is not checked here
     # (our client checks the ack's timestamp above); what reached the server is
