@@ -79,10 +79,11 @@ class SafetyLimits:
     heartbeat_failures: int = 2
     #: refuse a device without its own comm-loss watchdog (a crash would leave it running)
     require_device_watchdog: bool = True
-    #: a heartbeat gap longer than this while the belt runs means this process stalled and the
-    #: device's watchdog may have stopped the belt: the belt is held. None = two default
-    #: heartbeat periods (two thirds of the device watchdog, at most 1 s), however often
-    #: ``heartbeat_s`` beats
+    #: a heartbeat gap longer than this while the belt runs means this process stalled long
+    #: enough for the device's watchdog to stop the belt: the belt is held. None = the device
+    #: watchdog itself (two heartbeat periods for a device without one): a shorter stall left
+    #: the belt running as commanded, and aborting then would stop it under the subject for
+    #: nothing (measured: 0.7 s stalls beside two busy loops on a 2-core station)
     max_heartbeat_gap_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -239,7 +240,7 @@ class SafeTreadmill:
         """The longest heartbeat gap that still counts as "this process kept up"."""
         if self.limits.max_heartbeat_gap_s is not None:
             return self.limits.max_heartbeat_gap_s
-        return 2.0 * self._default_heartbeat_s()
+        return self.driver.watchdog_s or 2.0 * self._default_heartbeat_s()
 
     def heartbeat_gap_s(self) -> float:
         """Seconds since the device last heard a heartbeat from us (0 before connect)."""

@@ -222,14 +222,14 @@ def test_a_stalled_process_holds_the_belt_and_refuses_to_move_it_again() -> None
 
 def test_a_stall_shorter_than_the_gap_limit_changes_nothing() -> None:
     async def scenario() -> None:
-        sim = SimTreadmill(accel_mps2=20.0, watchdog_s=1.5)  # gap limit: 1 s
+        sim = SimTreadmill(accel_mps2=20.0, watchdog_s=1.5)  # gap limit: the watchdog
         async with SafeTreadmill(sim, FAST) as belt:
             await belt.start()
             await belt.set_speed(2.0)
-            time.sleep(0.3)
+            time.sleep(0.9)  # longer than two heartbeat periods, shorter than the watchdog
             await belt.set_speed(3.0)
-            assert belt.latched is None
-            assert belt.max_heartbeat_gap_s == pytest.approx(1.0)
+            assert belt.latched is None and not sim.belt.watchdog_tripped
+            assert belt.max_heartbeat_gap_s == pytest.approx(1.5)
 
     asyncio.run(scenario())
 
