@@ -319,10 +319,10 @@ class SafeTreadmill:
 
     def _check_heartbeat_gap(self) -> None:
         """Latch when the device may have gone without a heartbeat long enough to trip."""
-        gap = self.heartbeat_gap_s()
         if self._latched is not None or self._heartbeat_task is None:
             return
         # a stopped belt cannot be stopped under anyone: only a belt we drive is at stake
+        gap = self.heartbeat_gap_s()
         if not self._expect_running or gap <= self.max_heartbeat_gap_s:
             return
         watchdog = self.driver.watchdog_s
