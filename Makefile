@@ -15,10 +15,10 @@ export UV_PROJECT_ENVIRONMENT := $(VENV)
 # tree of symlinks named as they are imported (mocapbench/<folder>).
 TYPECHECK_ROOT := $(VENV)/typecheck
 PACKAGES := motion scoring adapters protocol daemon config
-EXTRAS ?= test modbus serial canopen postgres
+EXTRAS ?= test modbus serial canopen postgres dask
 LOCK_MISMATCH := uv.lock does not match pyproject.toml: run 'make lock' and commit uv.lock with the change
 
-.PHONY: install demo test lockcheck lock lock-upgrade lint typecheck pytest bench clean
+.PHONY: install demo test lockcheck lock lock-upgrade lint typecheck pytest bench soak clean
 
 install: $(STAMP)
 
@@ -30,6 +30,7 @@ $(UV): tools/uv-requirements.txt
 
 $(STAMP): pyproject.toml uv.lock $(UV)
 	@command -v tshark >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq tshark >/dev/null; } || echo "tshark missing: the capture tests that read files with it are skipped"
+	@command -v nft >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nftables >/dev/null; } || echo "nftables missing: the doctor's firewall tests in network namespaces are skipped"
 	@docker compose version >/dev/null 2>&1 || command -v docker-compose >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null; } || echo "docker-compose missing: the test that validates docker-compose.yml with it is skipped"
 	@command -v chromium >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || echo "chromium missing: the web page's browser tests are skipped (they fail under CI)"
 	@$(UV) lock --check --quiet --python $(PYTHON) || { echo "$(LOCK_MISMATCH)" >&2; exit 1; }
@@ -68,6 +69,13 @@ test: lockcheck lint typecheck pytest
 
 bench: $(STAMP)
 	$(PY) -m benchmarks $(BENCH_ARGS)
+
+# Sessions back to back through serve (one per source) for SOAK_MINUTES, with RSS, descriptors
+# and threads sampled and plotted, the codecs' fuzz beside them (docs/reliability.md "The soak").
+SOAK_MINUTES ?= 120
+SOAK_OUT ?= soak-out
+soak: $(STAMP)
+	SOAK_MINUTES=$(SOAK_MINUTES) $(PY) tests/soak.py --out $(SOAK_OUT) $(SOAK_ARGS)
 
 clean:
 	rm -rf $(VENV) $(TOOLS) .mypy_cache .pytest_cache .ruff_cache build *.egg-info

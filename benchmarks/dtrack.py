@@ -67,6 +67,11 @@ def mutate(seed: bytes, rng: random.Random) -> bytes:
 
 
 def fuzz(cases: int) -> None:
+    # the client's receive path runs on an event loop (its reorder window sets timers there)
+    asyncio.run(_fuzz(cases))
+
+
+async def _fuzz(cases: int) -> None:
     seeds = [PUBLISHED_EXAMPLE] + [
         encode(dtrack_message(f, BODY, k, 1.7e9 + k)) for k, f in enumerate(moving_frames(3, 60))
     ]

@@ -73,7 +73,7 @@ def _ours(driver: Treadmill) -> Callable[[float], Awaitable[None]]:
 
 
 async def bench_modbus(rounds: int, rtu: bool) -> tuple[list[float], list[float]]:
-    from mocapbench.adapters.treadmill.modbus_driver import ModbusTreadmill
+    from mocapbench.adapters.treadmill.modbus import ModbusTreadmill
     from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
     from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
 
@@ -138,7 +138,7 @@ async def bench_trackmaster(rounds: int) -> tuple[list[float], list[float]]:
 async def bench_canopen(rounds: int) -> tuple[list[float], list[float]]:
     import canopen
 
-    from mocapbench.adapters.treadmill.canopen_drive import VL_TARGET, CanopenTreadmill
+    from mocapbench.adapters.treadmill.canopen import VL_TARGET, CanopenTreadmill
     from mocapbench.adapters.treadmill.canopen_emulator import Cia402DriveEmulator
 
     channel = f"bench-{uuid.uuid4().hex[:6]}"

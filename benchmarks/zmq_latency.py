@@ -26,7 +26,7 @@ import numpy as np
 import zmq
 
 from benchmarks import best_of
-from mocapbench.daemon.bus import FramePublisher
+from mocapbench.adapters.mocap.zmq import FramePublisher
 from mocapbench.motion import Frame, Skeleton
 
 SOURCES = ("s0", "s1", "s2", "s3")

@@ -6,9 +6,7 @@ would name a python-can interface; nothing here knows a vendor.
 
 from __future__ import annotations
 
-import importlib
 import logging
-from typing import Any
 
 from mocapbench.adapters.mocap.source import MocapSource, open_source
 from mocapbench.adapters.treadmill.registry import load_profile, open_treadmill
@@ -28,11 +26,6 @@ DEFAULT_TREADMILL_PROFILE = {
 
 def open_mocap_source(spec: SourceSettings) -> MocapSource:
     """The configured source, not yet connected (``async with`` connects it)."""
-    if spec.name.startswith("zmq://"):
-        # the bus is the daemon's own transport: imported only when a lab uses it
-        bus: Any = importlib.import_module("mocapbench.daemon.bus")
-        source: MocapSource = bus.source_from_url(spec.name, **spec.options)
-        return source
     return open_source(spec.name, **spec.options)
 
 

@@ -34,7 +34,7 @@ from .session_scores import (
     RecordedStage,
     recorded_stages,
     score_recorded,
-    session_score_rows,
+    store_session_scores,
     usable_stages,
 )
 from .storage import Database
@@ -457,8 +457,7 @@ def import_exports(
             health={},
         )
         recording_ids.append(row)
-    score_rows = session_score_rows(pooled, per_stage, scored, ids)
-    set_id = db.add_scores(session_id, score_rows, origin=POST_PROCESSED)
+    set_id = store_session_scores(db, session_id, (pooled, per_stage), scored, ids, POST_PROCESSED)
     logger.info("session %d: %d export(s) imported, score set %d", session_id, len(matches), set_id)
     return ImportResult(session_id, matches, recording_ids, set_id, pooled, per_stage, record)
 

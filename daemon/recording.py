@@ -3,8 +3,11 @@
 The frames file (``frames.mcf``) holds the decoded canonical frames from the start of the checks
 to the end, with a mark where each stage's recording starts and ends; it is what ``rescore``
 and ``salvage`` read. A UDP source's datagrams also go, byte for byte, to ``stream.pcapng``
-(the evidence, replayable through the real client stack). Both are appended and flushed per
-record, so a ``kill -9`` of the session process leaves them readable.
+(the evidence, replayable through the real client stack). Both are appended record by record
+and flushed to the operating system in blocks, at most :data:`FLUSH_INTERVAL_S` after a
+record was written (marks at once), so a ``kill -9`` of the session process leaves them
+readable and loses at most the records of the last flush interval (plus any time the event
+loop was held up past it).
 
 A write that fails (the volume is full, the disk went away) stops the recording at once: the
 recorder writes nothing more, keeps what is on disk readable, and tells ``on_failure`` one
@@ -14,6 +17,7 @@ being kept must not go on with a person walking for nothing.
 
 from __future__ import annotations
 
+import asyncio
 import errno
 import hashlib
 import logging
@@ -30,7 +34,7 @@ from mocapbench.adapters.capture.framefile import (
 )
 from mocapbench.adapters.capture.packets import Address
 from mocapbench.adapters.capture.pcap import PcapngWriter
-from mocapbench.adapters.mocap.source import MocapSource
+from mocapbench.adapters.mocap.source import FrameStream
 from mocapbench.motion import Frame, MocapbenchError
 
 logger = logging.getLogger(__name__)
@@ -39,6 +43,9 @@ FRAMES_FILE = "frames.mcf"
 PCAPNG_FILE = "stream.pcapng"
 #: the frames-file mark before the first frame of a new numbering (the server restarted)
 SEGMENT_MARK = "stream segment"
+#: what was written is flushed to the operating system within this many seconds: the most a
+#: ``kill -9`` of the session process can lose (one write per block instead of per frame)
+FLUSH_INTERVAL_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -101,7 +108,7 @@ def file_sha256(path: Path) -> str:
 class SessionRecorder:
     """Hangs off the session engine's frame listener and the source's datagram tap."""
 
-    def __init__(self, folder: Path, source: MocapSource, meta: Mapping[str, Any]) -> None:
+    def __init__(self, folder: Path, source: FrameStream, meta: Mapping[str, Any]) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.source = source
@@ -119,16 +126,13 @@ class SessionRecorder:
         self._last_frame_number: int | None = None
         #: numberings the frames file holds after the first (a restart of the server)
         self.segments = 0
+        self._flush_timer: asyncio.TimerHandle | None = None
         # every source has the tap; only UDP sources call it (the pcapng opens on the first)
         source.datagram_tap = self.on_datagram
 
     @property
     def frames_path(self) -> Path:
         return self.folder / FRAMES_FILE
-
-    @property
-    def pcapng_path(self) -> Path | None:
-        return self.folder / PCAPNG_FILE if self._pcap is not None else None
 
     @property
     def frames(self) -> int:
@@ -142,11 +146,11 @@ class SessionRecorder:
                 self._pcap_stream = (self.folder / PCAPNG_FILE).open("wb")
                 self._pcap = PcapngWriter(self._pcap_stream)
             self._pcap.write_udp(payload, source, local, time_ns)
-            self._pcap_stream.flush()
         except OSError as exc:
             self._failed(PCAPNG_FILE, exc)
             return
         self.datagrams += 1
+        self._flush_soon()
 
     def on_frame(self, frame: Frame, stage: str | None) -> None:
         if self.failure is not None:
@@ -169,6 +173,36 @@ class SessionRecorder:
             writer.write(frame)
         except (FrameFileError, OSError) as exc:
             self._failed(FRAMES_FILE, exc)
+            return
+        self._flush_soon()
+
+    def _flush_soon(self) -> None:
+        """Flush within :data:`FLUSH_INTERVAL_S` (at once where no event loop runs)."""
+        if self._flush_timer is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            self.flush()
+            return
+        self._flush_timer = loop.call_later(FLUSH_INTERVAL_S, self.flush)
+
+    def flush(self) -> None:
+        """What was written, to the operating system now."""
+        self._flush_timer = None
+        if self.failure is not None:
+            return
+        try:
+            if self._frames is not None:
+                self._frames.flush()
+        except (FrameFileError, OSError) as exc:
+            self._failed(FRAMES_FILE, exc)
+            return
+        try:
+            if self._pcap_stream is not None:
+                self._pcap_stream.flush()
+        except OSError as exc:
+            self._failed(PCAPNG_FILE, exc)
 
     def mark(self, label: str, **info: Any) -> None:
         """A stage boundary; kept until the frames file exists (it needs the skeleton)."""
@@ -193,7 +227,9 @@ class SessionRecorder:
         if skeleton is None:
             return None
         meta = {**self.meta, "rate_hz": getattr(self.source, "rate_hz", None)}
-        self._frames = FrameFileWriter(self.frames_path, skeleton, meta=meta)
+        self._frames = FrameFileWriter(
+            self.frames_path, skeleton, meta=meta, flush_every_s=FLUSH_INTERVAL_S
+        )
         for label, info in self._pending_marks:
             self._frames.mark(label, **info)
         self._pending_marks.clear()
@@ -204,6 +240,9 @@ class SessionRecorder:
 
         Never raises for a failing volume: what was written stays readable."""
         self.source.datagram_tap = None
+        if self._flush_timer is not None:
+            self._flush_timer.cancel()
+            self._flush_timer = None
         summaries = []
         if self._frames is not None:
             try:

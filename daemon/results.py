@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import glob
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,12 +51,12 @@ def load_takes(
     return takes
 
 
-def _clean(value: Any) -> Any:
+def json_ready(value: Any) -> Any:
     """JSON-ready: numpy scalars to Python, non-finite floats to None (JSON has no NaN)."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
+        return {str(k): json_ready(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
+        return [json_ready(v) for v in value]
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not np.isfinite(value):
@@ -95,7 +95,20 @@ def score_document(
         document["selectivity"] = comparison.selectivity
         document["selectivity_paper"] = comparison.selectivity_paper
         document["superiority"] = comparison.superiority
-    return dict(_clean(document))
+    return dict(json_ready(document))
+
+
+def score_set_document(score: SystemScore) -> dict[str, Any]:
+    """What a score set stores beside its rows: the ``--json`` document of its pooled score,
+    and each side's resampled values at ``systems.<name>.replicates.<side>.<measure>`` (what a
+    comparison needs), so reports and comparisons render from the store alone."""
+    document = score_document({score.system: score})
+    replicates = {
+        side: {measure: list(values) for measure, values in by_measure.items()}
+        for side, by_measure in score.side_replicates().items()
+    }
+    document["systems"][score.system]["replicates"] = json_ready(replicates)
+    return document
 
 
 #: score-set origins that come from the live stream (its recording), newest wins
@@ -152,3 +165,29 @@ def side_by_side(score_sets: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+#: the measures whose stored pooled values a report checks against its own scoring
+CHECKED_MEASURES = ("pca_efficiency", "entropy_bits", "sparc", "ldlj")
+
+
+def stored_agreement(score_set: Mapping[str, Any] | None, score: SystemScore) -> str:
+    """One sentence: whether ``score`` (the recording scored again, as reports and comparisons
+    do) reproduces the pooled rows of the stored ``score_set``, and where it does not."""
+    if score_set is None:
+        return "no stored score set to check against"
+    measures = score.side_measures()
+    differ = []
+    for row in score_set.get("scores") or []:
+        measure, side = row.get("measure"), row.get("side")
+        if row.get("stage_id") is not None or measure not in CHECKED_MEASURES:
+            continue
+        stored, now = row.get("value"), measures.get(str(side), {}).get(str(measure))
+        if stored is None or now is None or not np.isfinite(now):
+            continue
+        if not np.isclose(stored, now, rtol=1e-9, atol=1e-12):
+            differ.append(f"{measure} {side}: stored {stored:.6g}, now {now:.6g}")
+    what = f"stored score set {score_set.get('id')} ({score_set.get('origin')})"
+    if differ:
+        return f"differs from {what}: " + "; ".join(differ)
+    return f"reproduces {what}"

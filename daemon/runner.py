@@ -25,36 +25,40 @@ from pathlib import Path
 from typing import Any
 
 from mocapbench.adapters.capture.framefile import read_frame_file
-from mocapbench.adapters.mocap.source import MocapSource, TakeControl
+from mocapbench.adapters.mocap.source import FrameStream, TakeControl
 from mocapbench.adapters.treadmill.safety import SafeTreadmill
 from mocapbench.motion import SOFTWARE_VERSION, MocapbenchError
 from mocapbench.protocol.definition import MeasuringProtocol, load_protocol
 from mocapbench.protocol.engine import (
-    EngineSettings,
+    EventKind,
     SessionEngine,
     SessionEvent,
     SessionOutcome,
     StageResult,
 )
+from mocapbench.protocol.engine_settings import EngineSettings
 from mocapbench.protocol.states import SessionState, Transition
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore
 
+from .collector import long_lived_heap_frozen
 from .hardware import open_mocap_source, open_safe_treadmill
 from .recording import RecordingSummary, SessionRecorder, check_free_space
 from .session_scores import (
     STAGE_END,
     STAGE_START,
     STAGE_STEPS,
+    STREAM_GAP,
     RecordedStage,
     recorded_stages,
     score_recorded,
-    session_score_rows,
+    store_session_scores,
     usable_stages,
 )
 from .settings import Settings, SystemSettings
 from .storage import Database, MocapSystemInfo, StepRow
 from .storage.writer import DatabaseWriter, WriterStatus
+from .timing import BELT_START, TIMING_KEY, recording_file_timing
 
 logger = logging.getLogger(__name__)
 
@@ -75,7 +79,7 @@ def take_name(session_id: int, stage: str, attempt: int = 1) -> str:
     return name if attempt <= 1 else f"{name}_{attempt}"
 
 
-def take_prompt(source: MocapSource, enabled: bool = True) -> str:
+def take_prompt(source: FrameStream, enabled: bool = True) -> str:
     """What the operator is told about the vendor's own recording of each stage."""
     control = source.take_control
     if not enabled:
@@ -115,6 +119,8 @@ class SessionReport:
     take_errors: list[str] = field(default_factory=list)
     #: set when the database had not taken every row when the session ended
     storage_error: str | None = None
+    #: Table 1 (measured) of the frames recording, as stored (docs/timing.md)
+    timing: dict[str, Any] | None = None
 
 
 def system_info(system: SystemSettings) -> MocapSystemInfo:
@@ -139,6 +145,10 @@ def engine_settings(settings: Settings, nominal_rate_hz: float | None) -> Engine
         max_step_gap_s=s.max_step_gap_s,
         quality_every_steps=s.quality_every_steps,
         time_scale=s.time_scale,
+        coordinate_override=s.coordinate_override,
+        stream_gap=s.stream_gap,
+        stream_gap_limit_s=s.stream_gap_limit_s,
+        max_stage_repeats=s.max_stage_repeats,
     )
 
 
@@ -156,7 +166,7 @@ class SessionRunner:
         request: SessionRequest,
         database: Database,
         *,
-        source: MocapSource | None = None,
+        source: FrameStream | None = None,
         treadmill: SafeTreadmill | None = None,
         params: ScoringParameters | None = None,
     ) -> None:
@@ -180,6 +190,7 @@ class SessionRunner:
         self._take_commands: list[concurrent.futures.Future[None]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._writer: DatabaseWriter | None = None
+        self._ended_state: SessionState | None = None
         self.vendor_takes: list[str] = []
         self.take_errors: list[str] = []
         self.take_prompt = ""
@@ -225,6 +236,8 @@ class SessionRunner:
             "source": self.settings.source.name,
             "software_version": SOFTWARE_VERSION,
             "created": datetime.now(UTC).isoformat(),
+            # emulated stations run k times faster: the timing table needs it (docs/timing.md)
+            "time_scale": self.settings.session.time_scale,
         }
 
     # -- the run ---------------------------------------------------------------------------
@@ -249,6 +262,7 @@ class SessionRunner:
         )
         outcome: SessionOutcome | None = None
         failure: str | None = None
+        timing: dict[str, Any] | None = None
         self._loop = asyncio.get_running_loop()
         self._take_lock = asyncio.Lock()
         enabled = self.settings.session.vendor_takes
@@ -274,7 +288,8 @@ class SessionRunner:
                 if on_engine is not None:
                     on_engine(engine)
                 try:
-                    outcome = await engine.run()
+                    with long_lived_heap_frozen():
+                        outcome = await engine.run()
                 finally:
                     await self._finish_take_commands()  # while the source is still open
         except MocapbenchError as exc:  # the hardware could not be opened or closed cleanly
@@ -282,16 +297,14 @@ class SessionRunner:
             logger.error("session %d: %s", session_id, exc)
         finally:
             summaries = recorder.close()
-            self._store_recordings(session_id, frames_row, summaries, source)
+            timing = await self._measure_timing(session_id, summaries)
+            self._store_recordings(session_id, frames_row, summaries, source, timing)
         if outcome is None:
             reason = failure or "hardware failure"
             at = datetime.now(UTC)
 
             def hardware_failed(db: Database) -> None:
-                db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
-                db.add_journal(
-                    session_id, at=at, source="idle", target="aborted", reason=reason, stage=None
-                )
+                db.abort_session(session_id, source=SessionState.IDLE.value, reason=reason, at=at)
 
             writer.submit("journal the abort", hardware_failed)
             report = SessionReport(
@@ -302,6 +315,7 @@ class SessionRunner:
                 recordings=summaries,
                 vendor_takes=list(self.vendor_takes),
                 take_errors=list(self.take_errors),
+                timing=timing,
             )
             await self._finish_writes(report)
             return report
@@ -314,32 +328,46 @@ class SessionRunner:
             recordings=summaries,
             vendor_takes=list(self.vendor_takes),
             take_errors=list(self.take_errors),
+            timing=timing,
         )
         if outcome.state is SessionState.DONE:
             self._store_scores(session_id, outcome, report)
         await self._finish_writes(report)
         return report
 
+    async def _measure_timing(
+        self, session_id: int, summaries: list[RecordingSummary]
+    ) -> dict[str, Any] | None:
+        """Table 1's timing, from the closed frames file, off the event loop; a table that
+        cannot be made is said and left out, never the end of the session's bookkeeping."""
+        frames = [s for s in summaries if s.format == "mcf"]
+        if not frames:
+            return None
+        try:
+            return await asyncio.to_thread(recording_file_timing, frames[0].path)
+        except Exception:  # a bug here must not cost the recording its rows and results
+            logger.exception("session %d: Table 1 timing not measured", session_id)
+            return None
+
     def _refuse_without_space(self, session_id: int, folder: Path) -> None:
         """No session on a volume that cannot hold its recording (the row says why)."""
         try:
             check_free_space(folder, self.settings.session.min_free_mb)
         except MocapbenchError as exc:
-            self.db.set_session_state(session_id, SessionState.ABORTED.value, ended=True)
-            self.db.add_journal(
-                session_id,
-                at=datetime.now(UTC),
-                source="idle",
-                target="aborted",
-                reason=str(exc),
-                stage=None,
-            )
+            self.db.abort_session(session_id, source=SessionState.IDLE.value, reason=str(exc))
             raise
 
     async def _finish_writes(self, report: SessionReport) -> None:
-        """Wait for the database to take every row; say what to do when it does not."""
+        """Mark the session ended, last, then wait for the database to take every row; say
+        what to do when it does not."""
         writer = self._writer
         assert writer is not None
+        ended, session_id = self._ended_state, report.session_id
+        if ended is not None:
+            writer.submit(
+                f"mark the session {ended.value}",
+                lambda db: db.set_session_state(session_id, ended.value, ended=True),
+            )
         if await asyncio.to_thread(writer.close, END_WRITE_WAIT_S):
             return
         status = writer.status
@@ -370,10 +398,13 @@ class SessionRunner:
         # the recording first: its stage marks must never depend on the database
         self._track_stage(transition)
 
+        ending = transition.target in ENDED
+        if ending:  # the row reads ended once its recordings, steps and scores are written
+            self._ended_state = transition.target
+
         def journal(db: Database) -> None:
-            db.set_session_state(
-                session_id, transition.target.value, ended=transition.target in ENDED
-            )
+            if not ending:
+                db.set_session_state(session_id, transition.target.value)
             db.add_journal(
                 session_id,
                 at=transition.at,
@@ -387,15 +418,36 @@ class SessionRunner:
 
     def _on_event(self, event: SessionEvent) -> None:
         """A stage's scored steps go into the recording, before its end mark: the one
-        definition that live scoring, rescore, salvage and reports all read."""
-        if event.kind != "stage" or self._recorder is None:
+        definition that live scoring, rescore, salvage and reports all read. A lost stream
+        is marked where it came back (``stream_gap``); what the engine notes outside its
+        transitions (a gap while paused, a source that reconnected) is journaled."""
+        if self._recorder is None:
             return
         data = event.data
+        if event.kind is EventKind.STREAM_GAP:
+            self._recorder.mark(STREAM_GAP, **data)
+            return
+        if event.kind is EventKind.NOTE:
+            self._journal_note(str(data.get("text", "")), str(data.get("state", "")))
+            return
+        if event.kind is not EventKind.STAGE:
+            return
         self._recorder.mark(
             STAGE_STEPS,
             index=data["stage"],
             attempt=data["attempt"],
             steps=data["scored_steps"],
+        )
+
+    def _journal_note(self, text: str, state: str) -> None:
+        """A journal row that is no transition (source and target the state it came in)."""
+        assert self.session_id is not None
+        session_id, at = self.session_id, datetime.now(UTC)
+        self._write(
+            "journal a note",
+            lambda db: db.add_journal(
+                session_id, at=at, source=state, target=state, reason=text, stage=None
+            ),
         )
 
     def _track_stage(self, transition: Transition) -> None:
@@ -420,6 +472,9 @@ class SessionRunner:
             return
         index = transition.stage
         spec = self.protocol.stages[index]
+        if transition.target is SessionState.RAMPING and transition.source is SessionState.READY:
+            # the belt starts for the first time: what came before is Table 1's static phase
+            recorder.mark(BELT_START, stage=index)
         if transition.target is SessionState.RAMPING:
             attempt = self._attempts[index] = self._attempts.get(index, 0) + 1
             key, session_id = (index, attempt), self.session_id
@@ -523,23 +578,26 @@ class SessionRunner:
         session_id: int,
         frames_row: int,
         summaries: list[RecordingSummary],
-        source: MocapSource,
+        source: FrameStream,
+        timing: dict[str, Any] | None = None,
     ) -> None:
         health = source.health.snapshot().as_dict()
         for summary in summaries:
 
             def finish(db: Database, summary: RecordingSummary = summary) -> None:
-                row = frames_row
+                row, kept = frames_row, health
                 if summary.format != "mcf":
                     row = db.add_recording(
                         session_id, path=str(summary.path), format=summary.format
                     )
+                elif timing is not None:  # Table 1 (measured) lives with the frames file
+                    kept = {**health, TIMING_KEY: timing}
                 db.finish_recording(
                     row,
                     sha256=summary.sha256,
                     bytes=summary.bytes,
                     frames=summary.frames,
-                    health=health,
+                    health=kept,
                 )
 
             self._write(f"finish recording {summary.path.name}", finish)
@@ -547,11 +605,9 @@ class SessionRunner:
     def _store_steps(self, session_id: int, outcome: SessionOutcome) -> None:
         for stage in outcome.stages:
             key = (stage.index, stage.attempt)
-            rows = [
-                StepRow(
-                    s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, stage.spec.speed_kmh
-                )
-                for s in stage.steps
+            rows = [  # the belt speed measured during each step, as in the stage_steps mark
+                StepRow(s.side, s.start_frame, s.stop_frame, s.start_s, s.stop_s, step["belt_kmh"])
+                for s, step in zip(stage.steps, stage.scored_steps(), strict=True)
             ]
 
             def store(
@@ -594,8 +650,9 @@ class SessionRunner:
         score = outcome.score
 
         def store(db: Database) -> None:
-            rows = session_score_rows(score, per_stage, stages, self._stage_ids)
-            db.add_scores(session_id, rows, origin="live")
+            store_session_scores(
+                db, session_id, (score, per_stage), stages, self._stage_ids, "live"
+            )
 
         self._write("store the scores", store)
         report.score = outcome.score

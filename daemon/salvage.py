@@ -22,11 +22,12 @@ from .session_scores import (
     RecordedStage,
     recorded_stages,
     score_recorded,
-    session_score_rows,
+    store_session_scores,
     usable_stages,
 )
 from .settings import SystemSettings
 from .storage import Database, StepRow
+from .timing import TIMING_KEY, recording_timing
 
 logger = logging.getLogger(__name__)
 
@@ -64,8 +65,10 @@ def rescore_session(
 ) -> tuple[int, SystemScore]:
     """Scores from the session's frames file with ``params``; a new score set (origin rescore)."""
     detail, stages, pooled, per_stage = score_session(db, session_id, params)
-    rows = session_score_rows(pooled, per_stage, stages, _stage_ids(detail))
-    return db.add_scores(session_id, rows, origin="rescore"), pooled
+    scored = (pooled, per_stage)
+    return store_session_scores(
+        db, session_id, scored, stages, _stage_ids(detail), "rescore"
+    ), pooled
 
 
 def latest_parameters(detail: dict[str, Any]) -> ScoringParameters:
@@ -200,16 +203,18 @@ def salvage_recording(
         not_scored = str(exc)
         logger.warning("session %d: not scored: %s", session_id, not_scored)
     else:
-        set_id = db.add_scores(
-            session_id, session_score_rows(pooled, per_stage, stages, ids), origin="salvage"
-        )
+        set_id = store_session_scores(db, session_id, (pooled, per_stage), stages, ids, "salvage")
     recording = _frames_recording(db.session_detail(session_id))
     db.finish_recording(
         int(recording["id"]),
         sha256=file_sha256(file),
         bytes=file.stat().st_size,
         frames=len(content.frames),
-        health={"salvaged": True, "truncated": content.truncated},
+        health={
+            "salvaged": True,
+            "truncated": content.truncated,
+            TIMING_KEY: recording_timing(content),
+        },
     )
     previous = str(detail.get("state", "unknown"))
     db.add_journal(
@@ -225,4 +230,49 @@ def salvage_recording(
     db.set_session_state(session_id, SALVAGED, ended=True)
     return SalvageResult(
         session_id, len(stages), len(content.frames), content.truncated, set_id, pooled, not_scored
+    )
+
+
+#: states a session only leaves through its own station process (idle ones may still start)
+_ENDED = {"idle", "done", "aborted", SALVAGED}
+
+
+def close_orphaned_sessions(db: Database, station: str) -> list[int]:
+    """Sessions of ``station`` left running by a station process that died (``kill -9``, a
+    crash, power): each gets the abort it never wrote, in words for the operator, naming the
+    frames file that ``salvage`` scores. Called when the station starts, before any session."""
+    closed = []
+    for summary in db.list_sessions():
+        if summary["station"] != station or summary["state"] in _ENDED:
+            continue
+        session_id = int(summary["id"])
+        detail = db.session_detail(session_id)
+        journal = detail["journal"]
+        last_seen = journal[-1]["at"] if journal else summary["started_at"]
+        frames = [r["path"] for r in detail["recordings"] if r["format"] == "mcf"]
+        db.abort_session(
+            session_id,
+            source=str(summary["state"]),
+            reason=_orphan_reason(str(summary["state"]), last_seen, frames),
+            stage=journal[-1]["stage"] if journal else None,
+        )
+        logger.warning(
+            "session %d was left %s by a station that ended", session_id, summary["state"]
+        )
+        closed.append(session_id)
+    return closed
+
+
+def _orphan_reason(state: str, last_seen: datetime | None, frames: list[str]) -> str:
+    when = f" after {last_seen:%Y-%m-%d %H:%M:%S} UTC" if last_seen is not None else ""
+    kept = (
+        f"the frames recorded until then are kept in {frames[0]}: "
+        f"`mocapbench salvage {frames[0]}` scores them"
+        if frames
+        else "nothing had been recorded yet"
+    )
+    return (
+        f"the station process ended while this session was {state} (killed or crashed{when}); "
+        "the belt was left to the drive's own comm-loss watchdog, which stops it: check it "
+        f"stands still; {kept}"
     )

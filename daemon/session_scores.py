@@ -22,13 +22,16 @@ from mocapbench.scoring.gait import SCORED_STEPS, GivenStep
 from mocapbench.scoring.params import ScoringParameters
 from mocapbench.scoring.pipeline import SystemScore, score_system
 
-from .storage import ScoreRow, rows_from_score
+from .results import score_set_document
+from .storage import Database, ScoreRow, rows_from_score
 
 logger = logging.getLogger(__name__)
 
 STAGE_START = "stage_start"
 STAGE_END = "stage_end"
 STAGE_STEPS = "stage_steps"
+#: where a lost mocap stream came back (or the session ended without it): engine's _gap_mark
+STREAM_GAP = "stream_gap"
 
 
 @dataclass(frozen=True)
@@ -111,11 +114,13 @@ def scored_steps_of_take(take: Take, steps: Sequence[dict[str, Any]]) -> list[Gi
 
 
 def usable_stages(stages: Sequence[RecordedStage], *, include_cut: bool) -> list[RecordedStage]:
-    """The completed attempt of each stage; with ``include_cut`` also a last cut attempt of a
+    """The completed attempt of each stage (an attempt abandoned for a pause or a lost
+    stream is never scored beside it); with ``include_cut`` also the last cut attempt of a
     stage that never completed (what a crash leaves)."""
     chosen: dict[int, RecordedStage] = {}
     for stage in stages:
-        if stage.completed or (include_cut and stage.index not in chosen):
+        earlier = chosen.get(stage.index)
+        if stage.completed or (include_cut and (earlier is None or not earlier.completed)):
             chosen[stage.index] = stage
     return [chosen[i] for i in sorted(chosen)]
 
@@ -149,3 +154,41 @@ def session_score_rows(
         if isinstance(result, SystemScore):
             rows += rows_from_score(result, stage_id=stage_ids.get((stage.index, stage.attempt)))
     return rows
+
+
+def store_session_scores(
+    db: Database,
+    session_id: int,
+    scored: tuple[SystemScore, dict[int, SystemScore | str]],
+    stages: Sequence[RecordedStage],
+    stage_ids: dict[tuple[int, int], int],
+    origin: str,
+) -> int:
+    """The one writer of a session's score set: the rows of the pooled and per-stage scores
+    and the pooled score's whole document (what reports render from); returns the set id."""
+    pooled, per_stage = scored
+    rows = session_score_rows(pooled, per_stage, stages, stage_ids)
+    return db.add_scores(session_id, rows, origin=origin, document=score_set_document(pooled))
+
+
+def store_session_scores_once(
+    db: Database,
+    session_id: int,
+    scored: tuple[SystemScore, dict[int, SystemScore | str]],
+    stages: Sequence[RecordedStage],
+    stage_ids: dict[tuple[int, int], int],
+    origin: str,
+    params_hash: str,
+) -> tuple[int, bool]:
+    """``store_session_scores`` for a set with an identity (a sweep's): the same rows and
+    document, added unless the session already has the set of ``origin`` and ``params_hash``;
+    returns (the set id, whether this call added it)."""
+    pooled, per_stage = scored
+    rows = session_score_rows(pooled, per_stage, stages, stage_ids)
+    return db.add_scores_once(
+        session_id,
+        rows,
+        origin=origin,
+        params_hash=params_hash,
+        document=score_set_document(pooled),
+    )

@@ -16,6 +16,7 @@ from pydantic_settings import (
 
 from mocapbench.config import config_path
 from mocapbench.motion.errors import MocapbenchError
+from mocapbench.protocol.engine_settings import DEFAULT_ENGINE_SETTINGS, StreamGapPolicy
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
 
@@ -67,27 +68,42 @@ class TreadmillSettings(BaseModel):
     accel_mps2: float | None = Field(default=None, gt=0)
 
 
+_ENGINE = DEFAULT_ENGINE_SETTINGS
+
+
 class SessionSettings(BaseModel):
-    """How a measuring session runs (see protocol/ and README "Running a session")."""
+    """How a measuring session runs (see protocol/ and README "Running a session"). What
+    the engine judges has its default where the engine declares it (EngineSettings)."""
 
     model_config = ConfigDict(extra="forbid")
     protocol: str = "paper"
-    check_duration_s: float = Field(default=2.0, gt=0)
-    stream_lost_s: float = Field(default=1.0, gt=0)
-    max_step_gap_s: float = Field(default=3.0, gt=0)
-    rate_tolerance: float = Field(default=0.05, gt=0)
-    max_drop_fraction: float = Field(default=0.01, ge=0)
-    quality_every_steps: int = Field(default=20, ge=1)
+    check_duration_s: float = Field(default=_ENGINE.check_duration_s, gt=0)
+    stream_lost_s: float = Field(default=_ENGINE.stream_lost_s, gt=0)
+    max_step_gap_s: float = Field(default=_ENGINE.max_step_gap_s, gt=0)
+    rate_tolerance: float = Field(default=_ENGINE.rate_tolerance, gt=0)
+    max_drop_fraction: float = Field(default=_ENGINE.max_drop_fraction, ge=0)
+    quality_every_steps: int = Field(default=_ENGINE.quality_every_steps, ge=1)
     #: > 1 only with emulated hardware (demo, tests): everything runs that much faster
-    time_scale: float = Field(default=1.0, gt=0)
+    time_scale: float = Field(default=_ENGINE.time_scale, gt=0)
     #: name, start and stop the vendor's own recording of each stage where the source can
     vendor_takes: bool = True
     #: a session does not start while the recording volume has less free space than this
     min_free_mb: float = Field(default=500.0, ge=0)
+    #: start although a coordinate check (up axis, units, handedness, left/right, bone
+    #: lengths) is red; the journal records what was overridden
+    coordinate_override: bool = _ENGINE.coordinate_override
+    #: a lost mocap stream (silent for stream_lost_s, or restarted mid-stage): "repeat" waits
+    #: for it with the belt running on and repeats the stage from zero steps once the stream
+    #: is back and healthy; "abort" ends the session at once (README "Running a session")
+    stream_gap: StreamGapPolicy = _ENGINE.stream_gap
+    #: wall seconds a lost stream may take to come back healthy before the session aborts
+    stream_gap_limit_s: float = Field(default=_ENGINE.stream_gap_limit_s, gt=0)
+    #: how often one stage may be repeated after lost streams before the session aborts
+    max_stage_repeats: int = Field(default=_ENGINE.max_stage_repeats, ge=0)
 
 
 class BusSettings(BaseModel):
-    """The ZeroMQ frame bus (daemon/bus.py, docs/zeromq.md). ``publish`` and
+    """The ZeroMQ frame bus (adapters/mocap/zmq/, docs/zeromq.md). ``publish`` and
     ``status_every_s`` are the publisher's (``mocapbench adapter``); ``hwm`` both ends';
     ``silence_s`` the subscriber's (a ``zmq://`` source)."""
 
@@ -96,6 +112,8 @@ class BusSettings(BaseModel):
     hwm: int = Field(default=1000, ge=1)
     status_every_s: float = Field(default=1.0, gt=0)
     silence_s: float = Field(default=2.0, gt=0)
+    #: also publish each source and the session events as LSL streams (daemon/lsl_publisher.py)
+    lsl: bool = False
 
 
 class ApiSettings(BaseModel):

@@ -9,3 +9,8 @@ class MocapbenchError(Exception):
 
 class DataModelError(MocapbenchError, ValueError):
     """Arrays that do not fit together as a Skeleton, Take or Frame."""
+
+
+class DecodeError(MocapbenchError, ValueError):
+    """Bytes from a wire or a file that do not decode as their format says; every vendor
+    codec's error derives from it, so a caller can count a malformed datagram of any source."""

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import DataModelError
+
+#: a body's two sides, as steps, joints and scores name them
+Side = Literal["left", "right"]
+SIDES: tuple[Side, Side] = ("left", "right")
 
 FloatArray = NDArray[np.float64]
 
@@ -106,6 +111,44 @@ class Skeleton:
         while self.parents[path[-1]] >= 0:
             path.append(self.parents[path[-1]])
         return path[::-1]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The skeleton as JSON-ready lists (floats survive JSON exactly: repr round-trips);
+        the one serialised form (frames files, the frame bus, the API)."""
+        return {
+            "names": list(self.names),
+            "parents": list(self.parents),
+            "offsets": self.offsets.tolist(),
+            "end_site_parents": list(self.end_site_parents),
+            "end_site_offsets": self.end_site_offsets.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> Skeleton:
+        """The inverse of :meth:`to_dict`; offsets and end sites may be left out (zeros,
+        none). A document without names and matching parents is a DataModelError."""
+        try:
+            names = tuple(str(n) for n in doc.get("names") or ())
+            parents = tuple(int(p) for p in doc.get("parents") or ())
+            end_parents = tuple(int(p) for p in doc.get("end_site_parents") or ())
+            offsets = doc.get("offsets")
+            end_offsets = doc.get("end_site_offsets")
+            return cls(
+                names=names,
+                parents=parents,
+                offsets=np.asarray(
+                    np.zeros((len(names), 3)) if offsets is None else offsets, dtype=np.float64
+                ).reshape(-1, 3),
+                end_site_parents=end_parents,
+                end_site_offsets=np.asarray(
+                    np.zeros((len(end_parents), 3)) if end_offsets is None else end_offsets,
+                    dtype=np.float64,
+                ).reshape(-1, 3),
+            )
+        except (TypeError, ValueError, AttributeError) as exc:
+            if isinstance(exc, DataModelError):
+                raise
+            raise DataModelError(f"not a skeleton document: {exc}") from None
 
     def same_structure(self, other: Skeleton) -> bool:
         """Same joint names in the same order with the same parents (offsets may differ)."""

@@ -8,6 +8,8 @@ model); every transition is journaled with its reason and published to listeners
                  v (checks failed)   +----------+-----------+--> pausing -> paused -> ramping
                 idle                                        |
                                                             +--> ramp_down -> scoring -> done
+    ready, ramping, settling, recording -> waiting (the mocap stream was lost) -> ready (it came
+    back before the operator confirmed) or ramping (it came back mid-stage: the stage again)
     any state that is not done/aborted -> aborted
 """
 
@@ -32,6 +34,9 @@ class SessionState(enum.StrEnum):
     RAMPING = "ramping"
     SETTLING = "settling"
     RECORDING = "recording"
+    #: the mocap stream was lost; the belt keeps its speed until the stream is back (or the
+    #: limit ends the session)
+    WAITING = "waiting"
     PAUSING = "pausing"
     PAUSED = "paused"
     RAMP_DOWN = "ramp_down"
@@ -48,10 +53,12 @@ S = SessionState
 _FORWARD: dict[SessionState, set[SessionState]] = {
     S.IDLE: {S.CHECKING},
     S.CHECKING: {S.READY, S.IDLE},  # idle: a check failed
-    S.READY: {S.RAMPING},  # operator confirmed: the first stage
-    S.RAMPING: {S.SETTLING, S.PAUSING},
-    S.SETTLING: {S.RECORDING, S.PAUSING},
-    S.RECORDING: {S.RAMPING, S.RAMP_DOWN, S.PAUSING},  # ramping: the next stage
+    S.READY: {S.RAMPING, S.WAITING},  # operator confirmed: the first stage
+    S.RAMPING: {S.SETTLING, S.PAUSING, S.WAITING},
+    S.SETTLING: {S.RECORDING, S.PAUSING, S.WAITING},
+    S.RECORDING: {S.RAMPING, S.RAMP_DOWN, S.PAUSING, S.WAITING},  # ramping: the next stage
+    # the stream is back: ready (no stage had begun) or the interrupted stage again
+    S.WAITING: {S.READY, S.RAMPING},
     S.PAUSING: {S.PAUSED},
     S.PAUSED: {S.RAMPING},  # resume: the interrupted stage again
     S.RAMP_DOWN: {S.SCORING},

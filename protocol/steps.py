@@ -34,6 +34,7 @@ code uses the median of the whole take, which a live counter cannot know yet).
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,7 +139,10 @@ class LiveStepCounter:
         # acceptance runs are scheduled on frames, so they can be a frame (or a dropped
         # frame or two) late: keep that much of the delay budget in hand
         self.margin_s = self.max_delay_s - max(0.03, 3 * period)
-        self.scan_s = min(0.15, self.margin_s / 3)
+        # a scan only has to see an event coming before its acceptance run is due; scans
+        # half a margin apart keep the delay bound and the agreement with the offline steps
+        # (tests/protocol/test_steps.py) with a quarter fewer detector runs than a third
+        self.scan_s = min(0.25, self.margin_s / 2)
         if self.margin_s < 0.2:
             raise StepCounterError(
                 f"step counter: max_delay_s {max_delay_s} s leaves {self.margin_s:.3f} s for "
@@ -165,6 +169,7 @@ class LiveStepCounter:
             ],
             dtype=np.int64,
         )
+        self._foot_joints = np.array([self.joints.foot[s] for s in SIDES], dtype=np.int64)
         self._end_sides = [s for s in SIDES if self.joints.toe_is_end[s]]
         self._end_offsets = {
             s: np.asarray(skeleton.end_site_offsets[self.joints.toe[s]], dtype=np.float64)
@@ -208,41 +213,100 @@ class LiveStepCounter:
     # -- frames --------------------------------------------------------------------------
     def push(self, frame: Frame) -> list[LiveStep]:
         """Take one frame; the steps it completes (usually none, sometimes one)."""
-        if self._count:
-            last_row = self._count - 1
-            if frame.frame_number <= self._frame[last_row]:
-                if frame.frame_number == self._frame[last_row]:
-                    return []  # a duplicate
-                log.info(
-                    "frame numbers went back (%d after %d): reset",
-                    frame.frame_number,
-                    self._frame[last_row],
-                )
-                self.reset()
-            elif frame.source_time - self._time[last_row] > self.params.max_step_s:
-                # no step can span this gap (its dropped frames reject it), and the filter
-                # would smear across it: start afresh
-                log.info("%.2f s without frames: reset", frame.source_time - self._time[last_row])
-                self.reset()
-        if self._count == self._capacity:
-            self._compact()
-        row = self._count
-        self._points[row] = frame.position[self._joint_index]
-        if self._end_sides:
-            self._foot_orientation[row, 0] = frame.orientation[self.joints.foot["left"]]
-            self._foot_orientation[row, 1] = frame.orientation[self.joints.foot["right"]]
-        self._time[row] = frame.source_time
-        self._frame[row] = frame.frame_number
-        # offline, a step with a non-finite local rotation is rejected; a local rotation is
-        # finite exactly when the global ones of the joint and its parent are
-        self._finite[row] = bool(np.isfinite(frame.orientation).all())
-        self._count += 1
-        now = frame.source_time
-        if self._start_s is None:
-            self._start_s = now
-        if now < self._next_run_s:
+        if not self._admit(frame.frame_number, frame.source_time):
             return []
-        return self._detect(now)
+        taken = self._take_rows(
+            frame.position[None],
+            frame.orientation[None],
+            np.array([frame.source_time], dtype=np.float64),
+            np.array([frame.frame_number], dtype=np.int64),
+            0,
+            1,
+        )
+        return [step for _, step in taken]
+
+    def push_batch(self, frames: Sequence[Frame]) -> list[tuple[int, LiveStep]]:
+        """Take a batch of frames in arrival order, exactly as ``push`` of each in turn would
+        (the same detector runs at the same frames), with the rows copied per batch; the
+        steps completed, each with the index in ``frames`` of the frame that completed it."""
+        n = len(frames)
+        if not n:
+            return []
+        numbers = np.fromiter((f.frame_number for f in frames), dtype=np.int64, count=n)
+        times = np.fromiter((f.source_time for f in frames), dtype=np.float64, count=n)
+        positions = np.stack([f.position for f in frames])
+        orientations = np.stack([f.orientation for f in frames])
+        # where a frame is not simply the next one (a duplicate, numbers going back, a long
+        # gap) the check against the last row kept decides, one frame at a time
+        irregular = np.flatnonzero(
+            (numbers[1:] <= numbers[:-1]) | (np.diff(times) > self.params.max_step_s)
+        )
+        breaks = [*(int(k) + 1 for k in irregular), n]
+        steps: list[tuple[int, LiveStep]] = []
+        start = 0
+        for stop in breaks:
+            while start < stop:
+                if not self._admit(int(numbers[start]), float(times[start])):
+                    start += 1  # a duplicate: the next one is checked against the row kept
+                    continue
+                steps += self._take_rows(positions, orientations, times, numbers, start, stop)
+                start = stop
+        return steps
+
+    def _admit(self, frame_number: int, source_time: float) -> bool:
+        """Whether the frame goes on from the last row kept (False for a duplicate); numbers
+        going back or a gap no step can span reset the counter first."""
+        if not self._count:
+            return True
+        last_row = self._count - 1
+        last_number = int(self._frame[last_row])
+        if frame_number <= last_number:
+            if frame_number == last_number:
+                return False
+            log.info("frame numbers went back (%d after %d): reset", frame_number, last_number)
+            self.reset()
+        elif source_time - self._time[last_row] > self.params.max_step_s:
+            # no step can span this gap (its dropped frames reject it), and the filter
+            # would smear across it: start afresh
+            log.info("%.2f s without frames: reset", source_time - self._time[last_row])
+            self.reset()
+        return True
+
+    def _take_rows(
+        self,
+        positions: FloatArray,
+        orientations: FloatArray,
+        times: FloatArray,
+        numbers: NDArray[np.int64],
+        start: int,
+        stop: int,
+    ) -> list[tuple[int, LiveStep]]:
+        """Rows ``start:stop`` of a batch (each the next frame of the last), up to each
+        detector run that falls due, that run, and on."""
+        steps: list[tuple[int, LiveStep]] = []
+        if self._start_s is None:
+            self._start_s = float(times[start])
+        while start < stop:
+            if self._count == self._capacity:
+                self._compact()
+            end = min(stop, start + self._capacity - self._count)
+            due = np.flatnonzero(~(times[start:end] < self._next_run_s))
+            if due.size:
+                end = start + int(due[0]) + 1
+            rows = slice(self._count, self._count + end - start)
+            self._points[rows] = positions[start:end, self._joint_index]
+            if self._end_sides:
+                self._foot_orientation[rows] = orientations[start:end, self._foot_joints]
+            self._time[rows] = times[start:end]
+            self._frame[rows] = numbers[start:end]
+            # offline, a step with a non-finite local rotation is rejected; a local rotation
+            # is finite exactly when the global ones of the joint and its parent are
+            self._finite[rows] = np.isfinite(orientations[start:end]).all(axis=(1, 2))
+            self._count = rows.stop
+            if due.size:
+                steps += [(end - 1, step) for step in self._detect(float(times[end - 1]))]
+            start = end
+        return steps
 
     def _compact(self) -> None:
         drop = self._count - self._keep

@@ -9,19 +9,17 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mocapbench.motion import MocapbenchError, Take, end_site_positions
+from mocapbench.motion.skeleton import SIDES, Side
 
 from .joints import GaitJoints, find_gait_joints
 from .params import ScoringParameters
 from .signals import butterworth_zero_lag, find_peaks
 
-Side = Literal["left", "right"]
-SIDES: tuple[Side, Side] = ("left", "right")
 FloatArray = NDArray[np.float64]
 OTHER: dict[Side, Side] = {"left": "right", "right": "left"}
 

@@ -295,20 +295,32 @@ def _nanmean(values: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Comparison:
-    systems: dict[str, SystemScore]
     ranking: dict[str, list[str]]
     selectivity: dict[str, list[dict[str, float | str | bool]]]  # ours: neighbouring pairs
     selectivity_paper: dict[str, dict[str, dict[str, Any]]]  # per system, with its interval
     superiority: dict[str, dict[str, dict[str, dict[str, Any]]]] = field(default_factory=dict)
 
 
+SideValues = dict[str, dict[str, float]]  # side (left, right, mean) -> measure -> value
+SideReplicates = dict[str, dict[str, np.ndarray]]  # side -> measure -> resampled values
+
+
 def compare_systems(systems: Mapping[str, SystemScore]) -> Comparison:
     """Rank order per measure, the paper's per-system selectivity (with its interval), our pair
     statistic, and per measure and ordered pair how likely A beats B (``superiority``)."""
-    sides = {name: score.side_measures() for name, score in systems.items()}
+    return compare_measures(
+        {name: score.side_measures() for name, score in systems.items()},
+        {name: score.side_replicates() for name, score in systems.items()},
+        next(iter(systems.values())).parameters.bootstrap_level,
+    )
+
+
+def compare_measures(
+    sides: dict[str, SideValues], replicates: dict[str, SideReplicates], level: float
+) -> Comparison:
+    """:func:`compare_systems` from each system's side measures and resampled values alone (as
+    a stored score keeps them): the same comparison without the scores' curves."""
     order = ranking({name: s["mean"] for name, s in sides.items()})
-    replicates = {name: score.side_replicates() for name, score in systems.items()}
-    level = next(iter(systems.values())).parameters.bootstrap_level
     paper: dict[str, dict[str, dict[str, Any]]] = {
         m: dict(rows) for m, rows in paper_selectivity(sides).items()
     }
@@ -317,7 +329,6 @@ def compare_systems(systems: Mapping[str, SystemScore]) -> Comparison:
             if name in paper.get(measure, {}):
                 paper[measure][name] = {**paper[measure][name], **extra}
     return Comparison(
-        dict(systems),
         order,
         pair_selectivity(sides, order),
         paper,

@@ -150,7 +150,11 @@ class DaemonProcess:
 
 @contextlib.contextmanager
 def daemon_process(
-    lab: Path, tmp_path: Path, *args: str, env: dict[str, str] | None = None
+    lab: Path,
+    tmp_path: Path,
+    *args: str,
+    env: dict[str, str] | None = None,
+    start_timeout_s: float = START_TIMEOUT_S,
 ) -> Iterator[DaemonProcess]:
     """``mocapbench --config LAB serve --port P`` until /health answers."""
     port = free_port()
@@ -164,7 +168,7 @@ def daemon_process(
         )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + start_timeout_s
         while True:
             if proc.poll() is not None:
                 raise AssertionError(f"serve ended ({proc.returncode}): {log.read_text()}")
@@ -221,8 +225,8 @@ def adapter_process(source: dict[str, Any], tmp_path: Path, *args: str) -> Itera
 
 
 def belt_status(treadmill: dict[str, Any]) -> Any:
-    """The emulated drive's state, read over its own protocol (a driver of our own, read-only:
-    it never sends a run command)."""
+    """The emulated drive's state, read over its own protocol by a driver of our own connected
+    read-only: it writes nothing, so polling it never feeds the drive's comm-loss watchdog."""
     import asyncio
 
     from mocapbench.adapters.treadmill.registry import load_profile, open_treadmill
@@ -231,7 +235,7 @@ def belt_status(treadmill: dict[str, Any]) -> Any:
         driver = open_treadmill(
             treadmill["driver"], load_profile(treadmill["profile"]), **treadmill["connection"]
         )
-        await driver.connect()
+        await driver.connect_read_only()
         try:
             return await driver.status()
         finally:

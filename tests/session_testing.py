@@ -11,8 +11,9 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Any
 
 from mocapbench.adapters.mocap.natnet.client import NatNetSource
@@ -23,10 +24,17 @@ from mocapbench.adapters.treadmill.sim import SimTreadmill
 from mocapbench.motion import Frame
 from mocapbench.motion.degrade import DegradationProfile
 from mocapbench.motion.skeletons import skeleton_template
-from mocapbench.motion.walker import belt_follower, stream_frames
+from mocapbench.motion.walker import BeltSchedule, belt_follower, stream_frames, synthesize
 from mocapbench.protocol.definition import MeasuringProtocol, RampLimits, SettleRule, StageSpec
-from mocapbench.protocol.engine import EngineSettings, SessionEngine, SessionEvent, SessionOutcome
+from mocapbench.protocol.engine import (
+    EngineSettings,
+    SessionEngine,
+    SessionEvent,
+    SessionOutcome,
+    StageResult,
+)
 from mocapbench.protocol.states import SessionState
+from mocapbench.scoring.pipeline import SystemScore, score_system
 
 K = 4.0  # time scale
 RATE = 50.0  # nominal frame rate of the emulated system (x K: what a loaded machine keeps up)
@@ -84,15 +92,24 @@ class Walker:
     """The synthetic walker following the belt; ``frozen`` repeats the last pose (a subject
     whose steps the detector cannot see), with frame numbers and times going on."""
 
-    def __init__(self, sim: SimTreadmill, profile: str | DegradationProfile = "ideal") -> None:
+    def __init__(
+        self,
+        sim: SimTreadmill,
+        profile: str | DegradationProfile = "ideal",
+        fault: Callable[[Frame], Frame] | None = None,
+    ) -> None:
         self.sim = sim
         self.profile = profile
         self.frozen = False
+        self.fault = fault  # what a misconfigured server does to every frame
 
     def frames(self) -> Iterator[Frame]:
         last: Frame | None = None
         speed = belt_follower(self.sim.actual_kmh)
-        for frame in stream_frames(speed, skeleton="optitrack", rate_hz=RATE, profile=self.profile):
+        for walked in stream_frames(
+            speed, skeleton="optitrack", rate_hz=RATE, profile=self.profile
+        ):
+            frame = walked if self.fault is None else self.fault(walked)
             if self.frozen and last is not None:
                 yield dataclasses.replace(
                     last, frame_number=frame.frame_number, source_time=frame.source_time
@@ -100,6 +117,36 @@ class Walker:
             else:
                 last = frame
                 yield frame
+
+
+@cache
+def _walked_score() -> SystemScore:
+    take = synthesize(BeltSchedule.of((4.0, 24)), rate_hz=RATE, seed=3)
+    return score_system("walker", [("4kmh", take)])
+
+
+class ScorerProbe:
+    """The engine's SCORING step as the engine sees it: a callable handed the recorded stages.
+
+    Scoring itself has one path, the daemon's, from the recording on disk (tested whole in
+    tests/e2e/test_sessions.py); here the probe notes what the engine handed it and when, and
+    returns a score of a separate synthetic walk (or raises ``error``)."""
+
+    def __init__(self) -> None:
+        #: per call: the stages handed over, the engine's state, the belt's speed (km/h)
+        self.calls: list[tuple[tuple[StageResult, ...], str, float]] = []
+        self.engine: SessionEngine | None = None
+        self.sim: SimTreadmill | None = None
+        self.error: Exception | None = None
+        self.returned: SystemScore | None = None
+
+    def __call__(self, stages: Sequence[StageResult]) -> SystemScore:
+        assert self.engine is not None and self.sim is not None
+        self.calls.append((tuple(stages), self.engine.machine.state.value, self.sim.actual_kmh()))
+        if self.error is not None:
+            raise self.error
+        self.returned = _walked_score()
+        return self.returned
 
 
 @dataclass
@@ -111,6 +158,7 @@ class Session:
     belt: SafeTreadmill
     emulator: NatNetEmulator
     walker: Walker
+    scorer: ScorerProbe
     events: list[SessionEvent] = field(default_factory=list)
     tagged: dict[str | None, int] = field(default_factory=dict)
     notes: dict[str, Any] = field(default_factory=dict)
@@ -141,11 +189,13 @@ async def run_session(
     before_run: Callable[[Session], None] | None = None,
     timeout_s: float = 120.0,
     profile: str | DegradationProfile = "ideal",
+    frame_fault: Callable[[Frame], Frame] | None = None,
+    scorer: ScorerProbe | None = None,
 ) -> Session:
     """Run one session over loopback; ``script`` sees every event (and confirms on READY
     unless it returns without doing so: it is called after ``confirm_when_ready``)."""
     sim = RecordingSim(time_scale=K)
-    walker = Walker(sim, profile)
+    walker = Walker(sim, profile, frame_fault)
     emulator = NatNetEmulator(
         skeleton_template("optitrack"),
         walker.frames(),
@@ -159,8 +209,12 @@ async def run_session(
         NatNetSource(command_port=emulator.command_port) as source,
         SafeTreadmill(sim, LIMITS) as belt,
     ):
-        engine = SessionEngine(protocol, source, belt, settings=settings, system="optitrack")
-        session = Session(engine, sim, belt, emulator, walker)
+        probe = scorer or ScorerProbe()
+        engine = SessionEngine(
+            protocol, source, belt, settings=settings, system="optitrack", scorer=probe
+        )
+        probe.engine, probe.sim = engine, sim
+        session = Session(engine, sim, belt, emulator, walker, probe)
 
         def on_event(event: SessionEvent) -> None:
             session.events.append(event)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from mocapbench.motion import Take
@@ -45,12 +47,23 @@ def _near(live: LiveStep, side: str, start: int, stop: int) -> bool:
     )
 
 
-def agreement(take: Take, params: ScoringParameters | None = None) -> Agreement:
-    """Feed ``take`` frame by frame to a LiveStepCounter and compare with cut_steps."""
+def agreement(
+    take: Take, params: ScoringParameters | None = None, batches: Iterable[int] | None = None
+) -> Agreement:
+    """Feed ``take`` frame by frame (or in batches of the sizes ``batches`` gives) to a
+    LiveStepCounter and compare with cut_steps."""
     offline = cut_steps(take, params)
     counter = LiveStepCounter(take.skeleton, take.rate_hz, params)
-    for frame in take.frames():
-        counter.push(frame)
+    if batches is None:
+        for frame in take.frames():
+            counter.push(frame)
+    else:
+        frames = iter(take.frames())
+        for size in batches:
+            batch = list(itertools.islice(frames, size))
+            if not batch:
+                break
+            counter.push_batch(batch)
     first, last = take.time[0] + STARTUP_S, take.time[-1] - counter.max_delay_s
     everything = [
         (s.side, int(take.frame[s.start]), int(take.frame[s.stop])) for s in offline.steps

@@ -3,12 +3,14 @@ database server, in threads of its own (the session's event loop must not carry 
 
 ``relay.hang()`` keeps every connection open but forwards nothing (a server that stopped
 answering); ``relay.cut()`` closes every connection and refuses new ones (a server that went
-away); ``relay.restore()`` forwards again.
+away); ``relay.garble()`` forwards requests but replaces every reply byte with seeded random
+bytes (a server answering garbage); ``relay.restore()`` forwards again.
 """
 
 from __future__ import annotations
 
 import contextlib
+import random
 import select
 import socket
 import threading
@@ -24,6 +26,7 @@ class TcpRelay:
         self._forwarding = threading.Event()
         self._forwarding.set()
         self._refusing = False
+        self._garbage: random.Random | None = None
         self._stopped = threading.Event()
         self._lock = threading.Lock()
         self._pairs: list[tuple[socket.socket, socket.socket]] = []
@@ -52,8 +55,12 @@ class TcpRelay:
         self._refusing = True
         self._close_all()
 
+    def garble(self, seed: int = 14) -> None:
+        self._garbage = random.Random(seed)
+
     def restore(self) -> None:
         self._refusing = False
+        self._garbage = None
         self._forwarding.set()
 
     def _close_all(self) -> None:
@@ -100,6 +107,9 @@ class TcpRelay:
                     data = sock.recv(65536)
                     if not data:
                         return
+                    garbage = self._garbage
+                    if garbage is not None and sock is b:  # a reply from the server
+                        data = garbage.randbytes(len(data))
                     peers[sock].sendall(data)
         except (OSError, ValueError):
             return

@@ -41,6 +41,7 @@ from typing import Any, BinaryIO, Self
 import numpy as np
 
 from mocapbench.motion import SOFTWARE_VERSION, Frame, MocapbenchError, Skeleton, Take, TakeMeta
+from mocapbench.motion.jsonable import json_default
 
 logger = logging.getLogger(__name__)
 
@@ -108,38 +109,6 @@ def take_meta(meta: Mapping[str, Any]) -> TakeMeta:
     )
 
 
-def skeleton_to_json(skeleton: Skeleton) -> dict[str, Any]:
-    return {
-        "names": list(skeleton.names),
-        "parents": list(skeleton.parents),
-        "offsets": skeleton.offsets.tolist(),
-        "end_site_parents": list(skeleton.end_site_parents),
-        "end_site_offsets": skeleton.end_site_offsets.tolist(),
-    }
-
-
-def skeleton_from_json(obj: Mapping[str, Any]) -> Skeleton:
-    return Skeleton(
-        names=tuple(obj["names"]),
-        parents=tuple(obj["parents"]),
-        offsets=np.asarray(obj["offsets"], dtype=np.float64).reshape(-1, 3),
-        end_site_parents=tuple(obj.get("end_site_parents", ())),
-        end_site_offsets=np.asarray(obj.get("end_site_offsets", []), dtype=np.float64).reshape(
-            -1, 3
-        ),
-    )
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
 def _record(kind: int, payload: bytes) -> bytes:
     head = struct.pack("<2sBBI", RECORD_SYNC, kind, 0, len(payload))
     header = head + RECORD_CRC.pack(zlib.crc32(head))
@@ -184,11 +153,11 @@ class FrameFileWriter:
             "format": "mocapbench-frames",
             "version": FORMAT_VERSION,
             "dtype": "<f8",
-            "skeleton": skeleton_to_json(skeleton),
+            "skeleton": skeleton.to_dict(),
             "meta": full_meta,
         }
         try:
-            payload = json.dumps(header, default=_json_default).encode()
+            payload = json.dumps(header, default=json_default).encode()
         except (TypeError, ValueError) as exc:
             raise FrameFileError(f"{self.path}: meta cannot be stored as JSON ({exc})") from None
         try:
@@ -250,7 +219,7 @@ class FrameFileWriter:
             "info": info,
         }
         try:
-            payload = json.dumps(body, default=_json_default).encode()
+            payload = json.dumps(body, default=json_default).encode()
         except (TypeError, ValueError) as exc:
             raise FrameFileError(f"{self.path}: mark {label!r} is not JSON ({exc})") from None
         self._append(_record(REC_MARK, payload))
@@ -279,6 +248,11 @@ class FrameFileWriter:
                 f"{self.path}: write failed at byte {self.bytes} ({exc.strerror})"
             ) from None
         self.bytes += len(data)
+
+    def flush(self) -> None:
+        """Hand what was written to the operating system now (a ``kill -9`` keeps it)."""
+        if self._stream is not None:
+            self._flush()
 
     def _flush(self) -> None:
         assert self._stream is not None
@@ -356,8 +330,10 @@ class _Reader:
         return obj
 
 
-def read_frame_file(path: Path) -> FrameFileContent:
-    """Everything a frames file holds; a torn final record is dropped (``truncated``)."""
+def _parse(
+    path: Path,
+) -> tuple[Skeleton, dict[str, Any], list[memoryview], list[FrameMark], bool, np.dtype[Any]]:
+    """The header, the frame record payloads (not decoded), the marks and ``truncated``."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -372,7 +348,7 @@ def read_frame_file(path: Path) -> FrameFileContent:
         raise reader.fail(offset, f"first record has type {kind}, not the header")
     header = reader.json_record(offset, body, "header")
     try:
-        skeleton = skeleton_from_json(header["skeleton"])
+        skeleton = Skeleton.from_dict(header["skeleton"])
         meta = dict(header.get("meta", {}))
         dtype = np.dtype(header.get("dtype", "<f8"))
     except (KeyError, TypeError, ValueError) as exc:
@@ -380,7 +356,7 @@ def read_frame_file(path: Path) -> FrameFileContent:
     n = skeleton.n_joints
     float_size = dtype.itemsize
     frame_size = FRAME_HEAD.size + 7 * n * float_size + n
-    frames: list[Frame] = []
+    bodies: list[memoryview] = []
     marks: list[FrameMark] = []
     for kind, offset, body in records[1:]:
         if kind == REC_FRAME:
@@ -388,7 +364,7 @@ def read_frame_file(path: Path) -> FrameFileContent:
                 raise reader.fail(
                     offset, f"frame record of {len(body)} bytes; {n} joints need {frame_size}"
                 )
-            frames.append(_frame(body, n, dtype))
+            bodies.append(body)
         elif kind == REC_MARK:
             obj = reader.json_record(offset, body, "mark")
             try:
@@ -409,7 +385,54 @@ def read_frame_file(path: Path) -> FrameFileContent:
             logger.info("%s: skipping records of unknown type %d", path, kind)
     if truncated:
         logger.warning("%s: torn final record ignored (the writer stopped mid-record)", path)
-    return FrameFileContent(skeleton, meta, frames, marks, truncated, path)
+    return skeleton, meta, bodies, marks, truncated, dtype
+
+
+def read_frame_file(path: Path) -> FrameFileContent:
+    """Everything a frames file holds; a torn final record is dropped (``truncated``)."""
+    skeleton, meta, bodies, marks, truncated, dtype = _parse(path)
+    n = skeleton.n_joints
+    frames = [_frame(body, n, dtype) for body in bodies]
+    return FrameFileContent(skeleton, meta, frames, marks, truncated, Path(path))
+
+
+@dataclass(frozen=True)
+class FrameFileTimes:
+    """A frames file's clocks without its poses: the numbers and times of every frame as
+    arrays, the marks, and ``frames(start, stop)`` to decode a part of it (what the timing
+    table of a long recording needs, at a fraction of ``read_frame_file``'s cost)."""
+
+    skeleton: Skeleton
+    meta: dict[str, Any]
+    frame_number: np.ndarray[Any, np.dtype[np.int64]]
+    source_time: np.ndarray[Any, np.dtype[np.float64]]
+    host_time_ns: np.ndarray[Any, np.dtype[np.int64]]
+    marks: list[FrameMark]
+    truncated: bool
+    _bodies: list[memoryview] = field(repr=False, default_factory=list)
+    _dtype: np.dtype[Any] = field(repr=False, default=np.dtype("<f8"))
+
+    def frames(self, start: int = 0, stop: int | None = None) -> list[Frame]:
+        return [_frame(b, self.skeleton.n_joints, self._dtype) for b in self._bodies[start:stop]]
+
+
+def read_frame_times(path: Path) -> FrameFileTimes:
+    """The frame numbers, source times and receive times of a frames file (checked as
+    ``read_frame_file`` checks it), the poses left undecoded."""
+    skeleton, meta, bodies, marks, truncated, dtype = _parse(path)
+    head = np.dtype([("number", "<i8"), ("source", "<f8"), ("host", "<i8")])
+    heads = np.frombuffer(b"".join(b[: FRAME_HEAD.size] for b in bodies), dtype=head)
+    return FrameFileTimes(
+        skeleton,
+        meta,
+        heads["number"].astype(np.int64),
+        heads["source"].astype(np.float64),
+        heads["host"].astype(np.int64),
+        marks,
+        truncated,
+        bodies,
+        dtype,
+    )
 
 
 def _frame(body: memoryview, n: int, dtype: np.dtype[Any]) -> Frame:

@@ -3,6 +3,7 @@ and UDP extraction from the link types captures commonly use (pure bytes, no soc
 
 from __future__ import annotations
 
+import functools
 import ipaddress
 import struct
 from dataclasses import dataclass
@@ -45,13 +46,7 @@ class UdpDatagram:
     payload: bytes
 
 
-def _ipv4_checksum(header: bytes) -> int:
-    total = sum(struct.unpack(f"!{len(header) // 2}H", header))
-    while total > 0xFFFF:
-        total = (total & 0xFFFF) + (total >> 16)
-    return ~total & 0xFFFF
-
-
+@functools.lru_cache(maxsize=256)
 def _destination_mac(address: ipaddress.IPv4Address) -> bytes:
     if address.is_multicast:  # RFC 1112: 01:00:5e + low 23 bits of the group
         low = int(address) & 0x7FFFFF
@@ -59,6 +54,12 @@ def _destination_mac(address: ipaddress.IPv4Address) -> bytes:
     if address == ipaddress.IPv4Address("255.255.255.255"):
         return b"\xff" * 6
     return _RECEIVER_MAC
+
+
+@functools.lru_cache(maxsize=256)
+def _ipv4(text: str) -> ipaddress.IPv4Address:
+    """Parsed once per address: a stream repeats the same two for every datagram."""
+    return ipaddress.IPv4Address(text)
 
 
 def ethernet_ipv4_udp(
@@ -70,20 +71,34 @@ def ethernet_ipv4_udp(
         raise PacketError(
             f"a UDP payload holds at most {MAX_UDP_PAYLOAD} bytes, got {len(payload)}"
         )
+    ethernet, addresses, fixed_sum = _route(source, destination)
+    total_length = 28 + len(payload)  # IPv4 20 + UDP 8 + payload
+    ident &= 0xFFFF
+    total = fixed_sum + total_length + ident
+    while total > 0xFFFF:
+        total = (total & 0xFFFF) + (total >> 16)
+    ip = _IP_HEAD.pack(0x45, 0, total_length, ident, 0x4000, 64, IPPROTO_UDP, ~total & 0xFFFF)
+    udp = _UDP_HEAD.pack(source[1], destination[1], 8 + len(payload), 0)
+    return b"".join((ethernet, ip, addresses, udp, payload))
+
+
+_IP_HEAD = struct.Struct("!BBHHHBBH")  # the IPv4 header up to the addresses
+_UDP_HEAD = struct.Struct("!HHHH")
+
+
+@functools.lru_cache(maxsize=256)
+def _route(source: Address, destination: Address) -> tuple[bytes, bytes, int]:
+    """What a stream repeats for every datagram: the Ethernet header, the two addresses, and
+    the sum of the IPv4 header words that do not change (the checksum adds the rest)."""
     try:
-        src_ip = ipaddress.IPv4Address(source[0])
-        dst_ip = ipaddress.IPv4Address(destination[0])
+        src_ip = _ipv4(source[0])
+        dst_ip = _ipv4(destination[0])
     except ValueError as exc:
         raise PacketError(f"not an IPv4 address: {exc}") from None
-    udp = struct.pack("!HHHH", source[1], destination[1], 8 + len(payload), 0)
-    header = struct.pack(
-        "!BBHHHBBH4s4s",
-        0x45, 0, 20 + len(udp) + len(payload), ident & 0xFFFF, 0x4000, 64, IPPROTO_UDP, 0,
-        src_ip.packed, dst_ip.packed,
-    )  # fmt: skip
-    header = header[:10] + struct.pack("!H", _ipv4_checksum(header)) + header[12:]
     ethernet = _destination_mac(dst_ip) + _SENDER_MAC + struct.pack("!H", ETHERTYPE_IPV4)
-    return ethernet + header + udp + payload
+    addresses = src_ip.packed + dst_ip.packed
+    fixed = _IP_HEAD.pack(0x45, 0, 0, 0, 0x4000, 64, IPPROTO_UDP, 0) + addresses
+    return ethernet, addresses, sum(struct.unpack("!10H", fixed))
 
 
 def _udp(transport: bytes, src_ip: str, dst_ip: str, timestamp_ns: int) -> UdpDatagram | None:

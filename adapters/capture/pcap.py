@@ -262,12 +262,6 @@ class CaptureReader:
         return interface
 
 
-def read_packets(path: Path) -> Iterator[CapturedPacket]:
-    """Every packet of the capture at ``path``."""
-    with open(path, "rb") as stream:
-        yield from CaptureReader(stream, str(path))
-
-
 @dataclass
 class UdpCapture:
     """The UDP datagrams of a capture, and what was not one."""

@@ -1,7 +1,9 @@
-"""The MocapSource contract every vendor client fulfils, its stream health, and the registry.
+"""The MocapSource contract every vendor client fulfils, what consumers read of a stream
+(:class:`FrameStream`), its stream health, and the registry.
 
-Modelled on python-can: a small abstract base with template methods (``frames`` over
-``_next_frame``), and named backends found through the ``mocapbench.sources`` entry points.
+Modelled on python-can: a small abstract base with template methods (``frame_batches`` and
+``frames`` over the delivery the base owns), and named backends found through the
+``mocapbench.sources`` entry points.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import contextlib
 import logging
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from types import TracebackType
@@ -461,15 +463,31 @@ class StreamHealth:
         )
 
 
+Batch = list[Frame]
+
+
 class FrameQueue:
-    """The hand-off from a receiving protocol to the consumer of ``frames()``: frames go in
-    frame-number order through ``health`` (:meth:`StreamHealth.sequence`), into a bounded
-    queue that keeps the newest frames when the consumer is slow (the ones it discards are
-    counted in ``health.queue_overflows``). Call from the event loop's thread."""
+    """The hand-off from a receiving protocol to the consumer, in batches.
+
+    Frames go in frame-number order through ``health`` (:meth:`StreamHealth.sequence`) into
+    the batch being gathered; the batch goes to the consumer once the event loop has run what
+    woke it (one datagram or a socket drained, one TCP read), so a consumer wakes once per
+    batch, not once per frame. The queue is bounded in frames: when the consumer is slow the
+    oldest frames are discarded and counted in ``health.queue_overflows``. Call from the event
+    loop's thread.
+    """
 
     def __init__(self, health: StreamHealth, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError(f"a frame queue holds at least one frame, not {maxsize}")
         self.health = health
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=maxsize)
+        self.maxsize = maxsize
+        self._batches: deque[Batch] = deque()
+        self._waiting = 0  # frames in _batches and _gathering
+        self._gathering: Batch = []
+        self._flush_handle: asyncio.Handle | None = None
+        self._ended = False
+        self._waiter: asyncio.Future[None] | None = None
         self._release_timer: asyncio.TimerHandle | None = None
 
     @property
@@ -477,34 +495,55 @@ class FrameQueue:
         return self.health.queue_overflows
 
     def put(self, frame: Frame, latency_s: float | None = None) -> None:
-        for ready in self.health.sequence(frame, latency_s):
+        """A frame from a stream whose datagrams may overtake each other (UDP)."""
+        health = self.health
+        for ready in health.sequence(frame, latency_s):
             self._put(ready)
-        if self.health.holding and self._release_timer is None:
-            hold_s = self.health.reorder_hold_ns * 1e-9
+        if health.holding and self._release_timer is None:
+            hold_s = health.reorder_hold_ns * 1e-9
             self._release_timer = asyncio.get_running_loop().call_later(hold_s, self._release)
 
     def put_in_order(self, frame: Frame) -> None:
         """A frame ``health`` already accepted (streams that cannot reorder: TCP)."""
         self._put(frame)
 
+    def put_batch_in_order(self, batch: Sequence[Frame]) -> None:
+        """Frames already accepted and in order (a batch handed on from another source)."""
+        for frame in batch:
+            self._put(frame)
+
     def end(self) -> None:
-        """The stream ended: held frames go on, then the end marker."""
+        """The stream ended: held and gathered frames go on, then the end."""
         if self._release_timer is not None:
             self._release_timer.cancel()
             self._release_timer = None
         for ready in self.health.release_held():
             self._put(ready)
-        self._put(None)
+        self._flush()
+        self._ended = True
+        self._wake()
 
-    async def get(self) -> Frame | None:
-        return await self._queue.get()
+    async def get_batch(self) -> Batch | None:
+        """The next batch (at least one frame), or None once the stream ended and all was
+        taken."""
+        while not self._batches:
+            if self._ended:
+                return None
+            self._waiter = asyncio.get_running_loop().create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        batch = self._batches.popleft()
+        self._waiting -= len(batch)
+        return batch
 
     def empty(self) -> bool:
-        return self._queue.empty()
+        return self._waiting == 0
 
     def qsize(self) -> int:
         """Frames waiting for the consumer."""
-        return self._queue.qsize()
+        return self._waiting
 
     def _release(self) -> None:
         """The hold ran out: the missing frames count as dropped, the held ones go on (a hold
@@ -523,60 +562,88 @@ class FrameQueue:
         for ready in health.release_held():
             self._put(ready)
 
-    def _put(self, item: Frame | None) -> None:
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            if item is not None:
-                self.health.observe_queue_overflow()
-        self._queue.put_nowait(item)
+    def _put(self, frame: Frame) -> None:
+        if self._ended:
+            return
+        if self._waiting >= self.maxsize:  # the consumer is too slow: keep the newest frames
+            self._discard_oldest()
+        self._gathering.append(frame)
+        self._waiting += 1
+        if self._flush_handle is None:
+            try:
+                self._flush_handle = asyncio.get_running_loop().call_soon(self._flush)
+            except RuntimeError:  # fed outside an event loop (a decoder driven by hand)
+                self._flush()
+
+    def _discard_oldest(self) -> None:
+        oldest = self._batches[0] if self._batches else self._gathering
+        del oldest[0]
+        if not oldest and oldest is not self._gathering:
+            self._batches.popleft()
+        self._waiting -= 1
+        self.health.observe_queue_overflow()
+
+    def _flush(self) -> None:
+        if self._flush_handle is not None:
+            self._flush_handle.cancel()
+            self._flush_handle = None
+        if self._gathering:
+            self._batches.append(self._gathering)
+            self._gathering = []
+            self._wake()
+
+    def _wake(self) -> None:
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
 
 
-class MocapSource(abc.ABC):
-    """A live skeleton stream: ``async with source: async for frame in source.frames(): ...``.
+class FrameStream(Protocol):
+    """What a consumer reads of a live stream: the session engine, the recorder, the hub.
 
-    Subclasses implement ``_connect``, ``_close`` and ``_next_frame``; they set
-    ``self.skeleton`` once the vendor's description is known and feed ``self.health``.
-
-    ``rate_hz`` is the nominal frame rate (from the server's description or the client's
-    option; None while unknown). ``datagram_tap``, when set on a UDP-receiving source, is
-    called as ``tap(payload, source address, local address, time.time_ns())`` with every data
-    datagram received, before it is decoded (malformed ones too): the raw recorder's hook.
-    An exception in the tap is logged and counted in ``tap_errors``; the stream goes on.
+    Every :class:`MocapSource` is one; so is a view that reads another stream (the daemon's
+    hub hands each session one) without being a vendor client. Only ``datagram_tap`` and
+    ``on_note`` are the consumer's to set.
     """
 
-    name: ClassVar[str] = "abstract"
-    rate_hz: float | None = None
-    datagram_tap: DatagramTap | None = None
-    #: why a source without take control has none (shown to the operator)
-    no_take_control: ClassVar[str] = "this source offers no control of the vendor's recording"
-
-    def __init__(self) -> None:
-        self.skeleton: Skeleton | None = None
-        self.health = StreamHealth()
-        self.tap_errors = 0
+    datagram_tap: DatagramTap | None
+    on_note: Callable[[str], None] | None
 
     @property
-    def take_control(self) -> TakeControl | None:
-        """Control of the vendor's own recording, where the protocol offers it (else None,
-        and :attr:`no_take_control` says why)."""
-        return None
+    def name(self) -> str: ...
 
-    def tap_datagram(self, data: bytes, source: tuple[Any, ...], local: tuple[Any, ...]) -> None:
-        """Hand one received data datagram to :attr:`datagram_tap` (if set), never raising."""
-        tap = self.datagram_tap
-        if tap is None:
-            return
-        try:
-            tap(
-                data,
-                (str(source[0]), int(source[1])),
-                (str(local[0]), int(local[1])),
-                time.time_ns(),
-            )
-        except Exception:
-            self.tap_errors += 1
-            if self.tap_errors == 1:
-                logger.exception("%s: datagram tap failed; counting further failures", self.name)
+    @property
+    def skeleton(self) -> Skeleton | None: ...
+
+    @property
+    def health(self) -> StreamHealth: ...
+
+    @property
+    def rate_hz(self) -> float | None: ...
+
+    @property
+    def take_control(self) -> TakeControl | None: ...
+
+    @property
+    def no_take_control(self) -> str: ...
+
+    async def __aenter__(self) -> Self: ...
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+    def frame_batches(self) -> AsyncIterator[Batch]: ...
+
+    def frames(self) -> AsyncIterator[Frame]: ...
+
+
+class StreamTemplate(abc.ABC):
+    """The consuming side every :class:`FrameStream` implementation shares: ``async with``
+    over ``_connect``/``_close``, and ``frame_batches``/``frames`` over ``_next_batch``."""
 
     async def __aenter__(self) -> Self:
         await self._connect()
@@ -590,13 +657,21 @@ class MocapSource(abc.ABC):
     ) -> None:
         await self._close()
 
+    async def frame_batches(self) -> AsyncIterator[Batch]:
+        """Frames in frame-number order, in batches of what arrived together (never empty);
+        duplicates and frames too late to put in place dropped and counted."""
+        while (batch := await self._next_batch()) is not None:
+            yield batch
+
     async def frames(self) -> AsyncIterator[Frame]:
-        """Frames in arrival order, duplicates and out-of-order frames dropped and counted."""
-        while True:
-            frame = await self._next_frame()
-            if frame is None:
-                return
-            yield frame
+        """The frames of :meth:`frame_batches`, one by one."""
+        async for batch in self.frame_batches():
+            for frame in batch:
+                yield frame
+
+    @abc.abstractmethod
+    async def _next_batch(self) -> Batch | None:
+        """The next batch, or None when the stream ended for good."""
 
     @abc.abstractmethod
     async def _connect(self) -> None: ...
@@ -604,9 +679,111 @@ class MocapSource(abc.ABC):
     @abc.abstractmethod
     async def _close(self) -> None: ...
 
-    @abc.abstractmethod
-    async def _next_frame(self) -> Frame | None:
-        """The next frame, or None when the stream ended for good."""
+
+class MocapSource(StreamTemplate):
+    """A live skeleton stream: ``async with source: async for batch in source.frame_batches()``
+    (or ``async for frame in source.frames()``, the same stream frame by frame).
+
+    The base owns the delivery: a vendor client implements ``_connect`` and ``_close``, sets
+    ``self.skeleton`` once the vendor's description is known, decodes what it receives and
+    hands each Frame to :meth:`deliver` (datagrams that may overtake each other) or
+    :meth:`deliver_in_order` (a TCP stream), counts what its codec refuses with
+    :meth:`count_malformed` and calls :meth:`end_stream` when the stream ends. The base
+    sequences and counts frames in ``self.health``, batches them per wake-up of the event loop
+    and keeps the newest ``queue_size`` frames when the consumer is slow. A source that is
+    asked for each frame (a pull protocol) overrides :meth:`_next_batch` instead.
+
+    ``rate_hz`` is the nominal frame rate (from the server's description or the client's
+    option; None while unknown). ``datagram_tap``, when set on a UDP-receiving source, is
+    called as ``tap(payload, source address, local address, time.time_ns())`` with every data
+    datagram received, before it is decoded (malformed ones too): the raw recorder's hook.
+    An exception in the tap is logged and counted in ``tap_errors``; the stream goes on.
+    """
+
+    name: ClassVar[str] = "abstract"
+    #: how log lines name the vendor
+    label: ClassVar[str] = "mocap source"
+    rate_hz: float | None = None
+    datagram_tap: DatagramTap | None = None
+    #: told what the client learnt on its own that an operator should know (it reconnected,
+    #: the server answers another protocol version); a session journals it
+    on_note: Callable[[str], None] | None = None
+    #: why a source without take control has none (shown to the operator)
+    no_take_control: ClassVar[str] = "this source offers no control of the vendor's recording"
+
+    def __init__(self, *, queue_size: int = 4096, health: StreamHealth | None = None) -> None:
+        self.skeleton: Skeleton | None = None
+        self.health = health if health is not None else StreamHealth()
+        self.tap_errors = 0
+        self._delivery = FrameQueue(self.health, queue_size)
+        self._warned_malformed = False
+
+    @property
+    def take_control(self) -> TakeControl | None:
+        """Control of the vendor's own recording, where the protocol offers it (else None,
+        and :attr:`no_take_control` says why)."""
+        return None
+
+    @property
+    def queue_overflows(self) -> int:
+        """Frames discarded because the consumer fell behind (also in ``health``)."""
+        return self.health.queue_overflows
+
+    def tap_datagram(self, data: bytes, source: tuple[Any, ...], local: tuple[Any, ...]) -> None:
+        """Hand one received data datagram to :attr:`datagram_tap` (if set), never raising."""
+        tap = self.datagram_tap
+        if tap is None:
+            return
+        try:
+            tap(data, source[:2], local[:2], time.time_ns())
+        except Exception:
+            self.tap_errors += 1
+            if self.tap_errors == 1:
+                logger.exception("%s: datagram tap failed; counting further failures", self.name)
+
+    # -- delivery (for the vendor clients) ----------------------------------------------------
+
+    def deliver(self, frame: Frame, latency_s: float | None = None) -> None:
+        """Hand ``frame`` on in frame-number order (datagrams that overtook each other are put
+        back in place); duplicates and frames too late for that are counted and dropped."""
+        self._delivery.put(frame, latency_s)
+
+    def deliver_in_order(self, frame: Frame, latency_s: float | None = None) -> bool:
+        """Hand on ``frame`` of a stream that cannot reorder (TCP): counted in ``health``,
+        dropped there (False) when it repeats or goes back."""
+        if not self.health.observe_frame(
+            frame.frame_number, frame.host_time_ns, latency_s, frame.source_time
+        ):
+            return False
+        self._delivery.put_in_order(frame)
+        return True
+
+    def note(self, text: str) -> None:
+        """Log ``text`` and tell :attr:`on_note` (never raising)."""
+        logger.warning("%s", text)
+        hook = self.on_note
+        if hook is None:
+            return
+        try:
+            hook(text)
+        except Exception:
+            logger.exception("%s: note listener failed", self.name)
+
+    def count_malformed(self, exc: Exception) -> None:
+        """What the codec refused: counted, and logged once (a bad sender would flood)."""
+        self.health.observe_malformed()
+        if not self._warned_malformed:
+            self._warned_malformed = True
+            logger.warning("%s: malformed data skipped (%s); counting the rest", self.label, exc)
+
+    def end_stream(self) -> None:
+        """The stream ended for good: what was received is still delivered, then the end."""
+        self._delivery.end()
+
+    # -- consuming ----------------------------------------------------------------------------
+
+    async def _next_batch(self) -> Batch | None:
+        return await self._delivery.get_batch()
 
 
 SOURCE_ENTRY_POINTS = "mocapbench.sources"

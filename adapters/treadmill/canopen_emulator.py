@@ -20,7 +20,7 @@ from typing import Any
 import canopen
 
 from .belt_model import BeltModel, check_time_scale
-from .canopen_drive import (
+from .canopen import (
     ABORT_CONNECTION_OPTION,
     CONSUMER_HEARTBEAT,
     CONTROLWORD,

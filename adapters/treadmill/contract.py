@@ -108,6 +108,15 @@ class Treadmill(abc.ABC):
         Must never start the belt.
         """
 
+    async def connect_read_only(self) -> None:
+        """Open the link to read the device's state only: nothing written, nothing armed.
+
+        For a monitor beside the master that drives the belt: a monitor that wrote (armed the
+        watchdog, say) would feed the device watchdog and keep a belt alive whose master died.
+        Only :meth:`status` and :meth:`read_speed` may follow.
+        """
+        raise TreadmillError(f"{self.name}: this driver cannot read the belt without writing")
+
     @abc.abstractmethod
     async def close(self) -> None:
         """Release the link (the device watchdog then stops a belt still running)."""

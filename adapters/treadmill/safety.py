@@ -32,7 +32,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
@@ -42,6 +42,8 @@ from .contract import (
     BeltState,
     Treadmill,
     TreadmillError,
+    TreadmillNoAnswer,
+    TreadmillRefused,
     TreadmillStatus,
 )
 
@@ -61,6 +63,18 @@ class BeltLatched(TreadmillError):
 
 class ContactLost(TreadmillError):
     """The device stopped answering; its own watchdog is now what stops the belt."""
+
+
+class DriveNotAnswering(TreadmillNoAnswer):
+    """A driver's no-answer, said for the operator: what failed, what stops the belt, what to do."""
+
+
+class DriveAnsweredWrongly(TreadmillRefused):
+    """A driver's refusal or garbled reply, said for the operator the same way."""
+
+
+#: what an operator checks when the drive cannot be reached
+CHECK_THE_LINK = "check the drive's power, its cable and its address, then start a new session"
 
 
 @dataclass(frozen=True)
@@ -253,7 +267,37 @@ class SafeTreadmill:
     async def status(self) -> TreadmillStatus:
         """Read the belt state back from the device."""
         self._require_contact()
-        return await self._read_status()
+        async with self._explained():
+            return await self._read_status()
+
+    @contextlib.asynccontextmanager
+    async def _explained(self) -> AsyncIterator[None]:
+        """A driver error leaves this layer in words an operator can act on (the driver's own
+        text kept in brackets): the session journals it as the reason it stopped."""
+        try:
+            yield
+        except (DriveNotAnswering, DriveAnsweredWrongly):
+            raise
+        except TreadmillNoAnswer as exc:
+            raise DriveNotAnswering(
+                f"the belt drive is not answering ({exc}); {self._who_stops_the_belt()}; "
+                f"{CHECK_THE_LINK}"
+            ) from exc
+        except TreadmillRefused as exc:
+            raise DriveAnsweredWrongly(
+                f"the belt drive refused a command or answered what this driver cannot read "
+                f"({exc}); {self._who_stops_the_belt()}; check the drive's display for a fault "
+                "and the cable for noise, then start a new session"
+            ) from exc
+
+    def _who_stops_the_belt(self) -> str:
+        watchdog = self.driver.watchdog_s
+        if watchdog:
+            return (
+                "the belt is being stopped (if no command gets through, the drive's own "
+                f"{watchdog:g} s comm-loss watchdog stops it)"
+            )
+        return "the belt may still run: stop it at its console"
 
     async def _read_status(self) -> TreadmillStatus:
         """One read-back; callers that ask while one is on the wire share its answer, so the
@@ -344,8 +388,8 @@ class SafeTreadmill:
         self._check_heartbeat_gap()
         if self._contact_lost is not None:
             raise ContactLost(
-                f"{self.driver.name} stopped answering ({self._contact_lost}); its own "
-                "watchdog stops the belt"
+                f"the belt drive ({self.driver.name}) stopped answering ({self._contact_lost}); "
+                f"{self._who_stops_the_belt()}; {CHECK_THE_LINK}"
             )
 
     # -- commands -------------------------------------------------------------------------
@@ -353,6 +397,10 @@ class SafeTreadmill:
     async def start(self) -> None:
         """Start the belt at zero speed and wait until the device reads back running."""
         self._require_contact()
+        async with self._explained():
+            await self._start()
+
+    async def _start(self) -> None:
         status = await self._read_status()
         if self._latched is not None:
             raise BeltLatched(f"not starting: {self._latched}; an operator reset is required")
@@ -388,13 +436,30 @@ class SafeTreadmill:
             and status.actual_kmh <= STILL_KMH
         )
 
-    async def set_speed(self, kmh: float) -> float:
+    async def set_speed(self, kmh: float, *, accel_mps2: float | None = None) -> float:
         """Ramp the running belt to ``kmh``; returns the speed commanded at device resolution.
 
-        Refuses (before sending anything) a negative speed or one above the cap.
+        The ramp runs at the acceleration limit, or at ``accel_mps2`` when that is gentler (a
+        protocol's own ramp; never faster than the limit). Refuses (before sending anything) a
+        negative speed or one above the cap.
         """
         self._require_contact()
         target = self.check_speed(kmh)
+        async with self._explained():
+            await self._set_speed(kmh, target, self._ramp_rate_kmh_s(accel_mps2))
+        return target
+
+    def _ramp_rate_kmh_s(self, accel_mps2: float | None) -> float | None:
+        """The software ramp's rate for a requested acceleration; None: the limit's, where
+        the device may ramp by itself."""
+        limit = self.limits.accel_mps2
+        if accel_mps2 is None or accel_mps2 >= limit - 1e-12:
+            return None
+        if not math.isfinite(accel_mps2) or accel_mps2 <= 0:
+            raise TreadmillError(f"acceleration must be > 0 m/s², not {accel_mps2}")
+        return accel_mps2 * KMH_PER_MPS
+
+    async def _set_speed(self, kmh: float, target: float, rate_kmh_s: float | None) -> None:
         if self._latched is not None:
             raise BeltLatched(f"not changing speed: {self._latched}")
         status = await self._read_status()
@@ -408,8 +473,7 @@ class SafeTreadmill:
                 self.driver.resolution_kmh,
                 target,
             )
-        await self._ramp_to(target)
-        return target
+        await self._ramp_to(target, rate_kmh_s)
 
     def check_speed(self, kmh: float) -> float:
         """The device-resolution speed for a request, or a refusal (negative, above the cap)."""
@@ -423,22 +487,24 @@ class SafeTreadmill:
             target -= self.driver.resolution_kmh
         return max(0.0, target)
 
-    async def _ramp_to(self, target: float) -> None:
+    async def _ramp_to(self, target: float, rate_kmh_s: float | None = None) -> None:
+        """To ``target`` at the limit (the device's own ramp where it has one), or along a
+        software ramp at ``rate_kmh_s`` (gentler than the limit)."""
         try:
-            if self._device_ramp:
+            if self._device_ramp and rate_kmh_s is None:
                 await self._command(target)
             else:
-                await self._software_ramp(target)
+                limit_kmh_s = self.limits.accel_mps2 * KMH_PER_MPS
+                await self._software_ramp(target, min(rate_kmh_s or limit_kmh_s, limit_kmh_s))
         except (TreadmillError, OSError, TimeoutError) as exc:
             await self._emergency_stop(f"ramp to {target:.3f} km/h failed")
             if isinstance(exc, TreadmillError):
                 raise
             raise TreadmillError(f"ramp to {target:.3f} km/h failed: {exc}") from exc
 
-    async def _software_ramp(self, target: float) -> None:
+    async def _software_ramp(self, target: float, rate_kmh_s: float) -> None:
         """Move the setpoint along v0 ± a·t, rounded towards v0 so the line is never crossed."""
         start_kmh = self._commanded_kmh
-        rate_kmh_s = self.limits.accel_mps2 * KMH_PER_MPS
         resolution = self.driver.resolution_kmh or 1e-9
         rising = target > start_kmh
         t0 = self._clock()
@@ -476,6 +542,10 @@ class SafeTreadmill:
             await self._emergency_stop("stop(success=False)")
             return
         self._require_contact()
+        async with self._explained():
+            await self._ramp_down_and_stop()
+
+    async def _ramp_down_and_stop(self) -> None:
         status = await self._read_status()
         if status.state is BeltState.RUNNING and self._latched is None:
             await self._ramp_to(0.0)

@@ -36,6 +36,7 @@ class SimTreadmill(Treadmill):
         self._armed_watchdog_s = watchdog_s
         self._clock = clock
         self._connected = False
+        self._read_only = False
 
     @classmethod
     def from_profile(cls, profile: TreadmillProfile, **connection: Any) -> SimTreadmill:
@@ -57,45 +58,60 @@ class SimTreadmill(Treadmill):
         self.belt.advance(self._clock())
         return self.belt.actual_kmh
 
+    def _command_now(self) -> float:
+        if self._read_only:
+            raise TreadmillError("sim treadmill: connected read-only, commands refused")
+        return self._now()
+
     def _now(self) -> float:
         if not self._connected:
             raise TreadmillError("sim treadmill: not connected")
         return self._clock()
 
     async def connect(self) -> None:
-        self._connected = True
+        self._connected, self._read_only = True, False
         self.belt.watchdog_s = self._armed_watchdog_s
         self.belt.contact(self._clock())
+
+    async def connect_read_only(self) -> None:
+        self._connected, self._read_only = True, True
+
+    def _feed(self, now: float) -> None:
+        """A read feeds the watchdog, as on most drives; a read-only link only looks."""
+        if self._read_only:
+            self.belt.advance(now)
+        else:
+            self.belt.contact(now)
 
     async def close(self) -> None:
         self._connected = False
 
     async def set_speed(self, kmh: float) -> float:
         commanded = self.quantise(kmh)
-        now = self._now()
+        now = self._command_now()
         self.belt.contact(now)
         self.belt.set_target(commanded, now)
         return commanded
 
     async def read_speed(self) -> float:
         now = self._now()
-        self.belt.contact(now)
+        self._feed(now)
         return self.belt.actual_kmh
 
     async def start(self) -> None:
-        now = self._now()
+        now = self._command_now()
         self.belt.contact(now)
         if not self.belt.start(now):
             raise TreadmillRefused(f"sim treadmill: belt held by {self.belt.state.value}")
 
     async def stop(self, success: bool = True) -> None:
-        now = self._now()
+        now = self._command_now()
         self.belt.contact(now)
         self.belt.stop(now)
 
     async def status(self) -> TreadmillStatus:
         now = self._now()
-        self.belt.contact(now)
+        self._feed(now)
         return TreadmillStatus(
             state=self.belt.state,
             actual_kmh=self.belt.actual_kmh,

@@ -48,6 +48,7 @@ class TrackmasterTreadmill(Treadmill):
         self.baud = baud
         self.timeout_s = timeout_s
         self._serial: Any = None
+        self._read_only = False
         self._io_lock = threading.Lock()
         self._acknowledged_running = False
 
@@ -76,6 +77,8 @@ class TrackmasterTreadmill(Treadmill):
         """Send one request, return the reply's data bytes (after the checked reply byte)."""
         if self._serial is None:
             raise TreadmillError(f"{self.name}: not connected")
+        if self._read_only and opcode < codec.STATUS:  # 0xA0-0xAA command, 0xC0-0xC4 read
+            raise TreadmillError(f"{self.name}: connected read-only, no commands")
         return await asyncio.to_thread(self._request_blocking, opcode, data)
 
     def _request_blocking(self, opcode: int, data: bytes) -> bytes:
@@ -109,6 +112,21 @@ class TrackmasterTreadmill(Treadmill):
     # -- contract -------------------------------------------------------------------------
 
     async def connect(self) -> None:
+        await self._open()
+        self._read_only = False
+        try:
+            await self.status()  # the comms test; never a start
+        except TreadmillError:
+            await self.close()
+            raise
+
+    async def connect_read_only(self) -> None:
+        """Opens the port only. The protocol has no passive read: every request, a status
+        read too, feeds the controller's watchdog, so a monitor here must poll sparingly."""
+        await self._open()
+        self._read_only = True
+
+    async def _open(self) -> None:
         try:
             self._serial = await asyncio.to_thread(
                 serial.serial_for_url,
@@ -121,11 +139,6 @@ class TrackmasterTreadmill(Treadmill):
             )
         except (serial.SerialException, ValueError) as exc:
             raise TreadmillNoAnswer(f"{self.name}: cannot open {self.port}: {exc}") from None
-        try:
-            await self.status()  # the comms test; never a start
-        except TreadmillError:
-            await self.close()
-            raise
 
     async def close(self) -> None:
         link, self._serial = self._serial, None

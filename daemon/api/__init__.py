@@ -7,6 +7,7 @@ treadmill, at most one session, the event bus (events.py) and the control lease
 """
 
 from .app import create_app
-from .state import ApiError, Daemon
+from .errors import ApiError
+from .state import Daemon
 
 __all__ = ["ApiError", "Daemon", "create_app"]

@@ -37,12 +37,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from mocapbench.motion import MocapbenchError
+from mocapbench.motion.jsonable import to_jsonable
 
 from ..storage.database import SUBJECT_CODE
-from .events import KINDS, jsonable
+from .errors import ApiError, NotFound
+from .events import KINDS
 from .guard import HostPolicy, RequestGuard
 from .security import FailedTokens, LeaseConflict, client_key, token_matches
-from .state import ApiError, NotFound, SessionHandle, StationView
+from .state import SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
 
@@ -125,6 +127,8 @@ class SourceOut(BaseModel):
     error: str | None
     skeleton: dict[str, Any] | None
     health: dict[str, Any] | None
+    #: the coordinate and anatomy checks of the newest frames (None: not judged yet)
+    coordinates: list[dict[str, Any]] | None = None
 
 
 class TreadmillOut(BaseModel):
@@ -146,6 +150,10 @@ class TreadmillOut(BaseModel):
 
 SessionId = Annotated[int, PathParam(ge=1, le=MAX_SESSION_ID, description="Session id")]
 SessionRef = Annotated[int, Field(ge=1, le=MAX_SESSION_ID)]
+#: score sets to report instead of each session's newest live one (ids, one per session)
+ScoreSetQuery = Annotated[list[SessionRef] | None, Query(max_length=20)]
+#: score the recordings again and say whether that reproduces the stored sets
+VerifyQuery = Annotated[bool, Query()]
 Filter = Annotated[str | None, Query(min_length=1, max_length=200, pattern=PLAIN)]
 ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"description": "No bearer token"},
@@ -274,7 +282,7 @@ def create_app(daemon: StationView, *, manage: bool = True) -> FastAPI:
             problems.append(f"{where}: {error.get('msg', 'invalid')}")
         content = {"detail": "; ".join(problems) or "invalid request", "errors": exc.errors()}
         # the input is echoed: a lone surrogate in it must not make the answer unencodable
-        return JSONResponse(_encodable(jsonable(content)), status_code=422)
+        return JSONResponse(_encodable(to_jsonable(content)), status_code=422)
 
     app.include_router(api_router(), prefix=PREFIX)
     _self_hosted_docs(app)
@@ -323,9 +331,15 @@ async def _in_executor(request: Request, work: Callable[[], T]) -> T:
 
 
 def api_router() -> APIRouter:
+    """Every ``/api/v1`` route, added by resource."""
     router = APIRouter()
+    for add in (_status_routes, _control_routes, _session_routes, _result_routes, _event_routes):
+        add(router)
+    return router
 
-    # -- status (open) ---------------------------------------------------------------------
+
+def _status_routes(router: APIRouter) -> None:
+    """Health, sources and their diagnosis, the treadmill, the protocols: open to read."""
 
     @router.get("/health", response_model=HealthOut, tags=["status"])
     async def health(daemon: DaemonDep) -> HealthOut:
@@ -342,12 +356,21 @@ def api_router() -> APIRouter:
     @router.get("/sources", response_model=list[SourceOut], tags=["status"])
     async def sources(daemon: DaemonDep) -> list[dict[str, Any]]:
         """The configured mocap source: connected, its skeleton, live stream health."""
-        return [jsonable(s) for s in daemon.sources()]
+        return [to_jsonable(s) for s in daemon.sources()]
+
+    @router.get("/sources/diagnosis", tags=["status"])
+    async def sources_diagnosis(daemon: DaemonDep) -> dict[str, Any]:
+        """Why is nothing arriving? The network steps of ``mocapbench doctor`` for the
+        configured source (interfaces, route, subnet, ports, the server's hello and version,
+        multicast), then the station's own stream; each step green or red with its fix."""
+        from mocapbench.daemon.diagnosis import station_diagnosis
+
+        return dict(_encodable(await station_diagnosis(daemon.settings, daemon.sources())))
 
     @router.get("/treadmill", response_model=TreadmillOut, tags=["status"])
     async def treadmill(daemon: DaemonDep) -> dict[str, Any]:
         """The belt as last read back (the heartbeat reads it a few times a second)."""
-        return dict(jsonable(daemon.treadmill_status()))
+        return dict(to_jsonable(daemon.treadmill_status()))
 
     @router.post(
         "/treadmill/reset",
@@ -361,7 +384,7 @@ def api_router() -> APIRouter:
         stop nobody asked for), after checking the subject and the cause; 409 while a session
         runs or while the device still reports its fault."""
         logger.warning("treadmill reset requested by %r", controller)
-        return dict(jsonable(await daemon.reset_treadmill()))
+        return dict(to_jsonable(await daemon.reset_treadmill()))
 
     @router.get("/protocols", response_model=list[ProtocolOut], tags=["protocols"])
     def protocols(daemon: DaemonDep) -> list[dict[str, Any]]:
@@ -378,7 +401,9 @@ def api_router() -> APIRouter:
     def protocol(daemon: DaemonDep, name: Annotated[str, PathParam(max_length=200)]) -> Any:
         return daemon.protocol(name).as_dict()
 
-    # -- control ---------------------------------------------------------------------------
+
+def _control_routes(router: APIRouter) -> None:
+    """Who holds control of the station (the lease every action needs)."""
 
     @router.get("/control", response_model=ControlOut, tags=["control"])
     async def control_status(daemon: DaemonDep) -> ControlOut:
@@ -421,7 +446,9 @@ def api_router() -> APIRouter:
         daemon.control.release(lease)
         return Response(status_code=204)
 
-    # -- sessions --------------------------------------------------------------------------
+
+def _session_routes(router: APIRouter) -> None:
+    """Create, list and read sessions; start, confirm, pause, resume, abort."""
 
     @router.post(
         "/sessions",
@@ -457,7 +484,7 @@ def api_router() -> APIRouter:
         rows = daemon.db.list_sessions(system=system, subject=subject, state=state)
         low, high = _aware(since), _aware(until)
         return [
-            jsonable(row)
+            to_jsonable(row)
             for row in rows
             if (low is None or row["created_at"] >= low)
             and (high is None or row["created_at"] <= high)
@@ -478,14 +505,14 @@ def api_router() -> APIRouter:
         stored = await _stored_json(request, daemon, session_id)
         mine = daemon.active_id() == session_id
         live = daemon.live_progress(session_id) if mine else None
-        tail = json.dumps({"active": mine, "live": jsonable(live)}, allow_nan=False)
+        tail = json.dumps({"active": mine, "live": to_jsonable(live)}, allow_nan=False)
         body = stored[:-1] + b"," + tail[1:].encode() if stored != b"{}" else tail.encode()
         return Response(body, media_type="application/json")
 
     @router.get("/sessions/{session_id}/journal", tags=["sessions"], responses={404: {}})
     def session_journal(daemon: DaemonDep, session_id: SessionId) -> list[dict[str, Any]]:
         """Every state transition with its reason, in order."""
-        return list(jsonable(daemon.stored_detail(session_id)["journal"]))
+        return list(to_jsonable(daemon.stored_detail(session_id)["journal"]))
 
     action: dict[str, Any] = {
         "dependencies": [Authorized],
@@ -535,24 +562,30 @@ def api_router() -> APIRouter:
         text = f"operator abort ({who or 'API'}): {reason}"
         return _state(await daemon.abort_session(session_id, text))
 
-    # -- results ---------------------------------------------------------------------------
+
+def _result_routes(router: APIRouter) -> None:
+    """Scores, comparisons, the report and its figures (stored, not re-scored)."""
 
     @router.get("/sessions/{session_id}/results", tags=["results"], responses={404: {}})
     def session_results(daemon: DaemonDep, session_id: SessionId) -> dict[str, Any]:
         """Measures per stage and side: the latest score set of each origin."""
         daemon.stored_detail(session_id)  # 404 when unknown
         rows = daemon.db.results(session_id=session_id)
-        return dict(jsonable(rows[0]))
+        return dict(to_jsonable(rows[0]))
 
     @router.get("/results/compare", tags=["results"], responses={409: {}, 404: {}})
     async def compare(
         request: Request,
         daemon: DaemonDep,
         sessions: Annotated[list[SessionRef], Query(min_length=2, max_length=20)],
+        score_set: ScoreSetQuery = None,
+        verify: VerifyQuery = False,
     ) -> dict[str, Any]:
-        """Ranking and selectivity of the sessions' systems (scored from their recordings)."""
-        systems = await _systems(request, daemon, sessions)
-        return dict(jsonable(await _in_executor(request, lambda: _document(systems, True))))
+        """Ranking, selectivity and superiority of the sessions' systems, from each session's
+        newest live score set (or those named by ``score_set``) as stored; ``verify`` scores
+        the recordings again."""
+        document = await _stored_document(request, daemon, sessions, score_set, verify)
+        return dict(to_jsonable(document))
 
     @router.get(
         "/sessions/{session_id}/report",
@@ -565,14 +598,18 @@ def api_router() -> APIRouter:
         daemon: DaemonDep,
         session_id: SessionId,
         compare: Annotated[list[SessionRef] | None, Query(max_length=20)] = None,
+        score_set: ScoreSetQuery = None,
+        verify: VerifyQuery = False,
     ) -> Response:
-        """The HTML report of the session (and of ``compare`` sessions beside it)."""
-        systems = await _systems(request, daemon, [session_id, *(compare or [])])
+        """The HTML report of the session (and of ``compare`` sessions beside it) from the
+        stored score sets: the newest live one of each, or those named by ``score_set``."""
+        sessions = [session_id, *(compare or [])]
+        document = await _stored_document(request, daemon, sessions, score_set, verify)
 
         def render() -> str:
             from mocapbench.daemon.report import render_report
 
-            return render_report(_document(systems, len(systems) > 1), systems)
+            return render_report(document)
 
         html = await _in_executor(request, render)
         name = f"mocapbench-session-{session_id:06d}.html"
@@ -589,28 +626,35 @@ def api_router() -> APIRouter:
         responses={200: {"content": {"image/svg+xml": {}}}, 404: {}, 409: {}},
     )
     async def figure(
-        request: Request, daemon: DaemonDep, session_id: SessionId, name: str
+        request: Request,
+        daemon: DaemonDep,
+        session_id: SessionId,
+        name: str,
+        score_set: ScoreSetQuery = None,
     ) -> Response:
-        """A figure of the session's scores: ``pca`` (cumulative explained variance, like the
-        paper's Fig. 1), ``entropy`` (Fig. 2), ``durations`` (step durations)."""
+        """A figure of the session's stored scores (its newest live score set, or
+        ``score_set``): ``pca`` (cumulative explained variance, like the paper's Fig. 1),
+        ``entropy`` (Fig. 2), ``durations`` (step durations)."""
         if name not in FIGURES:
             raise NotFound(f"no figure {name!r} (figures: {', '.join(FIGURES)})")
-        systems = await _systems(request, daemon, [session_id])
+        document = await _stored_document(request, daemon, [session_id], score_set, False)
 
         def draw() -> str:
             from mocapbench.daemon import report as figures
 
-            drawing = {
+            drawing: dict[str, Callable[[Any, Any], str]] = {
                 "pca": figures.explained_variance_figure,
                 "entropy": figures.entropy_figure,
                 "durations": figures.durations_figure,
-            }[name]
-            return drawing(systems)
+            }
+            return drawing[name](document["systems"], document["parameters"])
 
         svg = await _in_executor(request, draw)
         return Response(svg, media_type="image/svg+xml")
 
-    # -- live events -----------------------------------------------------------------------
+
+def _event_routes(router: APIRouter) -> None:
+    """Live events over WebSocket and server-sent events."""
 
     @router.websocket("/events")
     async def events(websocket: WebSocket, kinds: str | None = None) -> None:
@@ -675,8 +719,6 @@ def api_router() -> APIRouter:
             stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
         )
 
-    return router
-
 
 async def _stored_json(request: Request, daemon: StationView, session_id: int) -> bytes:
     """The stored detail as JSON bytes, cached DETAIL_TTL_S unless the daemon changed it since
@@ -702,7 +744,7 @@ async def _stored_json(request: Request, daemon: StationView, session_id: int) -
 
         def read() -> bytes:
             detail = daemon.stored_detail(session_id)
-            return json.dumps(jsonable(detail), allow_nan=False).encode()
+            return json.dumps(to_jsonable(detail), allow_nan=False).encode()
 
         body = await run_in_threadpool(read)
         if len(cache) > 64:
@@ -734,47 +776,37 @@ def _aware(value: datetime | None) -> datetime | None:
     return value.replace(tzinfo=UTC)
 
 
-def _document(systems: dict[str, Any], compare: bool) -> dict[str, Any]:
-    from mocapbench.daemon.results import score_document
-    from mocapbench.scoring.pipeline import compare_systems
-
-    comparison = compare_systems(systems) if compare and len(systems) > 1 else None
-    return score_document(systems, comparison)
-
-
-async def _systems(request: Request, daemon: StationView, session_ids: list[int]) -> dict[str, Any]:
-    """The sessions' pooled scores from their recordings, by system label (cached while the
-    session's score sets do not change)."""
-    systems: dict[str, Any] = {}
+async def _stored_document(
+    request: Request,
+    daemon: StationView,
+    session_ids: list[int],
+    score_sets: list[int] | None,
+    verify: bool,
+) -> dict[str, Any]:
+    """The report document of the sessions from their stored score sets (scored again only
+    with ``verify`` or for a set stored without its document; cached while the sessions'
+    score sets do not change)."""
+    versions = []
     for session_id in session_ids:
         detail = await _detail(daemon, session_id)  # 404 when unknown
         if detail["active"]:
             raise ApiError(f"session {session_id} is still running", 409)
-        label = str(detail["system"])
-        if label in systems:
-            label = f"{label} (session {session_id})"
-        systems[label] = await _pooled(request, daemon, session_id, detail)
-    return systems
+        versions.append((session_id, detail["state"], len(detail["score_sets"])))
+    key = (tuple(versions), tuple(score_sets or ()), verify)
+    cache: dict[Any, dict[str, Any]] = request.app.state.scores
+    if key in cache:
+        return cache[key]
 
+    def build() -> dict[str, Any]:
+        from mocapbench.daemon.stored_scores import report_document
 
-async def _pooled(
-    request: Request, daemon: StationView, session_id: int, detail: dict[str, Any]
-) -> Any:
-    cache: dict[int, tuple[Any, Any]] = request.app.state.scores
-    key = (detail["state"], len(detail["score_sets"]))
-    hit = cache.get(session_id)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-
-    def score() -> Any:
-        from mocapbench.daemon.salvage import latest_parameters, score_session
-
-        _, _, pooled, _ = score_session(daemon.db, session_id, latest_parameters(detail))
-        return pooled
+        return report_document(daemon.db, session_ids, score_sets=score_sets or (), verify=verify)
 
     try:
-        pooled = await _in_executor(request, score)
+        document = await _in_executor(request, build)
     except MocapbenchError as exc:
-        raise ApiError(f"session {session_id} cannot be scored: {exc}", 409) from None
-    cache[session_id] = (key, pooled)
-    return pooled
+        raise ApiError(f"sessions {', '.join(map(str, session_ids))}: {exc}", 409) from None
+    if len(cache) > 64:
+        cache.clear()
+    cache[key] = document
+    return document

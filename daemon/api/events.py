@@ -15,44 +15,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
-from datetime import UTC, date, datetime
-from enum import Enum
-from pathlib import Path
+from datetime import UTC, datetime
 from typing import Any
 
-import numpy as np
+from mocapbench.motion.jsonable import to_jsonable
 
 logger = logging.getLogger(__name__)
 
 KINDS = ("transition", "progress", "step", "health", "quality", "stage", "skeleton", "session")
 CLIENT_QUEUE = 256
 STORED_KINDS = frozenset({"transition", "stage", "session"})
-
-
-def jsonable(value: Any) -> Any:
-    """Plain JSON values: numpy to Python, NaN/inf to None, datetimes to ISO text."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | set | frozenset):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, datetime | date):
-        return value.isoformat()
-    if isinstance(value, Enum):
-        return jsonable(value.value)
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, str | int | bool):
-        return value
-    return str(value)
 
 
 @dataclass(eq=False)
@@ -121,7 +95,7 @@ class EventBus:
             "kind": kind,
             "session": session,
             "at": datetime.now(UTC).isoformat(),
-            "data": jsonable(data),
+            "data": to_jsonable(data),
         }
         for relay in self._relays:
             relay(message)

@@ -3,10 +3,10 @@
 The daemon keeps its source open from start to stop, so stream health is visible before and
 between sessions. One task reads ``source.frames()``; every frame goes to the frame listeners
 (the live skeleton events) and to each open :class:`HubSourceView`. A session consumes the
-stream through a view, an ordinary :class:`MocapSource`, so the session engine and the recorder
-are the same code as on the terminal. When the stream ends or cannot be opened, the hub tells
-the views (their ``frames()`` end: a running session aborts) and opens the source again after
-``retry_s``.
+stream through a view, a :class:`~mocapbench.adapters.mocap.source.FrameStream` like any
+vendor client, so the session engine and the recorder are the same code as on the terminal.
+When the stream ends or cannot be opened, the hub tells the views (their ``frames()`` end: a
+running session aborts) and opens the source again after ``retry_s``.
 """
 
 from __future__ import annotations
@@ -15,67 +15,89 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from typing import Any
 
-from mocapbench.adapters.mocap.source import DatagramTap, MocapSource, StreamHealth
+from mocapbench.adapters.mocap.source import (
+    Batch,
+    DatagramTap,
+    FrameQueue,
+    MocapSource,
+    StreamHealth,
+    StreamTemplate,
+    TakeControl,
+)
 from mocapbench.motion import Frame, Skeleton
+from mocapbench.protocol.sanity import check_coordinates
 
 logger = logging.getLogger(__name__)
 
-FrameListener = Callable[[Frame], None]
+#: called with each batch of frames the source delivered (never empty)
+FrameListener = Callable[[Sequence[Frame]], None]
 #: a source whose last frame is older than this (wall seconds) is shown as not connected
 STALE_AFTER_S = 2.0
 #: frames a view holds for a consumer that is behind (10 s at 250 Hz, scaled 4x: ~2.5 s)
 VIEW_QUEUE_FRAMES = 10_000
+#: the newest frames the coordinate checks look at (2 s at 250 Hz), judged at most this often
+COORDINATE_FRAMES = 500
+COORDINATE_EVERY_S = 2.0
+#: of those, about this many, evenly spread, are judged (enough for means and percentiles)
+COORDINATE_JUDGED_FRAMES = 125
 
 
-class HubSourceView(MocapSource):
-    """The hub's stream as a MocapSource: ``async with`` attaches, leaving detaches.
+class HubSourceView(StreamTemplate):
+    """The hub's stream as a :class:`FrameStream`: ``async with`` attaches, leaving detaches.
 
-    Skeleton, nominal rate, health and the datagram tap are those of the hub's source (the
-    recorder's tap therefore sees the datagrams of the one reader). Frames the consumer does
-    not take fast enough are counted in ``overflow`` and dropped, never blocking the hub.
+    Name, skeleton, nominal rate, health and the datagram tap are those of the hub's source
+    (the recorder's tap therefore sees the datagrams of the one reader). Frames the consumer
+    does not take fast enough are counted in ``overflow`` and dropped, never blocking the hub.
     """
+
+    on_note: Callable[[str], None] | None = None
 
     def __init__(self, hub: SourceHub, queue_frames: int = VIEW_QUEUE_FRAMES) -> None:
         self._hub = hub
         self._fallback_health = StreamHealth()
-        super().__init__()
-        # a MocapSource names its kind in a class variable; a view carries its source's name
-        object.__setattr__(self, "name", hub.name)
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_frames)
-        self.overflow = 0
+        # the view's own queue: what this consumer could not take is counted here, not in
+        # the stream's health (the stream delivered it)
+        self._delivery = FrameQueue(StreamHealth(), queue_frames)
         self._attached = False
 
-    # the base class assigns these in __init__; a view reads them from the hub's source
+    @property
+    def name(self) -> str:
+        return self._hub.name
+
+    @property
+    def overflow(self) -> int:
+        """Frames dropped because this view's consumer fell behind."""
+        return self._delivery.overflows
+
     @property
     def skeleton(self) -> Skeleton | None:
         source = self._hub.source
         return source.skeleton if source is not None else None
-
-    @skeleton.setter
-    def skeleton(self, value: Skeleton | None) -> None:
-        pass
 
     @property
     def health(self) -> StreamHealth:
         source = self._hub.source
         return source.health if source is not None else self._fallback_health
 
-    @health.setter
-    def health(self, value: StreamHealth) -> None:
-        pass
-
     @property
     def rate_hz(self) -> float | None:
         source = self._hub.source
         return source.rate_hz if source is not None else None
 
-    @rate_hz.setter
-    def rate_hz(self, value: float | None) -> None:
-        pass
+    @property
+    def take_control(self) -> TakeControl | None:
+        source = self._hub.source
+        return source.take_control if source is not None else None
+
+    @property
+    def no_take_control(self) -> str:
+        source = self._hub.source
+        return source.no_take_control if source is not None else "the source is not open"
 
     @property
     def datagram_tap(self) -> DatagramTap | None:
@@ -85,17 +107,16 @@ class HubSourceView(MocapSource):
     def datagram_tap(self, tap: DatagramTap | None) -> None:
         self._hub.datagram_tap = tap
 
-    def offer(self, frame: Frame | None) -> None:
-        """A frame from the hub (None: the stream ended)."""
-        try:
-            self._queue.put_nowait(frame)
-        except asyncio.QueueFull:
-            if frame is None:  # the end must arrive: make room for it
-                with contextlib.suppress(asyncio.QueueEmpty):
-                    self._queue.get_nowait()
-                self._queue.put_nowait(None)
-            else:
-                self.overflow += 1
+    def offer(self, batch: Sequence[Frame]) -> None:
+        """A batch from the hub."""
+        self._delivery.put_batch_in_order(batch)
+
+    def end(self) -> None:
+        """The hub's stream ended: what was offered is still delivered, then the end."""
+        self._delivery.end()
+
+    async def _next_batch(self) -> Batch | None:
+        return await self._delivery.get_batch()
 
     async def _connect(self) -> None:
         self._attached = True
@@ -108,9 +129,6 @@ class HubSourceView(MocapSource):
             logger.warning(
                 "%s view: %d frame(s) dropped (consumer behind)", self.name, self.overflow
             )
-
-    async def _next_frame(self) -> Frame | None:
-        return await self._queue.get()
 
 
 class SourceHub:
@@ -141,6 +159,10 @@ class SourceHub:
         self._tap: DatagramTap | None = None
         self._task: asyncio.Task[None] | None = None
         self._stopping = False
+        self._recent: deque[Frame] = deque(maxlen=COORDINATE_FRAMES)
+        self._coordinates: list[dict[str, Any]] | None = None
+        self._coordinates_at = -COORDINATE_EVERY_S
+        self._judging = False
 
     # -- listeners ----------------------------------------------------------------------------
 
@@ -152,7 +174,7 @@ class SourceHub:
             self._listeners.remove(listener)
 
     def view(self) -> HubSourceView:
-        """A MocapSource over this hub for one consumer (a session)."""
+        """A FrameStream over this hub for one consumer (a session)."""
         return HubSourceView(self)
 
     def attach(self, view: HubSourceView) -> None:
@@ -170,6 +192,18 @@ class SourceHub:
         self._tap = tap
         if self.source is not None:
             self.source.datagram_tap = tap
+
+    def _forward_note(self, text: str) -> None:
+        """What the source noted (it reconnected, the server answers another version) goes
+        to each attached view's consumer, so a session under `serve` journals it too."""
+        for view in list(self._views):
+            hook = view.on_note
+            if hook is None:
+                continue
+            try:
+                hook(text)
+            except Exception:
+                logger.exception("source %s: note listener failed", self.name)
 
     # -- running ------------------------------------------------------------------------------
 
@@ -209,32 +243,33 @@ class SourceHub:
     async def _read_once(self) -> None:
         source = self._opener()
         source.datagram_tap = self._tap
+        source.on_note = self._forward_note
         self.source = source
+        self._recent.clear()
+        self._coordinates = None
+        self._coordinates_at = -COORDINATE_EVERY_S
         async with source:
             self.connected = True
             self.connects += 1
             self.error = None
             logger.info("source %s connected", self.name)
-            count = 0
-            async for frame in source.frames():
+            async for batch in source.frame_batches():
                 self.last_frame_monotonic = time.monotonic()
-                if count % 32 == 0:  # a wall-clock stamp for people; cheap enough this often
-                    self.last_frame_at = datetime.now(UTC).isoformat(timespec="milliseconds")
-                self.frames += 1
+                self.last_frame_at = datetime.now(UTC).isoformat(timespec="milliseconds")
+                self.frames += len(batch)
+                self._recent.extend(batch)
                 for view in list(self._views):
-                    view.offer(frame)
+                    view.offer(batch)
                 for listener in list(self._listeners):
                     try:
-                        listener(frame)
+                        listener(batch)
                     except Exception:
                         logger.exception("source hub listener %r failed", listener)
-                count += 1
-                if count % 32 == 0:
-                    await asyncio.sleep(0)  # a backlog must not starve the other tasks
+                await asyncio.sleep(0)  # a backlog of batches must not starve the other tasks
 
     def _end_views(self) -> None:
         for view in list(self._views):
-            view.offer(None)
+            view.end()
 
     # -- status -------------------------------------------------------------------------------
 
@@ -247,6 +282,41 @@ class SourceHub:
         but delivers nothing is not connected)."""
         silent = self.silent_s()
         return self.connected and silent is not None and silent <= self.stale_after_s
+
+    def coordinates(self) -> list[dict[str, Any]] | None:
+        """The coordinate and anatomy checks of the newest frames (protocol/sanity.py), for
+        the pre-flight list; None until a skeleton and enough frames have come. They are
+        judged in a worker thread (a few hundred ms on a loaded PC: the belt's heartbeat
+        shares this loop), so a call returns the last verdict and starts the next when due."""
+        source = self.source
+        skeleton = source.skeleton if source is not None else None
+        now = time.monotonic()
+        due = now - self._coordinates_at >= COORDINATE_EVERY_S
+        if skeleton is None or len(self._recent) < 2 or not due or self._judging:
+            return self._coordinates
+        self._coordinates_at = now
+        frames = list(self._recent)[:: max(1, len(self._recent) // COORDINATE_JUDGED_FRAMES)]
+
+        def judge() -> list[dict[str, Any]]:
+            return [item.as_dict() for item in check_coordinates(skeleton, frames)]
+
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no loop: judge here
+            self._coordinates = judge()
+            return self._coordinates
+        self._judging = True
+        future = loop.run_in_executor(None, judge)
+
+        def done(result: asyncio.Future[list[dict[str, Any]]]) -> None:
+            self._judging = False
+            if not result.cancelled() and result.exception() is None:
+                self._coordinates = result.result()
+            elif not result.cancelled():
+                logger.error("coordinate checks failed: %s", result.exception())
+
+        future.add_done_callback(done)
+        return self._coordinates
 
     def status(self, time_scale: float = 1.0) -> dict[str, Any]:
         """What GET /sources shows: connection, last frame, skeleton, stream health."""
@@ -269,4 +339,5 @@ class SourceHub:
             if skeleton is None
             else {"joints": list(skeleton.names), "parents": list(skeleton.parents)},
             "health": health,
+            "coordinates": self.coordinates(),
         }

@@ -1,7 +1,7 @@
 """The station's stream on the ZeroMQ frame bus: what ``mocapbench serve`` receives from its
 source, republished for other programs (a recorder, a visualiser, a second station).
 
-Topics and message format as ``mocapbench adapter`` publishes them (daemon/bus.py,
+Topics and message format as ``mocapbench adapter`` publishes them (adapters/mocap/zmq/,
 docs/zeromq.md): ``frames.<source>`` for every frame the station's source delivers,
 ``skeleton.<source>`` on change and every second, ``status.<source>`` (the stream health)
 every ``status_every_s``, and the session's events (transitions, stages, steps, running
@@ -14,11 +14,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import Sequence
 from typing import Any
 
+from mocapbench.adapters.mocap.zmq import BusError, FramePublisher, check_source_name
 from mocapbench.motion import Frame, Skeleton
 
-from ..bus import BusError, FramePublisher, check_source_name
 from .state import Daemon
 
 logger = logging.getLogger(__name__)
@@ -57,13 +58,13 @@ class StationRepublisher:
         self._status_task: asyncio.Task[None] | None = None
 
     def start(self) -> None:
-        self.daemon.hub.add_listener(self._on_frame)
+        self.daemon.hub.add_listener(self._on_frames)
         self.daemon.bus.add_relay(self._on_event)
         self._status_task = asyncio.create_task(self._publish_status(), name="bus-status")
         logger.info("frame bus: %s published on %s", self.name, self.publisher.endpoint)
 
     async def stop(self) -> None:
-        self.daemon.hub.remove_listener(self._on_frame)
+        self.daemon.hub.remove_listener(self._on_frames)
         task, self._status_task = self._status_task, None
         if task is not None:
             task.cancel()
@@ -72,7 +73,7 @@ class StationRepublisher:
         self._send(self.publisher.send_event, {"kind": "source_ended", "source": self.name})
         self.publisher.close()
 
-    def _on_frame(self, frame: Frame) -> None:
+    def _on_frames(self, batch: Sequence[Frame]) -> None:
         source = self.daemon.hub.source
         skeleton = source.skeleton if source is not None else None
         if skeleton is None:
@@ -81,8 +82,9 @@ class StationRepublisher:
             self._skeleton = skeleton
             rate = source.rate_hz if source is not None else None
             self._send(self.publisher.send_skeleton, self.name, skeleton, rate_hz=rate)
-        if self._send(self.publisher.send_frame, self.name, frame):
-            self.frames += 1
+        for frame in batch:
+            if self._send(self.publisher.send_frame, self.name, frame):
+                self.frames += 1
 
     def _on_event(self, message: dict[str, Any]) -> None:
         if message["kind"] in BUS_EVENT_KINDS:

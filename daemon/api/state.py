@@ -15,7 +15,7 @@ import contextlib
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from types import TracebackType
@@ -25,15 +25,18 @@ from mocapbench.adapters.mocap.source import MocapSource
 from mocapbench.adapters.treadmill.registry import load_profile, open_treadmill
 from mocapbench.adapters.treadmill.safety import SafeTreadmill
 from mocapbench.motion import SOFTWARE_VERSION, Frame, MocapbenchError
+from mocapbench.motion.jsonable import to_jsonable
 from mocapbench.protocol.definition import MeasuringProtocol, load_protocol, protocol_names
 from mocapbench.protocol.engine import SessionEngine, SessionEvent
-from mocapbench.protocol.states import TransitionRefused
+from mocapbench.protocol.states import SessionState, TransitionRefused
 
 from ..hardware import _profile_name, open_mocap_source, safety_limits
-from ..runner import SessionReport, SessionRequest, SessionRunner
+from ..runner import END_WRITE_WAIT_S, SessionReport, SessionRequest, SessionRunner
+from ..salvage import close_orphaned_sessions
 from ..settings import Settings
 from ..storage import Database, StorageError
-from .events import EventBus, jsonable
+from .errors import ApiError, Conflict, NotFound, Unavailable
+from .events import EventBus
 from .hub import SourceHub
 from .security import ControlLease
 
@@ -42,38 +45,11 @@ logger = logging.getLogger(__name__)
 SKELETON_HZ = 30.0
 #: a belt reading older than this is shown as unknown (the heartbeat reads it every <= 0.5 s)
 STATUS_STALE_S = 2.0
+ENDED = frozenset({SessionState.DONE.value, SessionState.ABORTED.value})
+#: how long a new session waits for an ended one to write its results (the runner waits up to
+#: END_WRITE_WAIT_S for the database, then closes the recording)
+FINISH_WAIT_S = END_WRITE_WAIT_S + 10.0
 IDLE_HEALTH_S = 1.0
-
-
-class ApiError(MocapbenchError):
-    """A request the daemon refuses; ``status`` is the HTTP status the API answers with."""
-
-    status = 400
-
-    def __init__(self, message: str, status: int | None = None) -> None:
-        super().__init__(message)
-        if status is not None:
-            self.status = status
-
-
-class NotFound(ApiError):
-    status = 404
-
-
-class Conflict(ApiError):
-    status = 409
-
-
-class Unavailable(ApiError):
-    status = 503
-
-
-def api_error(message: str, status: int) -> ApiError:
-    """The ApiError subclass of ``status`` (an error that crossed a process boundary)."""
-    for kind in (NotFound, Conflict, Unavailable):
-        if kind.status == status:
-            return kind(message)
-    return ApiError(message, status)
 
 
 @dataclass(frozen=True)
@@ -288,8 +264,13 @@ class Daemon(StationView):
 
     async def start(self) -> None:
         """Open the source (the hub retries in the background) and connect the treadmill
-        (never starting the belt); a treadmill that cannot be reached is retried per session."""
-        self.hub.add_listener(self._on_frame)
+        (never starting the belt); a treadmill that cannot be reached is retried per session.
+        Sessions a killed station process left running are closed first, with the reason."""
+        try:
+            await asyncio.to_thread(close_orphaned_sessions, self.db, self.settings.station.name)
+        except StorageError as exc:  # the database may be away: sessions still run
+            logger.error("could not close the sessions a stopped station left open: %s", exc)
+        self.hub.add_listener(self._on_frames)
         self.hub.start()
         with contextlib.suppress(ApiError):
             await self.ensure_treadmill()
@@ -392,7 +373,8 @@ class Daemon(StationView):
         active = self.active
         return active.id if active is not None and not active.finished else None
 
-    def _on_frame(self, frame: Frame) -> None:
+    def _on_frames(self, batch: Sequence[Frame]) -> None:
+        frame = batch[-1]
         now = time.monotonic()
         if now - self._last_skeleton < 1.0 / SKELETON_HZ or not self.bus.wants("skeleton"):
             return
@@ -442,6 +424,7 @@ class Daemon(StationView):
     ) -> SessionHandle:
         if self.shutting_down:
             raise Unavailable(f"the daemon is stopping ({self.shutting_down})")
+        await self._let_an_ended_session_finish()
         active = self.active
         if active is not None and not active.finished:
             raise Conflict(f"session {active.id} is active ({active.state}); abort it first")
@@ -483,6 +466,22 @@ class Daemon(StationView):
         self.bus.publish("session", {"id": session_id, "state": active.state, "event": "started"},
                          session_id)  # fmt: skip
         return _ref(active)
+
+    async def _let_an_ended_session_finish(self) -> None:
+        """A session whose engine has ended (done or aborted) still closes its recording and
+        writes its results; a client that saw the end and asks for the next session waits for
+        that instead of getting a 409 naming a session that reads as over."""
+        active = self.active
+        task = active.task if active is not None else None
+        if active is None or task is None or active.finished or active.state not in ENDED:
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.shield(task), FINISH_WAIT_S)
+        if not active.finished:
+            raise Conflict(
+                f"session {active.id} has ended ({active.state}) but is still writing its "
+                "results; try again in a moment"
+            )
 
     async def _run(self, active: ActiveSession) -> None:
         assert active.runner is not None
@@ -527,17 +526,9 @@ class Daemon(StationView):
     def _mark_aborted(self, session_id: int, reason: str) -> None:
         try:
             detail = self.db.session_detail(session_id)
-            if detail["state"] in ("done", "aborted"):
+            if detail["state"] in ENDED:
                 return
-            self.db.set_session_state(session_id, "aborted", ended=True)
-            self.db.add_journal(
-                session_id,
-                at=datetime.now(UTC),
-                source=str(detail["state"]),
-                target="aborted",
-                reason=reason,
-                stage=None,
-            )
+            self.db.abort_session(session_id, source=str(detail["state"]), reason=reason)
         except MocapbenchError:
             logger.exception("session %d: could not record the abort", session_id)
 
@@ -621,7 +612,7 @@ class Daemon(StationView):
         active = self.active
         current = None if active is None or active.finished else active
         return dict(
-            jsonable(
+            to_jsonable(
                 {
                     "active": None if current is None else _ref(current).__dict__,
                     "live": None if current is None else self.live_progress(current.id),

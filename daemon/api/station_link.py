@@ -39,9 +39,10 @@ from mocapbench.motion import SOFTWARE_VERSION
 
 from ..settings import Settings
 from ..storage import Database
+from .errors import ApiError, Unavailable, api_error
 from .events import EventBus
 from .security import ControlLease
-from .state import ApiError, Daemon, SessionHandle, StationView, Unavailable, api_error
+from .state import Daemon, SessionHandle, StationView
 
 logger = logging.getLogger(__name__)
 

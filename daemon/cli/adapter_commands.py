@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable
 
     from mocapbench.adapters.mocap.source import MocapSource
-    from mocapbench.daemon.bus import FramePublisher
+    from mocapbench.adapters.mocap.zmq import FramePublisher
     from mocapbench.motion import Skeleton
 
 logger = logging.getLogger(__name__)
@@ -57,10 +57,15 @@ def adapter(
     status_every: Annotated[
         float | None, typer.Option("--status-every", help="Seconds between status messages.")
     ] = None,
+    lsl: Annotated[
+        bool,
+        typer.Option("--lsl", help="Also publish the source and its events as LSL streams."),
+    ] = False,
 ) -> None:
     """Run one mocap source here and publish its frames and stream health until Ctrl-C."""
     from mocapbench.adapters.mocap.source import SourceError, open_source, source_factory
-    from mocapbench.daemon.bus import FramePublisher, check_source_name
+    from mocapbench.adapters.mocap.zmq import check_source_name
+    from mocapbench.daemon.lsl_publisher import bus_publisher
 
     if config is not None:
         state.settings = load_settings(config)
@@ -71,7 +76,9 @@ def adapter(
     interval = status_every if status_every is not None else settings.bus.status_every_s
     if interval <= 0:
         raise MocapbenchError("--status-every must be positive")
-    publisher = FramePublisher(publish or settings.bus.publish, hwm=hwm or settings.bus.hwm)
+    publisher = bus_publisher(
+        publish or settings.bus.publish, hwm or settings.bus.hwm, lsl or settings.bus.lsl
+    )
     try:
         try:
             mocap = open_source(source, **options)

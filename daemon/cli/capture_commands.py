@@ -1,4 +1,5 @@
-"""``mocapbench record``, ``replay`` and ``decode``: raw UDP captures (pcapng) and their content."""
+"""``mocapbench record``, ``replay``, ``decode`` and ``timing``: raw UDP captures (pcapng),
+frames files and their content."""
 
 from __future__ import annotations
 
@@ -276,6 +277,32 @@ def _finish_output(run: Callable[[], dict[str, Any]]) -> None:
     sys.stderr.write(json.dumps(summary) + "\n")  # plain: no markup
 
 
+@app.command()
+def timing(
+    file: Annotated[Path, typer.Argument(help="A frames file (.mcf), e.g. a session's.")],
+    as_json: Annotated[bool, typer.Option("--json", help="The table as JSON.")] = False,
+) -> None:
+    """Table 1 (measured) of a frames file: the source clock against the host (drift,
+    jumps, residual), latency and jitter, arrivals, rate, drops (docs/timing.md); the same
+    table a session stores for its recording."""
+    from mocapbench.daemon.timing import frames_file_timing, timing_text
+
+    try:
+        with file.open("rb") as stream:
+            head = stream.read(16)
+    except OSError as exc:
+        raise MocapbenchError(f"cannot read {file}: {exc.strerror}") from None
+    if not is_frame_file(head):
+        raise MocapbenchError(f"{file} is not a frames file (.mcf)")
+    document = frames_file_timing(file)
+    if as_json:
+        sys.stdout.write(json.dumps(document, indent=2, allow_nan=False) + "\n")
+    else:
+        sys.stdout.write(timing_text(document) + "\n")
+    if "error" in document:
+        raise MocapbenchError(f"{file}: {document['error']}")
+
+
 def _json_floats(values: Any) -> Any:
     """Nested lists of floats with NaN/inf as null (JSON has no NaN)."""
     array = np.asarray(values, dtype=np.float64)
@@ -285,10 +312,10 @@ def _json_floats(values: Any) -> Any:
 
 
 def _decode_frame_file(file: Path, emit: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
-    from mocapbench.adapters.capture.framefile import read_frame_file, skeleton_to_json
+    from mocapbench.adapters.capture.framefile import read_frame_file
 
     content = read_frame_file(file)
-    emit({"type": "header", "skeleton": skeleton_to_json(content.skeleton), "meta": content.meta})
+    emit({"type": "header", "skeleton": content.skeleton.to_dict(), "meta": content.meta})
     marks = iter(content.marks)
     mark = next(marks, None)
     numbers = np.array([f.frame_number for f in content.frames], dtype=np.int64)

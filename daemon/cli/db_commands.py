@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from datetime import datetime
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
@@ -12,6 +11,7 @@ from rich.table import Table
 
 from mocapbench.daemon.cli import app, current_settings
 from mocapbench.motion import MocapbenchError
+from mocapbench.motion.jsonable import json_default
 
 if TYPE_CHECKING:
     from mocapbench.daemon.storage import Database
@@ -47,14 +47,8 @@ def open_database(url: str | None) -> Database:
     return Database.from_url(url or current_settings().storage.url)
 
 
-def _json_default(value: Any) -> Any:
-    if isinstance(value, datetime):
-        return value.isoformat()
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
-
-
 def _dump(document: Any) -> None:
-    typer.echo(json.dumps(document, indent=2, default=_json_default, allow_nan=False))
+    typer.echo(json.dumps(document, indent=2, default=json_default, allow_nan=False))
 
 
 @db_app.command("upgrade")
@@ -188,11 +182,14 @@ def results(
     """Scores from the database: per session, per stage and side, the latest set per origin;
     live and post-processed side by side, with the difference, where both were scored."""
     from mocapbench.daemon.results import LIVE_ORIGINS, side_by_side
+    from mocapbench.daemon.timing import session_timing, timing_text
 
     if origin is not None and origin not in ORIGIN_CHOICES:
         raise MocapbenchError(f"--origin must be live or post-processed, not {origin!r}")
     with open_database(url) as db:
         entries = db.results(session_id=session, system=system)
+        for entry in entries:  # Table 1 (measured), as the frames recording's row keeps it
+            entry["timing"] = session_timing(db.session_detail(int(entry["id"])))
     for entry in entries:
         entry["live_vs_post_processed"] = side_by_side(entry["score_sets"])
         if origin is not None:
@@ -211,3 +208,5 @@ def results(
     for entry in entries:
         if entry["live_vs_post_processed"] and origin is None:
             out.print(side_by_side_table(entry, entry["live_vs_post_processed"]))
+    if session is not None and entries and entries[0]["timing"] is not None:
+        out.print(f"session {session}: " + timing_text(entries[0]["timing"]), highlight=False)

@@ -97,7 +97,7 @@ def offline_demo(out: Path, steps: int, seed: int) -> None:
     (out / "scores.json").write_text(json.dumps(document, indent=2), encoding="utf-8")
     from mocapbench.daemon.report import render_report  # matplotlib only when reporting
 
-    (out / "report.html").write_text(render_report(document, systems), encoding="utf-8")
+    (out / "report.html").write_text(render_report(document), encoding="utf-8")
     console.print(
         f"\nScores: {out / 'scores.json'}; report with figures: {out / 'report.html'}.\n"
         "Higher PCA efficiency and lower entropy mean more consistent steps, i.e. data better "
@@ -148,7 +148,7 @@ def live_demo(out: Path, time_scale: float, protocol: str, seed: int) -> None:
     document = score_document(systems, comparison) if comparison else {}
     if comparison is not None:
         (out / "scores.json").write_text(json.dumps(document, indent=2), encoding="utf-8")
-        (out / "report.html").write_text(render_report(document, systems), encoding="utf-8")
+        (out / "report.html").write_text(render_report(document), encoding="utf-8")
     console.print(
         f"\n{len(systems)} sessions in {elapsed:.0f} s; results in {settings.storage.url} "
         f"(mocapbench results --url {settings.storage.url}), recordings in "

@@ -31,6 +31,22 @@ def emulate_dtrack(
         str | None, typer.Option("--interface", help="Local address for multicast sending.")
     ] = None,
     count: Annotated[int | None, typer.Option("--count", help="Stop after N frames.")] = None,
+    clock_drift_ppm: Annotated[
+        float,
+        typer.Option("--clock-drift-ppm", help="The controller's clock runs this much fast."),
+    ] = 0.0,
+    clock_jump_ms: Annotated[
+        float, typer.Option("--clock-jump-ms", help="Step every timestamp by this much...")
+    ] = 0.0,
+    clock_jump_at: Annotated[
+        int | None, typer.Option("--clock-jump-at", help="...from this datagram on.")
+    ] = None,
+    delay_ms: Annotated[
+        float, typer.Option("--delay-ms", help="Hold each datagram this long after its time.")
+    ] = 0.0,
+    delay_jitter_ms: Annotated[
+        float, typer.Option("--delay-jitter-ms", help="Plus a uniform random 0..this.")
+    ] = 0.0,
 ) -> None:
     """Stream the synthetic walker as DTrack ASCII output (6dj ART-Human) until Ctrl-C."""
     # imported here: every command pays for the imports of every command module
@@ -39,6 +55,10 @@ def emulate_dtrack(
 
     if rate <= 0:
         raise MocapbenchError("--rate must be positive")
+    if delay_ms < 0 or delay_jitter_ms < 0:
+        raise MocapbenchError("--delay-ms and --delay-jitter-ms must be >= 0")
+    if not -1e5 < clock_drift_ppm < 1e5:
+        raise MocapbenchError("--clock-drift-ppm must be within +-100000")
     target = parse_udp_url(to)
     try:  # imported by name: the walker is another module's work, typed there
         walker = importlib.import_module("mocapbench.motion.walker")
@@ -60,6 +80,12 @@ def emulate_dtrack(
         rate_hz=rate,
         interface=interface,
         time_scale=time_scale,
+        clock_drift_ppm=clock_drift_ppm,
+        clock_jump_s=clock_jump_ms * 1e-3,
+        clock_jump_at=clock_jump_at,
+        delay_s=delay_ms * 1e-3,
+        delay_jitter_s=delay_jitter_ms * 1e-3,
+        seed=seed,
     )
     with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(emulator.run(count))

@@ -137,14 +137,25 @@ def score_systems(
     return score_loaded(load_systems(groups, quiet), params, quiet)
 
 
-def _with_interval(value: float, interval: list[float] | None, scale: float, digits: int) -> str:
+def _with_interval(
+    value: float | None, interval: list[float | None] | None, scale: float, digits: int
+) -> str:
+    """A value of a score document (None: not finite) with its interval where there is one."""
+    if value is None:
+        return "—"
     text = f"{scale * value:.{digits}f}"
-    if interval and all(np.isfinite(interval)):
-        text += f" [{scale * interval[0]:.{digits}f}, {scale * interval[1]:.{digits}f}]"
+    bounds = [float("nan") if v is None else v for v in interval or ()]
+    if bounds and all(np.isfinite(bounds)):
+        text += f" [{scale * bounds[0]:.{digits}f}, {scale * bounds[1]:.{digits}f}]"
     return text
 
 
 def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) -> None:
+    print_document(score_document(systems, comparison))
+
+
+def print_document(document: dict[str, Any]) -> None:
+    """The measures table of a score document (fresh or stored), and its ranking."""
     table = Table(title="mocapbench scores (Manns, Otto & Mauer 2016); [95 % interval over steps]")
     for column in (
         "system",
@@ -157,33 +168,30 @@ def print_table(systems: dict[str, SystemScore], comparison: Comparison | None) 
         "LDLJ",
     ):
         table.add_column(column, justify="left" if column in ("system", "side") else "right")
-    for name, score in systems.items():
-        sides = score.side_measures()
-        intervals = score.intervals()
+    for name, system in document["systems"].items():
         for side in ("left", "right", "mean"):
-            m, iv = sides[side], intervals.get(side, {})
-            steps = str(score.sides[side].n_steps) if side != "mean" else ""
+            m, iv = system["measures"][side], system["intervals"].get(side, {})
+            steps = str(system["steps"][side]) if side != "mean" else ""
             table.add_row(
                 name,
                 side,
                 steps,
                 _with_interval(m["pca_efficiency"], iv.get("pca_efficiency"), 100, 2),
                 _with_interval(m["entropy_bits"], iv.get("entropy_bits"), 1, 2),
-                f"{m['entropy_log2_n']:.2f}",
+                _with_interval(m["entropy_log2_n"], None, 1, 2),
                 _with_interval(m["sparc"], iv.get("sparc"), 1, 3),
                 _with_interval(m["ldlj"], iv.get("ldlj"), 1, 2),
             )
     console.print(table)
-    if comparison is not None:
-        for measure, order in comparison.ranking.items():
-            console.print(f"[bold]{measure}[/]: {' > '.join(order)}")
-        for name, row in comparison.selectivity_paper["pca_efficiency"].items():
-            verdict = "selective" if row["selective"] else "NOT selective"
-            console.print(
-                f"  PCA efficiency {name}: closest system {row['closest']} at "
-                f"{float(row['ratio']):.2f} x its own left/right difference "
-                f"({verdict}; the paper: >= 3)"
-            )
+    for measure, order in (document.get("ranking") or {}).items():
+        console.print(f"[bold]{measure}[/]: {' > '.join(order)}")
+    for name, row in (document.get("selectivity_paper") or {}).get("pca_efficiency", {}).items():
+        verdict = "selective" if row["selective"] else "NOT selective"
+        console.print(
+            f"  PCA efficiency {name}: closest system {row['closest']} at "
+            f"{_with_interval(row['ratio'], None, 1, 2)} x its own left/right difference "
+            f"({verdict}; the paper: >= 3)"
+        )
 
 
 def print_sensitivity(sensitivity: dict[str, dict[str, dict[str, Any]]]) -> None:
@@ -210,13 +218,13 @@ def emit(
     if as_json:
         typer.echo(json.dumps(document, indent=2))
     else:
-        print_table(systems, comparison)
+        print_document(document)
         if extra and "sensitivity" in extra:
             print_sensitivity(extra["sensitivity"])
     if report is not None:
         from mocapbench.daemon.report import render_report  # matplotlib only when reporting
 
-        report.write_text(render_report(document, systems), encoding="utf-8")
+        report.write_text(render_report(document), encoding="utf-8")
         err_console.print(f"report written to {report}")
 
 

@@ -70,6 +70,12 @@ def serve(
             "bus.serve_publish, loopback; 'off' publishes nothing).",
         ),
     ] = None,
+    lsl: Annotated[
+        bool,
+        typer.Option(
+            "--lsl", help="Also publish the source and the session events as LSL streams."
+        ),
+    ] = False,
     single_process: Annotated[
         bool,
         typer.Option(
@@ -87,6 +93,10 @@ def serve(
         endpoint = "" if publish.lower() in ("", "off") else publish
         settings = settings.model_copy(
             update={"bus": settings.bus.model_copy(update={"serve_publish": endpoint})}
+        )
+    if lsl:
+        settings = settings.model_copy(
+            update={"bus": settings.bus.model_copy(update={"lsl": True})}
         )
     path = token_path(settings.data_dir)
     if create_token:
@@ -170,15 +180,16 @@ async def _serve(settings: Any, db: Any, token: str, host: str, port: int, lease
 
 @contextlib.asynccontextmanager
 async def republishing(daemon: Daemon) -> AsyncIterator[None]:
-    """The station's frames and events on the ZeroMQ bus while serving (bus.serve_publish)."""
+    """The station's frames and events on the ZeroMQ bus while serving (bus.serve_publish),
+    and on LSL with bus.lsl."""
     from mocapbench.daemon.api.republish import StationRepublisher
-    from mocapbench.daemon.bus import FramePublisher
+    from mocapbench.daemon.lsl_publisher import bus_publisher
 
     bus = daemon.settings.bus
-    if not bus.serve_publish:
+    if not bus.serve_publish and not bus.lsl:
         yield
         return
-    publisher = FramePublisher(bus.serve_publish, hwm=bus.hwm)
+    publisher = bus_publisher(bus.serve_publish, bus.hwm, bus.lsl)
     republisher = StationRepublisher(daemon, publisher, status_every_s=bus.status_every_s)
     republisher.start()
     try:

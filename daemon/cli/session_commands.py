@@ -237,6 +237,10 @@ def _print_report(report: SessionReport) -> None:
         print_table({report.score.system: report.score}, None)
     if report.score_error:
         err_console.print(f"not scored: {report.score_error}")
+    if report.timing is not None:
+        from mocapbench.daemon.timing import timing_text
+
+        console.print(timing_text(report.timing), highlight=False, markup=False)
     if report.vendor_takes:
         console.print(f"vendor takes: {', '.join(report.vendor_takes)}")
     for error in report.take_errors:
@@ -247,14 +251,52 @@ def _print_report(report: SessionReport) -> None:
 
 @app.command()
 def rescore(
-    session: Annotated[int, typer.Argument(help="Session id.")],
+    session: Annotated[
+        int | None, typer.Argument(help="Session id (or choose sessions with --where).")
+    ] = None,
     param: Annotated[
         list[str] | None,
         typer.Option("--param", help="Scoring parameter override, key=value (repeatable)."),
     ] = None,
+    where: Annotated[
+        str | None,
+        typer.Option(
+            "--where",
+            help="Sessions to sweep: FIELD OP VALUE joined by 'and' (fields id, system, "
+            "subject, station, state, operator), e.g. 'system=art and state=done'.",
+        ),
+    ] = None,
+    sweep: Annotated[
+        Path | None,
+        typer.Option(
+            "--sweep", help="Sweep file (TOML: one table of parameters per set, sets.NAME)."
+        ),
+    ] = None,
+    executor: Annotated[
+        str,
+        typer.Option("--executor", help="Where sweep tasks run: local or dask://HOST:PORT."),
+    ] = "local",
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, help="Local executor's processes (default: CPUs)."),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the sweep's summary as JSON.")
+    ] = False,
     url: UrlOpt = None,
 ) -> None:
-    """Score a session again from its raw recording; adds a score set (never overwrites)."""
+    """Score a session again from its raw recording; adds a score set (never overwrites).
+    With --where and --sweep: every chosen session with every parameter set of the sweep file
+    (each a score set of origin sweep, stored once), then the ranking's stability."""
+    if where is not None or sweep is not None:
+        if session is not None or param:
+            raise MocapbenchError("give SESSION [--param ...] or --where and --sweep, not both")
+        if where is None or sweep is None:
+            raise MocapbenchError("a sweep needs both --where QUERY and --sweep FILE")
+        _rescore_sweep(where, sweep, executor, workers, as_json, url)
+        return
+    if session is None:
+        raise MocapbenchError("give a SESSION id, or --where QUERY --sweep FILE")
     from mocapbench.daemon.salvage import rescore_session
     from mocapbench.daemon.score_overrides import parse_overrides
 
@@ -263,6 +305,91 @@ def rescore(
     set_id, score = rescore_session(db, session, params)
     console.print(f"session {session}: score set {set_id} added (origin rescore)")
     print_table({score.system: score}, None)
+
+
+def _rescore_sweep(
+    where: str, sweep_file: Path, executor: str, workers: int | None, as_json: bool, url: str | None
+) -> None:
+    import json
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from mocapbench.daemon import sweep as sweeping
+    from mocapbench.daemon.results import json_ready
+    from mocapbench.daemon.storage.selection import parse_selection
+
+    conditions = parse_selection(where)  # both checked before the database is opened
+    sweep_of = sweeping.load_sweep(sweep_file)
+    if executor != "local" and not executor.startswith("dask://"):
+        raise MocapbenchError(f"--executor {executor!r}: use local or dask://HOST:PORT")
+    target = sweeping.worker_url(url or current_settings().storage.url)
+    db = open_database(current_settings(), target)
+    plan = sweeping.plan_sweep(db, target, conditions, sweep_of)
+    if not plan.sessions:
+        raise MocapbenchError(f"--where {where!r}: no session with a frames recording matches")
+    skipped = len(plan.without_frames)
+    err_console.print(
+        f"{len(plan.sessions)} session(s) x {len(sweep_of.sets)} parameter set(s): "
+        f"{plan.stored} stored already, {len(plan.tasks)} to score on {executor}"
+        + (f"; {skipped} session(s) without frames skipped" if skipped else ""),
+        highlight=False,
+    )
+    started = time.perf_counter()
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=False,
+    ) as progress:
+        bar = progress.add_task("scoring", total=len(plan.tasks))
+        run = sweeping.execute(
+            plan, executor, workers=workers, on_outcome=lambda _o: progress.advance(bar)
+        )
+    summary = sweeping.sweep_summary(db, run, time.perf_counter() - started)
+    if as_json:
+        print(json.dumps(json_ready(summary), indent=2))
+    else:
+        _print_sweep(summary)
+    if run.failed:
+        raise typer.Exit(1)
+
+
+def _print_sweep(summary: dict[str, Any]) -> None:
+    stability = summary["stability"]
+    console.print(
+        f"{summary['ran']} task(s) run: {summary['added']} set(s) added, "
+        f"{summary['found_stored']} found stored, {len(summary['failed'])} failed; "
+        f"{summary['already_stored']} stored before this run",
+        highlight=False,
+    )
+    for failure in summary["failed"]:
+        err_console.print(
+            f"session {failure['session']}, set {failure['set']}: not scored: {failure['error']}",
+            highlight=False,
+        )
+    for measure in ("pca_efficiency", "entropy_bits"):
+        better = "higher" if measure == "pca_efficiency" else "lower"
+        table = Table(
+            title=f"ranking of {stability['rank_by']}s by {measure} ({better} is better) "
+            f"against set {stability['baseline']}"
+        )
+        for column in ("set", "sessions", "Kendall tau", "moved", "max shift", "ranking"):
+            table.add_column(column)
+        for entry in stability["sets"]:
+            result = entry["measures"][measure]
+            tau = result["kendall_tau"]
+            table.add_row(
+                entry["name"],
+                str(entry["sessions_scored"]),
+                "-" if tau is None else f"{tau:.3f}",
+                f"{result['moved']} of {result['compared']}",
+                str(result["max_shift"]),
+                " > ".join(result["ranking"][:8]) + (" ..." if len(result["ranking"]) > 8 else ""),
+            )
+        console.print(table)
 
 
 @app.command()
@@ -298,47 +425,53 @@ def report_command(
         str,
         typer.Option(
             "--origin",
-            help="Score (and compare) the live recording or the imported post-processed "
-            "exports: live or post-processed.",
+            help="Report the newest score set of the live recording or of the imported "
+            "post-processed exports: live or post-processed.",
         ),
     ] = "live",
+    score_set: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--score-set",
+            help="Report this score set instead of the session's newest (repeatable, one per "
+            "session).",
+        ),
+    ] = None,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify",
+            help="Score the recording again with the set's parameters and say whether that "
+            "reproduces the stored set.",
+        ),
+    ] = False,
     url: UrlOpt = None,
 ) -> None:
-    """An HTML report (figures like the paper's) of a session, or a comparison of sessions;
-    live and post-processed measures side by side where exports were imported."""
-    from mocapbench.daemon.post_processed import score_post_processed
+    """An HTML report (figures like the paper's) of a session, or a comparison of sessions,
+    from their stored score sets; live and post-processed measures side by side where
+    exports were imported."""
     from mocapbench.daemon.report import render_report
-    from mocapbench.daemon.results import score_document, side_by_side
-    from mocapbench.daemon.salvage import latest_parameters, score_session
-    from mocapbench.scoring.pipeline import SystemScore, compare_systems
+    from mocapbench.daemon.stored_scores import report_document
 
-    if origin not in ("live", "post-processed"):
-        raise MocapbenchError(f"--origin must be live or post-processed, not {origin!r}")
-    scorer = score_session if origin == "live" else score_post_processed
     db = open_database(current_settings(), url)
-    systems: dict[str, SystemScore] = {}
-    pairs: dict[str, list[dict[str, Any]]] = {}
-    for session_id in [session, *(compare or [])]:
-        params = latest_parameters(db.session_detail(session_id))
-        detail, _, pooled, _ = scorer(db, session_id, params)
-        label = str(detail["system"])
-        if label in systems:  # two sessions of one system: both shown, told apart
-            label = f"{label} (session {session_id})"
-        systems[label] = pooled
-        rows = side_by_side(detail["score_sets"])
-        if rows:
-            pairs[f"{label}, session {session_id}"] = rows
-    comparison = compare_systems(systems) if len(systems) > 1 else None
-    document = score_document(systems, comparison)
-    document["origin"] = origin
-    document["live_vs_post_processed"] = pairs
-    output.write_text(render_report(document, systems), encoding="utf-8")
-    if comparison is not None:
-        print_table(systems, comparison)
-    console.print(f"report of {len(systems)} session(s) written to {output}")
+    document = report_document(
+        db, [session, *(compare or [])], origin=origin, score_sets=score_set or (), verify=verify
+    )
+    output.write_text(render_report(document), encoding="utf-8")
+    for label, source in document["score_sources"].items():
+        console.print(f"{label}: {source}", highlight=False)
+    if "ranking" in document:
+        print_document(document)
+    console.print(f"report of {len(document['systems'])} session(s) written to {output}")
 
 
 def print_table(systems: Any, comparison: Any) -> None:
     from mocapbench.daemon.cli.score_commands import print_table as table
 
     table(systems, comparison)
+
+
+def print_document(document: dict[str, Any]) -> None:
+    from mocapbench.daemon.cli.score_commands import print_document as table
+
+    table(document)

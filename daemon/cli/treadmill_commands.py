@@ -215,15 +215,19 @@ def status_command(
     can_channel: CanChannelOpt = None,
     node_id: NodeIdOpt = None,
 ) -> None:
-    """Read the belt state back from the device (does not start or stop anything)."""
+    """Read the belt state back from the device (writes nothing: a belt another program
+    drives keeps its watchdog counting)."""
     conn = _connection(
         driver, profile, host, port, serial, baud, can_interface, can_channel, node_id
     )
 
     async def main() -> None:
         device = conn.open_driver()
-        async with device:
+        await device.connect_read_only()
+        try:
             status = await device.status()
+        finally:
+            await device.close()
         typer.echo(f"driver        {device.name}")
         typer.echo(
             f"state         {status.state.value}" + (f" ({status.detail})" if status.detail else "")

@@ -7,6 +7,7 @@ from the event loop's executor and a CLI can read the same SQLite file while a s
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import re
@@ -14,7 +15,7 @@ import sys
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +35,7 @@ from sqlalchemy.exc import (
     ArgumentError,
     DBAPIError,
     DisconnectionError,
+    IntegrityError,
     InterfaceError,
     NoSuchModuleError,
     OperationalError,
@@ -43,6 +45,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import StaticPool
 
 from mocapbench.motion.errors import MocapbenchError
+from mocapbench.protocol.states import SessionState
 
 from .models import (
     RECORDING_FORMATS,
@@ -51,6 +54,7 @@ from .models import (
     JournalEntry,
     MocapSystem,
     Recording,
+    ScoreDocument,
     ScoreSet,
     SessionRecord,
     Stage,
@@ -60,6 +64,7 @@ from .models import (
     utc_now,
 )
 from .models import Score as ScoreModel
+from .selection import Condition, compare
 
 if TYPE_CHECKING:
     from alembic.config import Config
@@ -300,24 +305,33 @@ class Database:
 
     def upgrade(self) -> None:
         """Migrate the schema to this software's head revision (idempotent)."""
-        from alembic import command
-
         current = self.current_revision()
         self._check_known(current)
+        self._migrate("upgrade", "head")
+        self._schema_checked = True
+        head = self.head_revision()
+        if current != head:
+            log.info("database %s migrated from %s to revision %s", self.url, current, head)
+
+    def downgrade(self, revision: str) -> None:
+        """Migrate the schema down to ``revision`` (``base``: empty), keeping what the
+        revisions in between keep."""
+        self._migrate("downgrade", revision)
+        self._schema_checked = False
+
+    def _migrate(self, direction: str, revision: str) -> None:
+        from alembic import command
+
         config = self.alembic_config()
         with self._guard("migrate"), self.engine.connect() as connection:
             if self.engine.dialect.name == "sqlite":
                 # Batch mode rebuilds tables; SQLite's FK enforcement would cascade the drop.
                 connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
             config.attributes["connection"] = connection
-            command.upgrade(config, "head")
+            getattr(command, direction)(config, revision)
             connection.commit()
             if self.engine.dialect.name == "sqlite":
                 connection.exec_driver_sql("PRAGMA foreign_keys=ON")
-        self._schema_checked = True
-        head = self.head_revision()
-        if current != head:
-            log.info("database %s migrated from %s to revision %s", self.url, current, head)
 
     def status(self) -> dict[str, Any]:
         """Current and head revision, the URL without its password, and the rows per table."""
@@ -625,43 +639,149 @@ class Database:
         *,
         origin: str = "live",
         parameters: Mapping[str, Any] | None = None,
+        document: Mapping[str, Any] | None = None,
     ) -> int:
         """A new score set of ``rows``; returns its id. Never overwrites: scoring again (a
         rescore, other parameters) is another set beside the first. The set's ``parameters``
-        default to the rows' when they all share them. Non-finite values are stored as NULL."""
+        default to the rows' when they all share them. Non-finite values are stored as NULL.
+        ``document``: the scorer's result document (JSON-ready), kept beside the set for
+        reports (``score_document``)."""
+        with self._write("add scores") as session:
+            return self._insert_score_set(session, session_id, rows, origin, parameters, document)
+
+    def add_scores_once(
+        self,
+        session_id: int,
+        rows: Sequence[ScoreRow],
+        *,
+        origin: str,
+        params_hash: str,
+        parameters: Mapping[str, Any] | None = None,
+        document: Mapping[str, Any] | None = None,
+    ) -> tuple[int, bool]:
+        """The score set of identity (session, ``origin``, ``params_hash``), added unless one
+        is stored already: (its id, whether this call added it). Two writers racing (a cluster
+        running a task again after a lost worker) end with one set: the loser's insert breaks
+        the unique index, rolls back whole, and it returns the winner's set."""
+        if not re.fullmatch(r"[0-9a-f]{64}", params_hash):
+            raise StorageError(f"params_hash {params_hash!r}: expected 64 lowercase hex digits")
+        existing = self.find_score_set(session_id, origin=origin, params_hash=params_hash)
+        if existing is not None:
+            return existing, False
+        try:
+            with self._write("add scores") as session:
+                set_id = self._insert_score_set(
+                    session, session_id, rows, origin, parameters, document, params_hash
+                )
+                return set_id, True
+        except StorageError as exc:
+            if not isinstance(exc.__context__, IntegrityError):
+                raise
+        existing = self.find_score_set(session_id, origin=origin, params_hash=params_hash)
+        if existing is None:  # the constraint broke for another reason (e.g. no such stage)
+            raise StorageError(
+                f"cannot add scores in {self.url}: the insert of session {session_id}'s "
+                f"{origin} set was refused and no such set is stored"
+            )
+        return existing, False
+
+    def find_score_set(self, session_id: int, *, origin: str, params_hash: str) -> int | None:
+        """The id of the session's score set of that origin and parameters hash, or None."""
+        with self._read("find the score set") as session:
+            return session.scalar(
+                select(ScoreSet.id).where(
+                    ScoreSet.session_id == session_id,
+                    ScoreSet.origin == origin,
+                    ScoreSet.params_hash == params_hash,
+                )
+            )
+
+    def identified_score_sets(
+        self, session_ids: Sequence[int], *, origin: str
+    ) -> dict[tuple[int, str], int]:
+        """(session id, params hash) -> score set id, of every set of ``origin`` with a hash
+        among those sessions: what a sweep has already stored."""
+        out: dict[tuple[int, str], int] = {}
+        with self._read("read the score sets") as session:
+            for chunk in _chunks(list(session_ids), 500):
+                for set_id, session_id, params_hash in session.execute(
+                    select(ScoreSet.id, ScoreSet.session_id, ScoreSet.params_hash).where(
+                        ScoreSet.session_id.in_(chunk),
+                        ScoreSet.origin == origin,
+                        ScoreSet.params_hash.is_not(None),
+                    )
+                ):
+                    out[(int(session_id), str(params_hash))] = int(set_id)
+        return out
+
+    def session_values(
+        self, score_set_ids: Sequence[int], measures: Collection[str], *, side: str = "mean"
+    ) -> dict[int, dict[str, float | None]]:
+        """Per score set: the whole session's (no stage) value of each of ``measures`` on
+        ``side``; a measure the set lacks is left out, a non-finite one is None."""
+        out: dict[int, dict[str, float | None]] = {int(i): {} for i in score_set_ids}
+        with self._read("read the scores") as session:
+            for chunk in _chunks(list(out), 500):
+                for set_id, measure, value in session.execute(
+                    select(ScoreModel.score_set_id, ScoreModel.measure, ScoreModel.value).where(
+                        ScoreModel.score_set_id.in_(chunk),
+                        ScoreModel.stage_id.is_(None),
+                        ScoreModel.side == side,
+                        ScoreModel.measure.in_(list(measures)),
+                    )
+                ):
+                    out[int(set_id)][str(measure)] = value
+        return out
+
+    def _insert_score_set(
+        self,
+        session: Session,
+        session_id: int,
+        rows: Sequence[ScoreRow],
+        origin: str,
+        parameters: Mapping[str, Any] | None,
+        document: Mapping[str, Any] | None,
+        params_hash: str | None = None,
+    ) -> int:
         if not origin:
             raise StorageError("a score set needs an origin (live, rescore, salvage, ...)")
         if parameters is None:
             distinct = {repr(sorted(row.parameters.items())) for row in rows}
             parameters = rows[0].parameters if rows and len(distinct) == 1 else {}
-        with self._write("add scores") as session:
-            self._session_row(session, session_id)
-            for stage_id in {row.stage_id for row in rows}:
-                self._check_stage(session, session_id, stage_id)
-            score_set = ScoreSet(session_id=session_id, origin=origin, parameters=dict(parameters))
-            session.add(score_set)
-            session.flush()
-            if rows:
-                session.execute(
-                    insert(ScoreModel),
-                    [
-                        {
-                            "score_set_id": score_set.id,
-                            "measure": row.measure,
-                            "side": row.side,
-                            "value": _finite(row.value),
-                            "low": _finite(row.low),
-                            "high": _finite(row.high),
-                            "stage_id": row.stage_id,
-                            "parameters": dict(row.parameters),
-                            "scorer_version": row.scorer_version,
-                            "origin": origin,
-                            "created_at": score_set.created_at,
-                        }
-                        for row in rows
-                    ],
-                )
-            return score_set.id
+        self._session_row(session, session_id)
+        for stage_id in {row.stage_id for row in rows}:
+            self._check_stage(session, session_id, stage_id)
+        score_set = ScoreSet(
+            session_id=session_id,
+            origin=origin,
+            parameters=dict(parameters),
+            params_hash=params_hash,
+        )
+        session.add(score_set)
+        session.flush()
+        if document is not None:
+            session.add(_document_row(score_set.id, document))
+        if rows:
+            session.execute(
+                insert(ScoreModel),
+                [
+                    {
+                        "score_set_id": score_set.id,
+                        "measure": row.measure,
+                        "side": row.side,
+                        "value": _finite(row.value),
+                        "low": _finite(row.low),
+                        "high": _finite(row.high),
+                        "stage_id": row.stage_id,
+                        "parameters": dict(row.parameters),
+                        "scorer_version": row.scorer_version,
+                        "origin": origin,
+                        "created_at": score_set.created_at,
+                    }
+                    for row in rows
+                ],
+            )
+        return score_set.id
 
     def add_journal(
         self,
@@ -689,7 +809,49 @@ class Database:
                 )
             )
 
+    def abort_session(
+        self,
+        session_id: int,
+        *,
+        source: str,
+        reason: str,
+        at: datetime | None = None,
+        stage: int | None = None,
+    ) -> None:
+        """End the session ``aborted`` from state ``source``, with the journal line that says
+        why, in one transaction (a reader never sees the one without the other). The one way
+        every path that aborts outside the engine's own journal writes it."""
+        at = at or datetime.now(UTC)
+        if at.tzinfo is None or at.utcoffset() is None:
+            raise StorageError(f"journal time {at.isoformat()} has no timezone")
+        with self._write("record the abort") as session:
+            row = self._session_row(session, session_id)
+            session.add(
+                JournalEntry(
+                    session_id=session_id,
+                    at=at,
+                    source=source,
+                    target=SessionState.ABORTED.value,
+                    reason=reason,
+                    stage=stage,
+                )
+            )
+            row.state = SessionState.ABORTED.value
+            now = utc_now()
+            if row.started_at is None:
+                row.started_at = now
+            row.ended_at = now
+
     # -- reading ---------------------------------------------------------------------------------
+
+    def score_document(self, score_set_id: int) -> dict[str, Any] | None:
+        """The stored result document of a score set; None for a set scored before documents
+        were stored. An unknown set is an error."""
+        with self._read("read the score document") as session:
+            if session.get(ScoreSet, score_set_id) is None:
+                raise StorageError(f"no score set {score_set_id}")
+            row = session.get(ScoreDocument, score_set_id)
+            return None if row is None else dict(row.document)
 
     @staticmethod
     def _summary(row: SessionRecord) -> dict[str, Any]:
@@ -725,6 +887,44 @@ class Database:
             query = query.where(SessionRecord.state == state)
         with self._read("list sessions") as session:
             return [self._summary(row) for row in session.scalars(query)]
+
+    def select_sessions(self, conditions: Sequence[Condition]) -> list[dict[str, Any]]:
+        """Summaries (oldest first) of the sessions meeting every condition (``selection.py``:
+        fields map to columns here, values are bound), each with ``frames_path``: its frames
+        recording (its first ``mcf``, the one rescore reads), or None when it has none."""
+        columns: dict[str, Any] = {
+            "id": SessionRecord.id,
+            "system": MocapSystem.name,
+            "subject": Subject.code,
+            "station": Station.name,
+            "state": SessionRecord.state,
+            "operator": SessionRecord.operator,
+        }
+        query = (
+            select(SessionRecord)
+            .join(SessionRecord.system)
+            .join(SessionRecord.subject)
+            .join(SessionRecord.station)
+            .order_by(SessionRecord.id)
+        )
+        for condition in conditions:
+            if condition.field not in columns:
+                raise StorageError(f"cannot select sessions by {condition.field!r}")
+            query = query.where(compare(columns[condition.field], condition.op, condition.value))
+        with self._read("select sessions") as session:
+            found = [self._summary(row) for row in session.scalars(query)]
+            frames: dict[int, str] = {}
+            for chunk in _chunks([int(s["id"]) for s in found], 500):
+                for session_id, path in session.execute(
+                    select(Recording.session_id, Recording.path)
+                    .where(Recording.session_id.in_(chunk), Recording.format == "mcf")
+                    .order_by(Recording.id)
+                ):
+                    # the first, as rescore reads it (salvage adds none beside a live one)
+                    frames.setdefault(int(session_id), str(path))
+        for summary in found:
+            summary["frames_path"] = frames.get(int(summary["id"]))
+        return found
 
     def session_detail(self, session_id: int) -> dict[str, Any]:
         """Everything about one session: its rows, stages, recordings, steps, score sets
@@ -782,7 +982,16 @@ class Database:
             select(ScoreSet).where(ScoreSet.session_id.in_(session_ids)).order_by(ScoreSet.id)
         ).all()
         by_set: dict[int, list[dict[str, Any]]] = {s.id: [] for s in sets}
+        document_bytes: dict[int, int] = {}
         if sets:
+            document_bytes = {
+                set_id: size
+                for set_id, size in session.execute(
+                    select(ScoreDocument.score_set_id, ScoreDocument.bytes).where(
+                        ScoreDocument.score_set_id.in_(list(by_set))
+                    )
+                )
+            }
             for score in session.scalars(
                 select(ScoreModel)
                 .where(ScoreModel.score_set_id.in_(list(by_set)))
@@ -810,6 +1019,9 @@ class Database:
                     "origin": score_set.origin,
                     "created_at": score_set.created_at,
                     "parameters": score_set.parameters,
+                    "params_hash": score_set.params_hash,  # a sweep's sets only
+                    # None: scored before documents were stored (reports score it again)
+                    "document_bytes": document_bytes.get(score_set.id),
                     "scores": by_set[score_set.id],
                 }
             )
@@ -839,6 +1051,20 @@ class Database:
                 entry["score_sets"] = [latest[origin] for origin in sorted(latest)]
                 out.append(entry)
             return out
+
+
+def _document_row(score_set_id: int, document: Mapping[str, Any]) -> ScoreDocument:
+    try:
+        text = json.dumps(document, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise StorageError(f"the score document is not JSON: {exc}") from None
+    return ScoreDocument(score_set_id=score_set_id, document=json.loads(text), bytes=len(text))
+
+
+def _chunks(items: list[int], size: int) -> Iterator[list[int]]:
+    """``items`` in slices of ``size`` (an IN list of thousands of ids, split)."""
+    for start in range(0, len(items), size):
+        yield items[start : start + size]
 
 
 def _columns(row: Any, exclude: Collection[str] = ()) -> dict[str, Any]:

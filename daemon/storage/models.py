@@ -206,15 +206,37 @@ class Step(Base):
 
 
 class ScoreSet(Base):
-    """One scoring run of a session (live at the end, or a rescore); its rows never change."""
+    """One scoring run of a session (live at the end, or a rescore); its rows never change.
+
+    ``params_hash`` (the SHA-256 of its parameters, see ``daemon/sweep.py``) is set by a sweep
+    only: with the origin it is the set's identity, unique per session, so a sweep started again
+    or a task run twice by a cluster cannot store the same set twice. Other sets leave it NULL,
+    which the unique index never compares (NULLs are distinct in SQLite and PostgreSQL)."""
 
     __tablename__ = "score_set"
+    # a unique index, not a table constraint: SQLite drops an index (and then the column) in
+    # place, where a constraint needs the table rebuilt under the rows that refer to it
+    __table_args__ = (Index(None, "session_id", "origin", "params_hash", unique=True),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     session_id: Mapped[int] = mapped_column(ForeignKey("session.id"), index=True)
     origin: Mapped[str] = mapped_column(String(32))
     created_at: Mapped[datetime] = mapped_column(default=utc_now)
     parameters: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    params_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+
+
+class ScoreDocument(Base):
+    """The scorer's whole result document of one score set (the ``--json`` document of its
+    pooled score plus each side's resampled values): what reports, figures and comparisons
+    render from, so that they never need the recording again. Apart from ``score_set`` so that
+    listing sets never reads it; a set scored before revision 0004 has none."""
+
+    __tablename__ = "score_document"
+
+    score_set_id: Mapped[int] = mapped_column(ForeignKey("score_set.id"), primary_key=True)
+    document: Mapped[dict[str, Any]] = mapped_column(JSON)
+    bytes: Mapped[int] = mapped_column(Integer)  # its size as JSON text, for the operator
 
 
 class Score(Base):
@@ -261,6 +283,7 @@ TABLES = (
     Recording,
     Step,
     ScoreSet,
+    ScoreDocument,
     Score,
     JournalEntry,
 )

@@ -34,6 +34,7 @@ STATES = (
     "ramping",
     "settling",
     "recording",
+    "waiting",
     "pausing",
     "paused",
     "ramp_down",
@@ -78,15 +79,27 @@ def latest_score_sets(score_sets: Sequence[Mapping[str, Any]]) -> list[Mapping[s
     return sorted(latest.values(), key=lambda s: s.get("id") or 0, reverse=True)
 
 
+def with_interval(score: Mapping[str, Any] | None, kind: str = "num") -> str:
+    """A stored measure as ``value [low, high]`` when it carries an interval over steps."""
+    if not score:
+        return "—"
+    text = fmt(score.get("value"), kind)
+    low, high = score.get("low"), score.get("high")
+    if low is None or high is None:
+        return text
+    return f"{text} [{fmt(low, kind)}, {fmt(high, kind)}]"
+
+
 def measure_tables(score_set: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Per stage (the pooled session first): rows of measure x side, formatted."""
-    by_stage: dict[tuple[int, str], dict[str, dict[str, Any]]] = {}
+    """Per stage (the pooled session first): rows of measure x side, formatted, each measure
+    with its interval over steps where it has one."""
+    by_stage: dict[tuple[int, str], dict[str, dict[str, Mapping[str, Any]]]] = {}
     for score in score_set.get("scores") or []:
         index = score.get("stage_index")
         where = (-1, "all stages (pooled)") if index is None else (int(index), str(score["stage"]))
         by_stage.setdefault(where, {}).setdefault(str(score["measure"]), {})[
             str(score.get("side") or "mean")
-        ] = score.get("value")
+        ] = score
     tables = []
     for (_, name), values in sorted(by_stage.items()):
         rows: list[dict[str, str]] = []
@@ -95,7 +108,7 @@ def measure_tables(score_set: Mapping[str, Any]) -> list[dict[str, Any]]:
                 continue
             rows.append(
                 {"measure": key, "label": label}
-                | {side: fmt(values[key].get(side), kind) for side in SIDES}
+                | {side: with_interval(values[key].get(side), kind) for side in SIDES}
             )
         if "rejected_steps" in values:
             rows.append(
@@ -103,26 +116,49 @@ def measure_tables(score_set: Mapping[str, Any]) -> list[dict[str, Any]]:
                 | {
                     "left": "",
                     "right": "",
-                    "mean": fmt(values["rejected_steps"].get("mean"), "int"),
+                    "mean": with_interval(values["rejected_steps"].get("mean"), "int"),
                 }
             )
         tables.append({"stage": name, "rows": rows})
     return tables
 
 
-def pooled_measures(score_set: Mapping[str, Any] | None) -> dict[str, dict[str, float | None]]:
-    """measure -> side -> value of the whole session (stage None)."""
-    out: dict[str, dict[str, float | None]] = {}
+def pooled_scores(score_set: Mapping[str, Any] | None) -> dict[str, dict[str, Mapping[str, Any]]]:
+    """measure -> side -> stored score row (value, low, high) of the whole session."""
+    out: dict[str, dict[str, Mapping[str, Any]]] = {}
     for score in (score_set or {}).get("scores") or []:
         if score.get("stage_index") is None and score.get("stage_id") is None:
-            out.setdefault(str(score["measure"]), {})[str(score.get("side") or "mean")] = score.get(
-                "value"
-            )
+            out.setdefault(str(score["measure"]), {})[str(score.get("side") or "mean")] = score
     return out
 
 
-def step_durations(steps: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Step durations per belt speed and side: count, mean, SD, min, max (seconds)."""
+def pooled_measures(score_set: Mapping[str, Any] | None) -> dict[str, dict[str, float | None]]:
+    """measure -> side -> value of the whole session (stage None)."""
+    return {
+        measure: {side: row.get("value") for side, row in sides.items()}
+        for measure, sides in pooled_scores(score_set).items()
+    }
+
+
+def pooled_intervals(
+    score_set: Mapping[str, Any] | None,
+) -> dict[str, dict[str, tuple[float, float]]]:
+    """measure -> side -> (low, high) of the whole session, where stored."""
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for measure, sides in pooled_scores(score_set).items():
+        for side, row in sides.items():
+            low, high = row.get("low"), row.get("high")
+            if low is not None and high is not None:
+                out.setdefault(measure, {})[side] = (float(low), float(high))
+    return out
+
+
+def step_durations(
+    steps: Iterable[Mapping[str, Any]], stages: Iterable[Mapping[str, Any]] = ()
+) -> list[dict[str, Any]]:
+    """Step durations per stage speed and side: count, mean, SD, min, max (seconds). A step
+    stores the belt speed measured during it; it is grouped by its stage's nominal speed."""
+    nominal = {stage.get("id"): stage.get("speed_kmh") for stage in stages}
     groups: dict[tuple[float, str], list[float]] = {}
     for step in steps:
         start, stop = step.get("start_s"), step.get("stop_s")
@@ -130,7 +166,7 @@ def step_durations(steps: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
             continue
         if step.get("rejected"):
             continue
-        speed = float(step.get("belt_kmh") or step.get("speed_kmh") or 0.0)
+        speed = float(nominal.get(step.get("stage_id")) or step.get("belt_kmh") or 0.0)
         groups.setdefault((speed, str(step.get("side"))), []).append(float(stop) - float(start))
     rows = []
     for (speed, side), values in sorted(groups.items()):

@@ -1,6 +1,7 @@
 """The comparison page's figure, drawn from stored measures (no rescoring): PCA efficiency and
 Shannon entropy per system and stance side, side by side (the paper's Fig. 2 layout, with the
-Fig. 1 headline value beside it). Matplotlib SVG like daemon/report.py."""
+Fig. 1 headline value beside it), each bar with its stored interval over steps as an error
+bar. Matplotlib SVG like daemon/report.py."""
 
 from __future__ import annotations
 
@@ -9,8 +10,15 @@ from collections.abc import Mapping
 SIDES = ("left", "right")
 
 
-def comparison_figure(systems: Mapping[str, Mapping[str, Mapping[str, float | None]]]) -> str:
-    """``systems``: label -> measure -> side -> value (pooled measures of each session)."""
+Intervals = Mapping[str, Mapping[str, Mapping[str, tuple[float, float]]]]
+
+
+def comparison_figure(
+    systems: Mapping[str, Mapping[str, Mapping[str, float | None]]],
+    intervals: Intervals | None = None,
+) -> str:
+    """``systems``: label -> measure -> side -> value (pooled measures of each session);
+    ``intervals``: label -> measure -> side -> (low, high), where stored."""
     import matplotlib.pyplot as plt
     import numpy as np
 
@@ -27,11 +35,36 @@ def comparison_figure(systems: Mapping[str, Mapping[str, Mapping[str, float | No
             out.append(float("nan") if value is None else float(value))
         return out
 
+    def error_bars(measure: str, side: str, scale: float = 1.0) -> np.ndarray | None:
+        """Distances below and above each value (0 where no interval is stored; None, no
+        error bars at all, when none is)."""
+        bars = np.zeros((2, len(names)))
+        found = False
+        for k, (name, value) in enumerate(zip(names, values(measure, side), strict=True)):
+            bounds = (intervals or {}).get(name, {}).get(measure, {}).get(side)
+            if bounds is not None and np.isfinite(value):
+                bars[:, k] = (max(0.0, value - bounds[0]), max(0.0, bounds[1] - value))
+                found = True
+        return bars * scale if found else None
+
     for offset, side in ((-0.2, "left"), (0.2, "right")):
         pca = [100 * v for v in values("pca_efficiency", side)]
-        pca_axis.bar(x + offset, pca, width=0.38, label=f"{side} stance")
+        label = f"{side} stance"
+        pca_axis.bar(
+            x + offset,
+            pca,
+            width=0.38,
+            yerr=error_bars("pca_efficiency", side, 100.0),
+            capsize=3,
+            label=label,
+        )
         entropy_axis.bar(
-            x + offset, values("entropy_bits", side), width=0.38, label=f"{side} stance"
+            x + offset,
+            values("entropy_bits", side),
+            width=0.38,
+            yerr=error_bars("entropy_bits", side),
+            capsize=3,
+            label=label,
         )
     pca_axis.set_ylabel("PCA efficiency (%)")
     pca_axis.set_title("explained variance of the first components")

@@ -13,8 +13,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
-
 from mocapbench.motion import MocapbenchError, Skeleton
 from mocapbench.scoring.joints import JointsNotFound, find_gait_joints
 
@@ -41,26 +39,17 @@ class Limits:
     rate_tolerance: float = 0.05
     max_drop_fraction: float = 0.01
     stream_lost_s: float = 1.0
+    #: a red coordinate check does not block ([session] coordinate_override; journaled)
+    coordinate_override: bool = False
 
 
 def skeleton_from_json(data: Mapping[str, Any]) -> Skeleton:
-    """A Skeleton from the API's skeleton description (names and parents; offsets optional)."""
-    names = [str(n) for n in data.get("names") or data.get("joints") or []]
-    parents = [int(p) for p in data.get("parents") or []]
-    if not names or len(parents) != len(names):
+    """A Skeleton from the API's source summary (``joints`` and ``parents``; offsets left
+    out) or a whole skeleton document."""
+    names = data.get("names") or data.get("joints")
+    if not names or len(data.get("parents") or ()) != len(names):
         raise MocapbenchError("the skeleton description has no joint names or parents")
-    offsets = np.asarray(data.get("offsets") or np.zeros((len(names), 3)), dtype=np.float64)
-    end_parents = [int(p) for p in data.get("end_site_parents") or []]
-    end_offsets = np.asarray(
-        data.get("end_site_offsets") or np.zeros((len(end_parents), 3)), dtype=np.float64
-    )
-    return Skeleton(
-        names=tuple(names),
-        parents=tuple(parents),
-        offsets=offsets.reshape(len(names), 3),
-        end_site_parents=tuple(end_parents),
-        end_site_offsets=end_offsets.reshape(len(end_parents), 3),
-    )
+    return Skeleton.from_dict({**data, "names": names})
 
 
 def _num(value: Any) -> float | None:
@@ -217,7 +206,26 @@ def source_items(source: Mapping[str, Any] | None, limits: Limits) -> list[Check
         names = gait.names(skeleton)
         feet = ", ".join(f"{side} {names[f'{side}_foot']}" for side in ("left", "right"))
         items.append(CheckItem("feet", "Feet found", True, feet))
+    items.append(coordinates_item(source.get("coordinates"), limits))
     return items
+
+
+def coordinates_item(checks: Sequence[Mapping[str, Any]] | None, limits: Limits) -> CheckItem:
+    """One item for the coordinate and anatomy checks (protocol/sanity.py) of the newest
+    frames: the first red one with its fix, the others counted."""
+    key, label = "coordinates", "Axes, units and anatomy"
+    if checks is None:
+        return CheckItem(key, label, None, "judged on the first seconds of frames")
+    red = [c for c in checks if c.get("ok") is False]
+    if not red:
+        names = ", ".join(str(c.get("label", "")).lower() for c in checks)
+        return CheckItem(key, label, True, names)
+    first = red[0]
+    more = f" (and {len(red) - 1} more)" if len(red) > 1 else ""
+    detail = f"{first.get('label')}: {first.get('detail')}{more}"
+    if limits.coordinate_override:
+        return CheckItem(key, label, None, f"overridden by [session] coordinate_override: {detail}")
+    return CheckItem(key, label, False, detail, str(first.get("fix") or ""))
 
 
 def treadmill_items(treadmill: Mapping[str, Any] | None) -> list[CheckItem]:

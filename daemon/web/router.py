@@ -25,6 +25,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
+from mocapbench.daemon.api.errors import ApiError, api_error
 from mocapbench.daemon.results import side_by_side
 from mocapbench.motion import SOFTWARE_VERSION
 
@@ -42,13 +43,6 @@ SessionIds = Annotated[list[int] | None, Query(max_length=20)]
 TokenSource = str | Callable[[], str | None] | None
 
 
-class ApiError(Exception):
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
-
-
 class ApiClient:
     """The daemon's API, asked in-process (what any client of the API would see)."""
 
@@ -64,14 +58,14 @@ class ApiClient:
                 detail = str(response.json().get("detail"))
             except (ValueError, AttributeError):
                 detail = response.text[:300]
-            raise ApiError(response.status_code, detail)
+            raise api_error(detail, response.status_code)
         return response.json()
 
     async def get_or(self, path: str, default: Any, **params: Any) -> Any:
         try:
             return await self.get(path, **params)
         except ApiError as exc:
-            logger.info("web: GET %s: %s %s", path, exc.status, exc.detail)
+            logger.info("web: GET %s: %s %s", path, exc.status, exc)
             return default
 
 
@@ -102,6 +96,7 @@ def _limits(request: Request) -> Limits:
         rate_tolerance=float(session.rate_tolerance),
         max_drop_fraction=float(session.max_drop_fraction),
         stream_lost_s=float(session.stream_lost_s),
+        coordinate_override=bool(getattr(session, "coordinate_override", False)),
     )
 
 
@@ -125,6 +120,14 @@ def lab_profiles() -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+def _timing_rows(detail: dict[str, Any]) -> list[tuple[str, str]] | None:
+    """Table 1 (measured) of the session's frames recording, as the report shows it."""
+    from mocapbench.daemon.timing import session_timing, timing_rows
+
+    timing = session_timing(detail)
+    return None if timing is None else timing_rows(timing)
 
 
 def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = None) -> APIRouter:
@@ -154,7 +157,7 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         return response
 
     def failed(request: Request, exc: ApiError) -> HTMLResponse:
-        return render(request, "error.html", status=exc.status, code=exc.status, detail=exc.detail)
+        return render(request, "error.html", status=exc.status, code=exc.status, detail=str(exc))
 
     # -- the guided session -----------------------------------------------------------------
 
@@ -261,8 +264,9 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
             # live stream against the vendor's post-processed export (mocapbench import)
             post_processed=side_by_side(detail.get("score_sets") or []),
             parameters=data.flatten(primary.get("parameters") if primary else {}),
-            durations=data.step_durations(detail.get("steps") or []),
+            durations=data.step_durations(detail.get("steps") or [], detail.get("stages") or []),
             health=data.health_rows(detail.get("recordings") or [], data.time_scale_of(detail)),
+            timing=_timing_rows(detail),
             finishing=bool(detail.get("active")),
             config=data.flatten(detail.get("config") or {}),
             system_info=data.flatten(detail.get("system_info") or {}),
@@ -288,7 +292,7 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         rows = []
         for detail in details:
             sets = data.latest_score_sets(detail.get("score_sets") or [])
-            pooled = data.pooled_measures(sets[0] if sets else None)
+            pooled = data.pooled_scores(sets[0] if sets else None)
             rows.append(
                 {
                     "id": detail["id"],
@@ -296,17 +300,24 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
                     "subject": detail.get("subject"),
                     "measures": {
                         key: {
-                            side: data.fmt(pooled.get(key, {}).get(side), kind)
+                            side: data.with_interval(pooled.get(key, {}).get(side), kind)
                             for side in data.SIDES
                         }
                         for key, _, kind in data.MEASURES
                     },
                 }
             )
+        from mocapbench.daemon.timing import session_timing, timing_columns
+
+        timing_labels, timing = timing_columns(
+            {f"{d.get('system')} (session {d['id']})": session_timing(d) for d in details}
+        )
         return render(
             request,
             "compare.html",
             comparison=comparison,
+            timing_labels=timing_labels,
+            timing=timing,
             sessions=rows,
             candidates=[],
             measure_labels=data.MEASURE_LABELS,
@@ -320,11 +331,12 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
         sessions = sessions or []
         api = ApiClient(request)
         systems: dict[str, Mapping[str, Mapping[str, float | None]]] = {}
+        intervals: dict[str, Mapping[str, Mapping[str, tuple[float, float]]]] = {}
         for sid in sessions:
             try:
                 detail = await api.get(f"/sessions/{sid}")
             except ApiError as exc:
-                raise HTTPException(exc.status, exc.detail) from None
+                raise HTTPException(exc.status, str(exc)) from None
             sets = data.latest_score_sets(detail.get("score_sets") or [])
             if not sets:
                 raise HTTPException(409, f"session {sid} has no scores")
@@ -332,11 +344,12 @@ def web_router(templates_dir: Path | str | None = None, *, token: TokenSource = 
             if label in systems:
                 label = data.session_label(detail)
             systems[label] = data.pooled_measures(sets[0])
+            intervals[label] = data.pooled_intervals(sets[0])
         if not systems:
             raise HTTPException(422, "name the sessions to compare: ?sessions=1&sessions=2")
         from .figures import comparison_figure
 
-        svg = comparison_figure(systems)
+        svg = comparison_figure(systems, intervals)
         return Response(svg, media_type="image/svg+xml")
 
     # -- our own static files ---------------------------------------------------------------

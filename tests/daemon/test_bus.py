@@ -16,14 +16,12 @@ import zmq.asyncio
 from natnet_testing import toy_frames, toy_skeleton
 
 from mocapbench.adapters.mocap.source import HealthSnapshot, SourceError, open_source
-from mocapbench.daemon.bus import (
+from mocapbench.adapters.mocap.zmq import (
     BusError,
     FramePublisher,
     ZmqSource,
     parse_zmq_url,
-    skeleton_document,
     skeleton_id,
-    source_from_url,
 )
 from mocapbench.daemon.hardware import open_mocap_source
 from mocapbench.daemon.settings import load_settings
@@ -279,6 +277,37 @@ def test_silence_raises_source_error_after_the_configured_wall_time_despite_stat
     assert 0.45 <= elapsed < 10.0
 
 
+def test_the_first_frame_may_come_later_than_the_silence_limit_but_within_the_connect_timeout():
+    """A publisher that is up before its vendor server streams (both starting on a busy PC):
+    the silence limit counts only once frames flow; with no frame at all, the error says so."""
+    skeleton = toy_skeleton()
+    frames = toy_frames()
+
+    async def scenario() -> tuple[int, str]:
+        publisher = FramePublisher("tcp://127.0.0.1:*")
+        source = ZmqSource(publisher.endpoint, "toy", silence_s=0.3, connect_timeout_s=3.0)
+        quiet = ZmqSource(publisher.endpoint, "toy", silence_s=0.3, connect_timeout_s=0.8)
+        try:
+            await connect_while(source, lambda: publisher.publish_skeleton("toy", skeleton))
+            await connect_while(quiet, lambda: publisher.publish_skeleton("toy", skeleton))
+            with pytest.raises(SourceError) as raised:
+                async for _ in quiet.frames():
+                    pass
+            await asyncio.sleep(0.2)  # 1.0 s without a frame since connecting: > silence_s
+            for _ in range(5):
+                await publisher.publish_frame("toy", next(frames))
+            received = await asyncio.wait_for(next_frames(source, 5), 5)
+            return len(received), str(raised.value)
+        finally:
+            await source.__aexit__(None, None, None)
+            await quiet.__aexit__(None, None, None)
+            publisher.close()
+
+    received, message = run(scenario())
+    assert received == 5
+    assert "no frame within 0.8 s" in message and "went silent" not in message
+
+
 def test_a_source_ended_event_from_the_publisher_ends_the_stream():
     skeleton = toy_skeleton()
     frames = toy_frames()
@@ -381,7 +410,7 @@ def raw_frame_parts(seq: int, skeleton: Skeleton, **overrides: Any) -> list[byte
 def test_malformed_messages_are_counted_and_skipped_and_a_hand_built_stream_is_read():
     skeleton = toy_skeleton()
     document = {"v": 1, "kind": "skeleton", "source": "raw", "skeleton": skeleton_id(skeleton)}
-    skeleton_parts = [b"skeleton.raw", json.dumps(document | skeleton_document(skeleton)).encode()]
+    skeleton_parts = [b"skeleton.raw", json.dumps(document | skeleton.to_dict()).encode()]
 
     async def scenario_with_sends() -> tuple[ZmqSource, list[Frame]]:
         pub = zmq.Context.instance().socket(zmq.PUB)
@@ -453,16 +482,16 @@ def test_zmq_urls_parse_and_everything_else_is_refused_clearly():
     assert parse_zmq_url("zmq://10.0.0.7:5556") == ("tcp://10.0.0.7:5556", None)
     assert parse_zmq_url("zmq://mocap-pc:5556/dtrack") == ("tcp://mocap-pc:5556", "dtrack")
     assert parse_zmq_url("zmq://[::1]:5556/a") == ("tcp://[::1]:5556", "a")
-    made = source_from_url("zmq://mocap-pc:5556/natnet", silence_s=3.0)
+    made = open_source("zmq://mocap-pc:5556/natnet", silence_s=3.0)
     assert isinstance(made, ZmqSource) and made.silence_s == 3.0 and made.source == "natnet"
     for bad, says in [
         ("zmq://mocap-pc", "expected zmq://HOST:PORT"),
         ("zmq://mocap-pc:99999", "not a number from 0 to 65535"),
         ("zmq://h:1/bad name", "source name"),
-        ("http://h:1", "no source for the URL scheme 'http'"),
+        ("http://h:1", "unknown mocap source 'http'"),
     ]:
         with pytest.raises((SourceError, BusError), match=says):
-            source_from_url(bad)
+            open_source(bad)
     with pytest.raises(SourceError, match="cannot be given as a URL"):
         open_source("dtrack://0.0.0.0:5000")
 

@@ -6,13 +6,10 @@ name and by time, scored like the live data and shown beside them; every refusal
 
 from __future__ import annotations
 
-import asyncio
 import itertools
 import json
-import os
+import re
 import shutil
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +18,6 @@ import pytest
 from scipy.signal import butter, filtfilt
 
 from mocapbench.adapters.capture.framefile import read_frame_file
-from mocapbench.daemon.live_demo import demo_settings, run_system
 from mocapbench.daemon.post_processed import (
     ImportProblem,
     OverlappingTakesError,
@@ -35,10 +31,10 @@ from mocapbench.daemon.post_processed import (
 from mocapbench.daemon.results import side_by_side
 from mocapbench.daemon.salvage import latest_parameters
 from mocapbench.daemon.session_scores import recorded_stages, usable_stages
-from mocapbench.daemon.settings import Settings
 from mocapbench.daemon.storage import Database
 from mocapbench.motion import Take
 from mocapbench.motion.bvh import write_bvh
+from tests.recorded_session import run_cli, short_optitrack_session
 
 POST_PROCESSING = "gap fill, Butterworth 6 Hz"
 
@@ -81,14 +77,8 @@ def post_process(take: Take, cutoff_hz: float = 6.0) -> Take:
 def session(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One short OptiTrack session, and its stages post-processed (Take per stage name)."""
     tmp = tmp_path_factory.mktemp("post")
-    base = demo_settings(Settings(), tmp, 4.0, "short")
-    settings = base.model_copy(
-        update={"session": base.session.model_copy(update={"rate_tolerance": 0.25})}
-    )
+    settings, report = short_optitrack_session(tmp)
     db = Database.from_url(settings.storage.url)
-    db.upgrade()
-    report = asyncio.run(run_system("optitrack", settings, db))
-    assert report.state == "done", report.reason
     detail = db.session_detail(report.session_id)
     db.close()
     mcf = next(r for r in detail["recordings"] if r["format"] == "mcf")
@@ -319,16 +309,6 @@ def test_c3d_with_segment_rotations_is_imported_like_bvh(session: dict, tmp_path
     db.close()
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "mocapbench.daemon.cli", *args],
-        capture_output=True,
-        text=True,
-        env=dict(os.environ),
-        timeout=300,
-    )
-
-
 def test_import_results_and_report_on_the_command_line(session: dict, tmp_path: Path) -> None:
     sid = session["id"]
     paths = [export(t, tmp_path, f"{sid:06d}_{name}") for name, t in session["takes"].items()]
@@ -357,6 +337,14 @@ def test_import_results_and_report_on_the_command_line(session: dict, tmp_path: 
         assert made.returncode == 0, made.stderr
         page = report.read_text()
         assert f"Data: {origin}." in page and "Live and post-processed" in page
+        stored = "post-processed" if origin == "post-processed" else "live"
+        assert re.search(rf"read from stored score set \d+ \({stored}\)", page), origin
+        checked = run_cli(
+            "report", str(sid), "--origin", origin, "--verify", "-o", str(report), "--url", url
+        )
+        assert checked.returncode == 0, checked.stderr
+        page = report.read_text()
+        assert re.search(rf"reproduces stored score set \d+ \({stored}\)", page), origin
     again = run_cli("import", str(sid), str(paths[0]), "--url", url, "--post-processing", "x")
     assert again.returncode == 0  # a second import of a stage is another set, never overwrites
     wrong = run_cli("import", str(sid), str(tmp_path / "missing.bvh"), "--url", url)

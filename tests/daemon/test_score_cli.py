@@ -67,6 +67,12 @@ def test_score_json_document_has_the_documented_keys(tmp_path: Path) -> None:
     html = report.read_text()
     assert html.count("<svg") >= 4 and "Parameters" in html and "http" not in html.split("<svg")[0]
     assert "Measures with their intervals over steps" in html and "jackknife" in html
+    # the measures table carries each interval as the JSON has it (the report's 4-decimal cells)
+    low, high = system["intervals"]["left"]["entropy_bits"]
+    value = system["measures"]["left"]["entropy_bits"]
+    assert f"<td>{value:.4f} [{low:.4f}, {high:.4f}]</td>" in html
+    fig1 = html.split("<h2>Explained variance (Fig. 1)</h2>")[1].split("<h2>")[0]
+    assert fig1.count('id="LineCollection_') == 2  # PCA's interval on each side's curve
 
 
 def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
@@ -107,6 +113,53 @@ def test_compare_ranks_and_reports_selectivity(tmp_path: Path) -> None:
         assert pair["art"]["captury"]["probability"] + pair["captury"]["art"][
             "probability"
         ] == pytest.approx(1.0)
+
+
+def test_the_json_contract_of_compare_holds_literally(tmp_path: Path) -> None:
+    """Issue 16's JSON contract, path by path, as a script would read ``compare --json``
+    under ``--method paper``: every measure a number at systems.<name>.measures.<side>.<m>,
+    its interval [low, high] at systems.<name>.intervals.<side>.<m>, selectivity_paper and
+    superiority per measure, and "method": "paper" in parameters."""
+    schedule = BeltSchedule((Stage(4.0, 40),))  # 20 a side: PCA's interval needs > 12 kept
+    args = []
+    for name in ("vicon", "optitrack"):
+        take = synthesize(schedule, skeleton="vicon", rate_hz=60.0, seed=6, profile=name)
+        write_bvh(take, tmp_path / f"{name}.bvh")
+        args += ["--system", f"{name}={tmp_path / (name + '.bvh')}"]
+    result = run_cli("compare", *args, "--json", "--method", "paper")
+    assert result.returncode == 0, result.stderr
+    document = json.loads(result.stdout)
+    assert document["parameters"]["method"] == "paper"
+    measures = ("pca_efficiency", "entropy_bits", "sparc", "ldlj")
+    for name in ("vicon", "optitrack"):
+        system = document["systems"][name]
+        for side in ("left", "right", "mean"):
+            for measure in measures:
+                value = system["measures"][side][measure]
+                interval = system["intervals"][side][measure]
+                assert isinstance(value, float), (name, side, measure)
+                assert isinstance(interval, list) and len(interval) == 2
+                low, high = interval
+                assert low <= high, (name, side, measure, interval)
+    for measure in measures:
+        for name, other in (("vicon", "optitrack"), ("optitrack", "vicon")):
+            row = document["selectivity_paper"][measure][name]
+            assert {"own_difference", "distance_to_closest", "ratio", "selective"} <= set(row)
+            sides = document["systems"][name]["measures"]
+            own = abs(sides["left"][measure] - sides["right"][measure])
+            distance = abs(
+                sides["mean"][measure] - document["systems"][other]["measures"]["mean"][measure]
+            )
+            assert row["own_difference"] == pytest.approx(own)
+            assert row["distance_to_closest"] == pytest.approx(distance)
+            assert row["ratio"] == pytest.approx(distance / own)
+            assert row["selective"] is (distance >= 3 * own)
+            probability = document["superiority"][measure][name][other]["probability"]
+            assert 0.0 <= probability <= 1.0
+        pair = document["superiority"][measure]
+        assert pair["vicon"]["optitrack"]["probability"] == pytest.approx(
+            1.0 - pair["optitrack"]["vicon"]["probability"]
+        )
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from natnet_testing import toy_frames, toy_skeleton
 
-from mocapbench.daemon.bus import FramePublisher
+from mocapbench.adapters.mocap.zmq import FramePublisher
 
 DOC = Path(__file__).parents[2] / "docs" / "zeromq.md"
 

@@ -54,7 +54,12 @@ def remote_station(
         url = adapter.endpoint.replace("tcp://", "zmq://", 1) + "/natnet"
         source = {"name": url, "options": source_options or {}}
         lab = lab_profile(
-            tmp_path, station, source=source, extra_session=f"stream_lost_s = {STREAM_LOST_S}"
+            tmp_path,
+            station,
+            source=source,
+            # this test is about the abort of a lost stream: the "abort" policy (the default
+            # "repeat" waits for it: tests/e2e/test_stream_gaps.py)
+            extra_session=f'stream_lost_s = {STREAM_LOST_S}\nstream_gap = "abort"',
         )
         with daemon_process(lab, tmp_path) as daemon:
             wait_for_stream(daemon)

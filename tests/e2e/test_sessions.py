@@ -8,14 +8,19 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
+from typing import Any
 
 import pytest
 from storage_testing import database_url
 
 from mocapbench.adapters.capture.framefile import read_frame_file
 from mocapbench.adapters.capture.pcap import read_udp
-from mocapbench.daemon.live_demo import demo_settings, run_system
+from mocapbench.daemon.api.hub import SourceHub
+from mocapbench.daemon.emulated import PAPER_SYSTEMS, emulated_belt, emulated_mocap, walker_frames
+from mocapbench.daemon.hardware import open_mocap_source
+from mocapbench.daemon.live_demo import confirm_when_ready, demo_settings, run_system
 from mocapbench.daemon.recording import file_sha256
+from mocapbench.daemon.runner import SessionRequest, SessionRunner
 from mocapbench.daemon.salvage import rescore_session
 from mocapbench.daemon.settings import Settings, StorageSettings
 from mocapbench.daemon.storage import Database
@@ -96,9 +101,41 @@ def test_a_whole_session_reaches_done_with_scores(
     assert [len(m["steps"]) for m in marked] == [s["steps_recorded"] for s in stages.values()]
     measured = [st["belt_kmh"] for m in marked for st in m["steps"]]
     assert all(abs(v - 5.0) < 1.3 for v in measured)  # 4 and 6 km/h stages, as read back
+    # the database's steps are those steps, with the same measured speeds
+    assert [s["belt_kmh"] for s in detail["steps"]] == pytest.approx(measured)
     if system in ("optitrack", "art"):  # UDP sources: the datagrams too, byte for byte
         pcap = read_udp(Path(recordings["pcapng"]["path"]))
         assert len(pcap.datagrams) == recordings["pcapng"]["frames"] > 0
+
+
+class EndWatchingDatabase(Database):
+    """The real database, noting what a session's rows hold when the session is marked ended
+    (``serve``'s API shows that row: a client that sees ``done`` reads the scores next)."""
+
+    seen_at_end: dict[str, Any] | None = None
+
+    def set_session_state(self, session_id: int, state: str, *, ended: bool = False) -> None:
+        if ended:
+            self.seen_at_end = self.session_detail(session_id)
+        super().set_session_state(session_id, state, ended=ended)
+
+
+def test_a_session_reads_done_only_once_its_recordings_steps_and_scores_are_stored(
+    tmp_path: Path,
+) -> None:
+    url = f"sqlite:///{tmp_path / 'lab.db'}"
+    db = EndWatchingDatabase.from_url(url)
+    assert isinstance(db, EndWatchingDatabase)
+    db.upgrade()
+    report = asyncio.run(run_system("optitrack", _settings(tmp_path, url), db))
+    db.close()
+    assert report.state == "done", report.reason
+    before = db.seen_at_end
+    assert before is not None, "the session was never marked ended"
+    assert before["state"] == "scoring"  # the row still said so while the rest was written
+    assert [s["origin"] for s in before["score_sets"]] == ["live"]
+    assert before["steps"] and all(r["sha256"] for r in before["recordings"])
+    assert before["journal"][-1]["target"] == "done"  # the journal line came as it happened
 
 
 def test_a_stream_that_goes_silent_mid_stage_aborts_with_the_belt_stopped(tmp_path: Path) -> None:
@@ -108,6 +145,9 @@ def test_a_stream_that_goes_silent_mid_stage_aborts_with_the_belt_stopped(tmp_pa
 
     url = f"sqlite:///{tmp_path / 'silent.db'}"
     settings = _settings(tmp_path, url)
+    # the "abort" policy (the default "repeat" waits for the stream: test_stream_gaps.py)
+    session = settings.session.model_copy(update={"stream_gap": "abort"})
+    settings = settings.model_copy(update={"session": session})
     db = Database.from_url(url)
     db.upgrade()
     station: dict[str, object] = {}
@@ -201,3 +241,44 @@ def test_a_vendor_refusing_take_commands_does_not_stop_the_session(tmp_path: Pat
     assert all("Wrong or missing password" in e for e in report.take_errors)
     journaled = [j["reason"] for j in detail["journal"] if j["reason"].startswith("vendor take")]
     assert journaled and all(s["vendor_take"] is None for s in detail["stages"])
+
+
+def test_a_session_through_the_daemons_hub_names_the_vendor_takes_too(tmp_path: Path) -> None:
+    """Under `serve` a session reads the source through the hub's view; the vendor's take
+    control is the hub's source's (before, a view offered none, so no take was named)."""
+    settings = _settings(tmp_path, f"sqlite:///{tmp_path / 'hub-takes.db'}")
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+    paper = PAPER_SYSTEMS["optitrack"]
+    rate = float(paper.system.frame_rate_hz or 120.0)
+
+    async def session() -> tuple[Any, Any]:
+        async with emulated_belt("modbus-tcp", time_scale=TIME_SCALE) as belt:
+            skeleton, frames = walker_frames("optitrack", belt.actual_kmh, rate, 1)
+            async with emulated_mocap(
+                "natnet", skeleton, frames, rate_hz=rate, time_scale=TIME_SCALE
+            ) as mocap:
+                station = settings.model_copy(
+                    update={"source": mocap.settings, "treadmill": belt.settings}
+                )
+                station = station.model_copy(update={"system": paper.system})
+                hub = SourceHub("natnet", lambda: open_mocap_source(mocap.settings))
+                hub.start()
+                try:
+                    while hub.source is None or hub.source.skeleton is None:
+                        await asyncio.sleep(0.05)
+                    request = SessionRequest(
+                        subject="S01", operator="test", system=paper.system, protocol="short"
+                    )
+                    runner = SessionRunner(station, request, db, source=hub.view())
+                    report = await runner.run(on_engine=confirm_when_ready)
+                finally:
+                    await hub.stop()
+                return report, mocap.emulator
+
+    report, emulator = asyncio.run(session())
+    db.close()
+    assert report.state == "done", report.reason
+    expected = [f"{report.session_id:06d}_4kmh", f"{report.session_id:06d}_6kmh"]
+    assert report.vendor_takes == expected
+    assert _takes_of("natnet", emulator) == [(name, True) for name in expected]

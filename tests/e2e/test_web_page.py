@@ -126,7 +126,7 @@ def fill_and_start(page: Any, subject: str, system: str | None = None) -> None:
     if system is not None:
         page.fill("#system", system)
     checklist = page.locator("#checklist li.ok")
-    expect(checklist).to_have_count(7, timeout=30_000)  # every item green
+    expect(checklist).to_have_count(8, timeout=30_000)  # every item green
     expect(page.locator("#start")).to_be_enabled(timeout=30_000)
     page.click("#start")
 
@@ -339,6 +339,11 @@ def test_results_and_comparison_pages_with_figures(
     expect(page.locator("#ranking-table")).to_contain_text("OptiTrack", timeout=120_000)
     expect(page.locator("#ranking-table")).to_contain_text("OptiTrack-B")
     expect(page.locator("#selectivity-table tbody tr")).not_to_have_count(0)
+    # the paper's selectivity (2 systems x 4 measures) and who beats whom (2 ordered pairs x 4)
+    expect(page.locator("#selectivity-paper-table tbody tr")).to_have_count(8)
+    expect(page.locator("#superiority-table tbody tr")).to_have_count(8)
+    pca = page.locator("table.measures tbody tr").first.locator("td").first
+    expect(pca).to_have_text(re.compile(r"^\d+\.\d\d \[\d+\.\d\d, \d+\.\d\d\]$"))
     for figure in page.locator("figure img").all():  # ours, and Fig. 1 of each session
         figure.scroll_into_view_if_needed()
         wait_for(
@@ -348,3 +353,19 @@ def test_results_and_comparison_pages_with_figures(
         )
     assert page.locator("figure img").count() == 3
     shot(page, "10-compare")
+
+
+def test_the_why_is_nothing_arriving_panel_diagnoses_the_station(
+    stack: tuple[Station, DaemonProcess], page: Any
+) -> None:
+    """The emulated station streams: the panel's network steps and its stream are green."""
+    from playwright.sync_api import expect
+
+    _, daemon = stack
+    page.goto(daemon.url + "/")
+    page.click("#diagnosis-panel summary")
+    page.click("#diagnose")
+    expect(page.locator('#diagnosis li[data-key="hello"]')).to_have_class("ok", timeout=30_000)
+    expect(page.locator('#diagnosis li[data-key="stream"]')).to_have_class("ok", timeout=30_000)
+    expect(page.locator("#diagnosis li.bad")).to_have_count(0)
+    expect(page.locator("#diagnosis-state")).to_have_text("every step is green")

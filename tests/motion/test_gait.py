@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocapbench.motion.gait import BeltTrack, GaitEngine, stance_fraction, two_link_ik
 from mocapbench.motion.skeletons import template
+from mocapbench.motion.walker.gait import BeltTrack, GaitEngine, stance_fraction, two_link_ik
 
 
 def test_two_link_ik_reaches_the_target_with_the_knee_forward() -> None:

@@ -138,3 +138,25 @@ def test_take_refuses_mismatched_arrays() -> None:
             rotation=np.tile([0.0, 0, 0, 1], (3, 4, 1)),
             valid=np.ones((3, 4), bool),
         )
+
+
+def test_a_skeleton_survives_its_dict_through_json_exactly_and_bad_documents_are_named() -> None:
+    import json
+
+    from mocapbench.motion import DataModelError, Skeleton
+
+    skeleton = Skeleton(
+        names=("Hips", "LeftUpLeg", "LeftLeg"),
+        parents=(-1, 0, 1),
+        offsets=np.array([[0.0, 0.0, 0.0], [0.1, 0.0, -0.05], [0.0, 0.0, -0.4123456789]]),
+        end_site_parents=(2,),
+        end_site_offsets=np.array([[0.0, 0.1, -0.4]]),
+    )
+    again = Skeleton.from_dict(json.loads(json.dumps(skeleton.to_dict())))
+    assert again == skeleton
+    bare = Skeleton.from_dict({"names": ["Hips", "Spine"], "parents": [-1, 0]})
+    assert bare.offsets.shape == (2, 3) and not bare.offsets.any() and not bare.end_site_parents
+    with pytest.raises(DataModelError, match="2 joint names but 1 parent"):
+        Skeleton.from_dict({"names": ["Hips", "Spine"], "parents": [-1]})
+    with pytest.raises(DataModelError, match="not a skeleton document"):
+        Skeleton.from_dict({"names": ["Hips"], "parents": ["root"]})

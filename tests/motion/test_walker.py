@@ -10,7 +10,6 @@ import pytest
 from scipy.signal import find_peaks
 
 from mocapbench.motion import Take, end_site_positions
-from mocapbench.motion.gait import WALK_RATIO, cadence_steps_per_min
 from mocapbench.motion.skeletons import gait_joints
 from mocapbench.motion.walker import (
     BeltSchedule,
@@ -21,6 +20,7 @@ from mocapbench.motion.walker import (
     stream_frames,
     synthesize,
 )
+from mocapbench.motion.walker.gait import WALK_RATIO, cadence_steps_per_min
 
 RATE = 120.0
 SCHEDULE = BeltSchedule.of((4, 30), (6, 30))

@@ -16,6 +16,7 @@ from session_testing import (
     ONE_STAGE,
     SETTINGS,
     K,
+    ScorerProbe,
     Session,
     confirm_when_ready,
     run,
@@ -27,7 +28,7 @@ from mocapbench.adapters.mocap.natnet.client import NatNetSource
 from mocapbench.adapters.treadmill.contract import BeltState
 from mocapbench.adapters.treadmill.safety import SafeTreadmill, SafetyLimits
 from mocapbench.adapters.treadmill.sim import SimTreadmill
-from mocapbench.motion import MocapbenchError
+from mocapbench.motion import Frame, MocapbenchError
 from mocapbench.motion.degrade import DegradationProfile
 from mocapbench.protocol.definition import (
     MeasuringProtocol,
@@ -98,13 +99,11 @@ def test_a_short_session_runs_every_stage_at_the_protocol_ramp_and_ends_done_wit
         assert result.steps[-1].stop_frame <= result.last_frame
         assert result.start_s < result.end_s
     assert outcome.stages[0].last_frame < outcome.stages[1].first_frame
-    # the scorer found (nearly) the steps the live counter counted
-    measures = outcome.score.side_measures()
-    assert 0.5 < measures["mean"]["pca_efficiency"] <= 1.0
-    assert {s: outcome.score.sides[s].n_steps for s in ("left", "right")} == {
-        s: pytest.approx(sum(1 for r in outcome.stages for st in r.steps if st.side == s), abs=2)
-        for s in ("left", "right")
-    }
+    # scored once, in SCORING with the belt stopped, from exactly the recorded stages; the
+    # scores of a recording are tested on the stored path (tests/e2e/test_sessions.py)
+    [(handed, state, belt_kmh)] = session.scorer.calls
+    assert handed == outcome.stages and state == "scoring" and belt_kmh < 0.05
+    assert outcome.score is session.scorer.returned
     # transitions were published as they were journaled
     published = [
         (e.data["source"], e.data["target"]) for e in session.events if e.kind == "transition"
@@ -135,6 +134,21 @@ def test_a_short_session_runs_every_stage_at_the_protocol_ramp_and_ends_done_wit
     assert session.sim.starts == 1
     assert False not in session.sim.stops and session.sim.stops
     assert session.final_status is not None and session.final_status.state is BeltState.STOPPED
+
+
+def test_a_scorer_that_fails_leaves_the_session_done_with_the_recording_and_the_reason() -> None:
+    probe = ScorerProbe()
+    probe.error = MocapbenchError("the recording holds no recorded stage to score")
+    session = run(run_session(ONE_STAGE, scorer=probe))
+    outcome = session.outcome
+    assert outcome is not None and outcome.state is S.DONE
+    assert outcome.score is None
+    assert outcome.score_error == "the recording holds no recorded stage to score"
+    assert (
+        outcome.reason == "recorded; scoring failed: the recording holds no recorded stage to score"
+    )
+    assert [len(r.steps) for r in outcome.stages] == [12]
+    assert len(probe.calls) == 1
 
 
 def test_running_quality_is_published_every_few_steps_during_a_stage() -> None:
@@ -207,8 +221,11 @@ def test_an_abort_before_the_session_starts_ends_it_from_idle() -> None:
 
 def test_a_source_that_goes_silent_mid_stage_aborts_within_stream_lost_s() -> None:
     # a loaded machine can delay frames into a step gap before the silence: this test is about
-    # the silence, so the step-gap limit stays out of its way
-    settings = EngineSettings(**{**SETTINGS.__dict__, "stream_lost_s": 0.5, "max_step_gap_s": 8.0})
+    # the silence, so the step-gap limit stays out of its way; the "abort" policy (the
+    # default "repeat" waits for the stream: tests/protocol/test_engine_stream_gaps.py)
+    settings = EngineSettings(
+        **{**SETTINGS.__dict__, "stream_lost_s": 0.5, "max_step_gap_s": 8.0, "stream_gap": "abort"}
+    )
 
     def script(session: Session, event: SessionEvent) -> None:
         confirm_when_ready(session, event)
@@ -423,10 +440,10 @@ def test_the_protocol_is_checked_against_the_treadmill_and_an_engine_runs_once()
     async def scenario() -> None:
         belt = SafeTreadmill(SimTreadmill(), SafetyLimits(max_kmh=5.0))
         with pytest.raises(ProtocolError, match="cap of 5"):
-            SessionEngine(load_protocol("paper"), NatNetSource(), belt)
+            SessionEngine(load_protocol("paper"), NatNetSource(), belt, scorer=ScorerProbe())
         with pytest.raises(ProtocolError, match="acceleration limit"):
             slow = SafeTreadmill(SimTreadmill(), SafetyLimits(accel_mps2=0.1))
-            SessionEngine(load_protocol("paper"), NatNetSource(), slow)
+            SessionEngine(load_protocol("paper"), NatNetSource(), slow, scorer=ScorerProbe())
         with pytest.raises(MocapbenchError, match="time_scale must be > 0"):
             EngineSettings(time_scale=0.0)
         session = await run_session(ONE_STAGE, before_run=lambda s: s.engine.abort())
@@ -488,3 +505,29 @@ def test_a_belt_stopped_by_someone_else_between_stages_is_not_restarted() -> Non
     assert_safely_stopped(session)
     reason = session.outcome.reason if session.outcome else ""
     assert "without a stop command" in reason or "without a command" in reason, reason
+
+
+# -- coordinate checks --------------------------------------------------------------------------
+
+
+def in_centimetres(frame: Frame) -> Frame:
+    """What a server streaming centimetres sends (the emulator writes what it is given)."""
+    return replace(frame, position=frame.position * 100.0)
+
+
+def test_a_stream_in_centimetres_fails_the_checks_with_the_units_fix() -> None:
+    session = run(run_session(ONE_STAGE, frame_fault=in_centimetres))
+    assert session.transitions()[1] == ("checking", "idle")
+    reason = session.engine.machine.journal[1].reason
+    assert "Units:" in reason and "centimetres" in reason and "metres" in reason
+    assert session.sim.starts == 0
+
+
+def test_the_operators_override_lets_the_session_run_and_is_journaled() -> None:
+    settings = replace(SETTINGS, coordinate_override=True)
+    session = run(run_session(ONE_STAGE, settings=settings, frame_fault=in_centimetres))
+    ready = session.engine.machine.journal[1]
+    assert (ready.source, ready.target) == (S.CHECKING, S.READY)
+    assert "coordinate checks overridden by the operator" in ready.reason
+    assert "centimetres" in ready.reason
+    assert session.sim.starts >= 1  # the session went on past the checks

@@ -24,8 +24,7 @@ EVERY_S = 0.45  # ... this often: no 0.6 s stretch of session time (K=4) without
 
 
 def shrink_receive_buffer(session: Session) -> None:
-    transport = session.engine.source._command  # type: ignore[attr-defined]
-    sock: socket.socket = transport.get_extra_info("socket")
+    sock: socket.socket = session.engine.source._command.socket  # type: ignore[attr-defined]
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
 
 

@@ -25,7 +25,15 @@ def test_the_table_covers_every_state_and_aborted_is_reachable_from_every_live_s
             assert S.ABORTED in TRANSITIONS[state]
     assert TRANSITIONS[S.CHECKING] == {S.READY, S.IDLE, S.ABORTED}
     assert TRANSITIONS[S.PAUSED] == {S.RAMPING, S.ABORTED}
-    assert TRANSITIONS[S.RECORDING] == {S.RAMPING, S.RAMP_DOWN, S.PAUSING, S.ABORTED}
+    assert TRANSITIONS[S.RECORDING] == {S.RAMPING, S.RAMP_DOWN, S.PAUSING, S.WAITING, S.ABORTED}
+    # a lost stream waits; it leads back only to ready or to the stage again (ramping)
+    assert TRANSITIONS[S.WAITING] == {S.READY, S.RAMPING, S.ABORTED}
+    assert {s for s in S if S.WAITING in TRANSITIONS[s]} == {
+        S.READY,
+        S.RAMPING,
+        S.SETTLING,
+        S.RECORDING,
+    }
 
 
 @pytest.mark.parametrize(("source", "target"), ALL_PAIRS, ids=[f"{a}-{b}" for a, b in ALL_PAIRS])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterator
 from dataclasses import replace
 from functools import cache
 
@@ -144,6 +145,60 @@ def test_push_returns_each_step_once_when_it_completes() -> None:
             assert step.detected_s == frame.source_time
             returned.append(step)
     assert returned == counter.steps and len(returned) > 50
+
+
+def random_sizes(seed: int, most: int) -> Iterator[int]:
+    rng = np.random.default_rng(seed)
+    while True:
+        yield int(rng.integers(1, most + 1))
+
+
+@pytest.mark.parametrize(("profile", "rate_hz"), [("holey", 200.0), ("art", 250.0)])
+def test_batches_find_the_offline_steps_at_the_frames_that_complete_them(
+    profile: str, rate_hz: float
+) -> None:
+    """Batches of 1-80 frames, as a loaded host hands them out: the steps agree with the
+    offline scorer within the delay bound, and each is returned with the index of the frame
+    whose arrival completed it."""
+    take = walk(profile, rate_hz)
+    check(
+        agreement(take, batches=random_sizes(7, 80)),
+        least_judged=25 if profile == "holey" else 55,
+    )
+    counter = LiveStepCounter(take.skeleton, take.rate_hz)
+    frames = list(take.frames())
+    returned = []
+    done = 0
+    for size in itertools.islice(random_sizes(11, 80), len(frames)):
+        batch = frames[done : done + size]
+        done += size
+        for index, step in counter.push_batch(batch):
+            assert step.detected_s == batch[index].source_time
+            assert step.stop_s <= batch[index].source_time
+            returned.append(step)
+    assert returned == counter.steps and len(returned) >= 25
+
+
+def test_duplicates_and_a_restart_inside_one_batch() -> None:
+    take = walk("ideal", 100.0)
+    frames = list(take.frames())[:1500]
+    doubled = [f for frame in frames for f in (frame, frame)]
+    counter = LiveStepCounter(take.skeleton, take.rate_hz)
+    for k in range(0, len(doubled), 64):
+        counter.push_batch(doubled[k : k + 64])
+    offline = cut_steps(take)
+    late = take.time[0] + 1.5  # after the start-up
+    expected = {
+        (s.side, int(take.frame[s.start]), int(take.frame[s.stop]))
+        for s in offline.steps
+        if take.time[s.start] >= late and s.stop < 1500 - 60
+    }
+    found = {(s.side, s.start_frame, s.stop_frame) for s in counter.steps}
+    assert expected and expected <= found
+    steps = len(counter.steps)
+    restarted = [replace(f, frame_number=f.frame_number - 1500) for f in frames[:140]]
+    assert counter.push_batch(frames[1400:1500] + restarted) == []
+    assert len(counter.steps) == steps
 
 
 def test_an_unfilled_occlusion_rejects_the_step_with_the_offline_reason() -> None:

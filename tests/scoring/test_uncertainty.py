@@ -136,15 +136,39 @@ def test_the_interval_covers_the_systems_value_over_repeated_walks(
 ) -> None:
     """The system's value at this walk length: the mean of the other walks' estimates. A 95 %
     interval covers it in 7 or more of 10 walks with probability 0.999. (Entropy is left out:
-    its interval is too narrow, see docs/scoring.md.)"""
+    its interval is too narrow for these persistent steps; the test below shows why.)"""
     walks, _ = one_system_many_walks
+    covered = _coverage(walks, measure)
+    assert covered >= 7, (measure, covered)
+
+
+def _coverage(walks: list[SystemScore], measure: str) -> int:
     estimates = np.array([w.side_measures()["mean"][measure] for w in walks])
     covered = 0
     for k, walk in enumerate(walks):
-        truth = np.delete(estimates, k).mean()
         low, high = walk.intervals()["mean"][measure]
-        covered += low <= truth <= high
-    assert covered >= 7, (measure, covered)
+        covered += low <= np.delete(estimates, k).mean() <= high
+    return covered
+
+
+def test_with_independent_steps_the_entropy_interval_covers_too() -> None:
+    """Why the entropy interval is narrow (docs/scoring.md): the walker's step-to-step
+    variation is persistent (AR(1) over steps: latent stride factors 0.8, posture 0.95), so a
+    walk's entropy moves with slow variation that resampling its own steps cannot see. The
+    same system and walks with that persistence set to 0 (independent steps): the entropy
+    interval covers the other walks' mean in 7 or more of 10 walks, as the others do."""
+    import mocapbench.motion.walker.gait as gait
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(gait, "LATENT_PERSISTENCE", 0.0)
+        patch.setattr(gait, "POSTURE_PERSISTENCE", 0.0)
+        take = _walk(CHUNKS * STEPS_PER_CHUNK + 4, seed=7, profile="vicon")
+    small = take.n_frames // CHUNKS
+    walks = [
+        score_system("walker", [("walk", take.slice(k * small, (k + 1) * small))])
+        for k in range(CHUNKS)
+    ]
+    assert _coverage(walks, "entropy_bits") >= 7
 
 
 def test_compare_gives_superiority_and_the_selectivity_interval() -> None:

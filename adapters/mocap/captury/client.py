@@ -24,8 +24,8 @@ from collections.abc import Callable
 from typing import Any
 
 from mocapbench.adapters.mocap.source import MocapSource, SourceError, TakeControlError
+from mocapbench.adapters.mocap.udp_source import DatagramReader
 from mocapbench.adapters.net import RECEIVE_BUFFER_BYTES
-from mocapbench.motion import Frame
 
 from . import codec
 from .codec import (
@@ -96,27 +96,6 @@ class CapturyTakeControl:
         )
 
 
-class _PoseDatagrams(asyncio.DatagramProtocol):
-    def __init__(self, source: CapturySource) -> None:
-        self._source = source
-        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
-        self._peer: tuple[Any, ...] = ("0.0.0.0", 0)
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self._local = transport.get_extra_info("sockname") or self._local
-        self._peer = transport.get_extra_info("peername") or self._peer
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        host_time_ns = time.monotonic_ns()
-        if self._source.datagram_tap is not None:  # the raw UDP stream, before decoding
-            self._source.tap_datagram(data, addr or self._peer, self._local)
-        self._source._on_packet(data, host_time_ns)
-
-    def error_received(self, exc: Exception) -> None:
-        # a connected UDP socket reports ICMP port-unreachable here (server gone)
-        logger.debug("Captury: UDP error %s", exc)
-
-
 class CapturySource(MocapSource):
     """``async with CapturySource("10.0.0.5") as src: async for frame in src.frames()``.
 
@@ -129,6 +108,7 @@ class CapturySource(MocapSource):
     """
 
     name = "captury"
+    label = "Captury"
 
     def __init__(
         self,
@@ -143,7 +123,7 @@ class CapturySource(MocapSource):
         reconnect: bool = True,
         queue_size: int = 4096,
     ) -> None:
-        super().__init__()
+        super().__init__(queue_size=queue_size)
         self.host = host
         self.port = int(port)
         self.actor_id = actor_id
@@ -154,14 +134,12 @@ class CapturySource(MocapSource):
         self.reconnect = reconnect
         self.actors: dict[int, Actor] = {}
         self.reconnects = 0
-        self.queue_overflows = 0
         self.unknown_packet_types: set[int] = set()
         self.other_actor_poses = 0
         self._partial: dict[int, Actor] = {}
         self._actor_ready = asyncio.Event()
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
         self._writer: asyncio.StreamWriter | None = None
-        self._udp: asyncio.DatagramTransport | None = None
+        self._udp: DatagramReader | None = None
         self._task: asyncio.Task[None] | None = None
         self._closing = False
         self._arrival_counter = 0
@@ -273,11 +251,9 @@ class CapturySource(MocapSource):
             self._write(StreamRequest(what | StreamFlags.TCP, -1, ("0.0.0.0", 0)))
             return
         if self._udp is None:
-            loop = asyncio.get_running_loop()
-            self._udp, _ = await loop.create_datagram_endpoint(
-                lambda: _PoseDatagrams(self), sock=self._pose_socket()
-            )
-        local_host, local_port = self._udp.get_extra_info("sockname")[:2]
+            self._udp = DatagramReader(self._pose_socket(), self._on_datagram, self.label)
+            self._udp.start()
+        local_host, local_port = self._udp.local[:2]
         self._keep_alive()  # as RemoteCaptury: lets a stateful firewall pass the stream
         self._write(StreamRequest(what, -1, (local_host, local_port)))
 
@@ -294,9 +270,14 @@ class CapturySource(MocapSource):
             raise SourceError(f"Captury: cannot open the pose socket: {exc}") from None
         return sock
 
+    def _on_datagram(self, data: bytes, address: tuple[Any, ...], host_time_ns: int) -> None:
+        if self.datagram_tap is not None and self._udp is not None:  # the raw UDP stream
+            self.tap_datagram(data, address, self._udp.local)
+        self._on_packet(data, host_time_ns)
+
     def _keep_alive(self) -> None:
         if self._udp is not None:
-            self._udp.sendto(codec.encode(Time(time.monotonic_ns() // 1000)))
+            self._udp.send(codec.encode(Time(time.monotonic_ns() // 1000)))
         self._ping()
 
     def _ping(self) -> None:
@@ -353,7 +334,7 @@ class CapturySource(MocapSource):
                     break
                 reader = next_reader
         finally:  # whatever ended the session, the consumer's ``async for`` must end too
-            self._end_stream()
+            self.end_stream()
 
     async def _read_session(self, reader: asyncio.StreamReader) -> None:
         buffer = bytearray(self._pending)
@@ -395,7 +376,9 @@ class CapturySource(MocapSource):
             self.reconnects += 1
             self._rebase_pending = True
             self._clock_samples.clear()  # the server (and its clock) may be another one now
-            logger.info("Captury: reconnected to %s:%d", self.host, self.port)
+            self.note(
+                f"Captury: reconnected to {self.host}:{self.port} (reconnect {self.reconnects})"
+            )
             return reader
         return None
 
@@ -414,15 +397,7 @@ class CapturySource(MocapSource):
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
-        self._end_stream()
-
-    def _end_stream(self) -> None:
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(None)
-
-    async def _next_frame(self) -> Frame | None:
-        return await self._queue.get()
+        self.end_stream()
 
     # ------------------------------------------------------------------ packets
 
@@ -558,12 +533,6 @@ class CapturySource(MocapSource):
         latency = None
         if self.clock_offset_us is not None:
             latency = (host_time_ns / 1000 + self.clock_offset_us - pose.timestamp_us) * 1e-6
-        if not self.health.observe_frame(number, host_time_ns, latency, pose.timestamp_us * 1e-6):
-            return
-        self._last_number, self._last_host_ns = number, host_time_ns
         frame = pose_to_frame(pose, actor.num_joints, number, host_time_ns)
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            self.queue_overflows += 1
-            self.health.observe_queue_overflow()
-        self._queue.put_nowait(frame)
+        if self.deliver_in_order(frame, latency):
+            self._last_number, self._last_host_ns = number, host_time_ns

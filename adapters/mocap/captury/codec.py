@@ -21,7 +21,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from mocapbench.motion.errors import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 Vec3 = tuple[float, float, float]
 
@@ -30,7 +30,7 @@ MAX_PACKET_SIZE = 10_000_000
 HEADER = struct.Struct("<ii")
 
 
-class CapturyDecodeError(MocapbenchError, ValueError):
+class CapturyDecodeError(DecodeError):
     """Bytes that are not a valid RemoteCaptury packet (the cause is in the message)."""
 
 

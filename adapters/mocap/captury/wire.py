@@ -10,7 +10,7 @@ import re
 from collections import Counter
 from typing import Any
 
-from mocapbench.adapters.mocap.jsonable import to_jsonable
+from mocapbench.motion.jsonable import to_jsonable
 
 from .codec import (
     Actor,

@@ -88,8 +88,8 @@ class DTrackSource(UdpMocapSource):
             self._firewall_task = asyncio.create_task(self._keep_firewall_open(self.controller))
 
     async def _keep_firewall_open(self, controller: tuple[str, int]) -> None:
-        while self._transport is not None:
-            self._transport.sendto(FIREWALL_MESSAGE, controller)
+        while self.listening:
+            self.sendto(FIREWALL_MESSAGE, controller)
             await asyncio.sleep(FIREWALL_REFRESH_S)
 
     async def _close(self) -> None:

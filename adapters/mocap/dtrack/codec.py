@@ -17,13 +17,13 @@ import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from mocapbench.motion.errors import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 Vec3 = tuple[float, float, float]
 Matrix9 = tuple[float, float, float, float, float, float, float, float, float]
 
 
-class DTrackDecodeError(MocapbenchError, ValueError):
+class DTrackDecodeError(DecodeError):
     """A datagram that is not valid DTrack ASCII output (the cause is in the message)."""
 
 

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from mocapbench.motion import Frame
 
 from .body import BodyDescription
-from .codec import Human, HumanJoint, Matrix9
+from .codec import Human, HumanJoint
 
 MM_PER_M = 1000.0
 # DTrack prints 6 decimals: a true rotation matrix is orthonormal to ~1e-6 on the wire.
@@ -68,11 +68,6 @@ def quaternions_from_rotations(matrices: np.ndarray) -> np.ndarray:
     np.subtract(m10, m01, out=table[9])
     quat = table[_BRANCH_ROWS[branch], np.arange(n)[:, None]]
     return quat / np.linalg.norm(quat, axis=1, keepdims=True)
-
-
-def matrix_from_columns(values: Matrix9 | np.ndarray) -> np.ndarray:
-    """The 3x3 matrix of DTrack's column-wise ``b0..b8`` (``b0 b1 b2`` is the first column)."""
-    return np.asarray(values, dtype=np.float64).reshape(3, 3).T
 
 
 def human_to_frame(

@@ -9,6 +9,16 @@ the server-to-host clock offset, so the latency of a frame is host receive time 
 camera mid-exposure time on the host clock; without echoes it falls back to the server-side
 part (transmit - mid-exposure). A frame whose ``tracked_models_changed`` flag is set makes the
 client re-request the model definitions. Malformed datagrams are counted and skipped.
+
+A server that restarts forgets its unicast clients and may come back with another bitstream:
+after ``resubscribe_after_s`` without a frame the client sends NAT_CONNECT again (each try
+resending it every ``RESUBSCRIBE_RESEND_S`` for a second, the tries backing off to
+``max_resubscribe_s``) until the server answers, then reads its server info (a new bitstream
+version is taken at once, before its frames are decoded, and noted), fetches the model
+definitions again and expects a new frame numbering. In multicast the frames of a restarted
+server come back by themselves, possibly before it answers: frame datagrams that arrive while
+a server that went away has not answered yet are held (up to ``HOLD_UNANSWERED_S``), the
+server is asked at once, and they are decoded with the version it answers.
 """
 
 from __future__ import annotations
@@ -26,13 +36,13 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from mocapbench.adapters.mocap.source import (
-    FrameQueue,
     MocapSource,
     SourceError,
     StreamHealth,
     TakeControlError,
     register_source,
 )
+from mocapbench.adapters.mocap.udp_source import DatagramReader
 from mocapbench.adapters.net import socket_drop_counter
 from mocapbench.motion import Frame, Skeleton
 
@@ -59,6 +69,13 @@ logger = logging.getLogger(__name__)
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
 CLIENT_NATNET_VERSION = (4, 1, 0, 0)
 _CLOCK_SAMPLES = 16
+#: frame datagrams of a server that went away and has not answered again are held this long
+#: (wall seconds) for its server info, then decoded with the version known before
+HOLD_UNANSWERED_S = 1.0
+#: and at most this many
+HOLD_UNANSWERED_MAX = 8192
+#: while a server that went away does not answer, NAT_CONNECT is sent again this often
+RESUBSCRIBE_RESEND_S = 0.25
 
 Address = tuple[str, int]
 _T = TypeVar("_T")
@@ -70,29 +87,6 @@ _FRAME_ID = int(MessageId.FRAMEOFDATA).to_bytes(2, "little")
 def is_data_datagram(data: bytes) -> bool:
     """Frame data (NAT_FRAMEOFDATA), or too short to say what it is (malformed data)."""
     return len(data) < 4 or data[:2] == _FRAME_ID
-
-
-class _Channel(asyncio.DatagramProtocol):
-    """One socket: the command socket (replies, and frames in unicast) or the multicast data
-    socket. The raw tap gets every datagram of the data socket and the frame datagrams (and
-    headerless scraps) of the command socket: the data, not the conversation."""
-
-    def __init__(self, client: NatNetSource, *, data_socket: bool = False) -> None:
-        self.client = client
-        self.data_socket = data_socket
-        self._local: tuple[Any, ...] = ("0.0.0.0", 0)
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self._local = transport.get_extra_info("sockname") or self._local
-
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        client = self.client
-        if client.datagram_tap is not None and (self.data_socket or is_data_datagram(data)):
-            client.tap_datagram(data, addr, self._local)
-        client._on_datagram(data)
-
-    def error_received(self, exc: Exception) -> None:
-        logger.debug("NatNet socket error: %s", exc)
 
 
 def skeleton_from_description(desc: SkeletonDescription) -> tuple[Skeleton, list[int]]:
@@ -150,6 +144,7 @@ class NatNetSource(MocapSource):
     """
 
     name = "natnet"
+    label = "NatNet"
 
     def __init__(
         self,
@@ -168,9 +163,12 @@ class NatNetSource(MocapSource):
         clock_sync_interval_s: float = 1.0,
         queue_size: int = 4096,
         rate_hz: float | None = None,
+        resubscribe_after_s: float = 1.0,
+        max_resubscribe_s: float = 2.0,
     ) -> None:
-        super().__init__()
-        self.health: NatNetStreamHealth = NatNetStreamHealth()
+        health = NatNetStreamHealth()
+        super().__init__(queue_size=queue_size, health=health)
+        self.health: NatNetStreamHealth = health
         if rate_hz is not None and not rate_hz > 0:
             raise SourceError(f"NatNet: rate_hz must be positive, got {rate_hz!r}")
         self.rate_hz = rate_hz
@@ -190,16 +188,29 @@ class NatNetSource(MocapSource):
         self.timeout_s = timeout_s
         self.keepalive_interval_s = keepalive_interval_s
         self.clock_sync_interval_s = clock_sync_interval_s
+        if not (resubscribe_after_s > 0 and max_resubscribe_s > 0):
+            raise SourceError("NatNet: resubscribe_after_s and max_resubscribe_s must be > 0")
+        self.resubscribe_after_s = resubscribe_after_s
+        self.max_resubscribe_s = max_resubscribe_s
+        #: how often the server answered a NAT_CONNECT sent after a silence
+        self.resubscribes = 0
+        #: bitstream versions the server changed to after a restart, in order
+        self.version_changes: list[tuple[Version, Version]] = []
+        #: a NAT_CONNECT after a silence went unanswered: the server went away
+        self._server_gone = False
+        self._held: list[tuple[bytes, int]] = []  # frame datagrams waiting for its answer
+        self._held_since: float | None = None
+        self._poke = asyncio.Event()  # a frame came from a server that went away: ask now
+        self._last_frame_ns: int | None = None  # the newest frame datagram's receive time
         self.server_info: ServerInfo | None = None
         self.version: Version | None = None
         self.model_definitions: ModelDefinitions | None = None
         self.skeleton_id: int | None = None
         self.frames_without_skeleton = 0
         self.clock_offset_ns: int | None = None  # server clock minus host clock
-        self._queue = FrameQueue(self.health, queue_size)
         self._drop_counters: list[Callable[[], int]] = []
-        self._command: asyncio.DatagramTransport | None = None
-        self._data: asyncio.DatagramTransport | None = None
+        self._command: DatagramReader | None = None
+        self._data: DatagramReader | None = None
         self._server_info_future: asyncio.Future[ServerInfo] | None = None
         self._models_future: asyncio.Future[ModelDefinitions] | None = None
         self._responses: collections.deque[asyncio.Future[Response]] = collections.deque()
@@ -210,18 +221,14 @@ class NatNetSource(MocapSource):
         self._tasks: list[asyncio.Task[None]] = []
         self._bone_order: np.ndarray | None = None
         self._bone_lookup: dict[int, int] = {}
-        self._malformed_logged = False
+        self._ids_in_order: set[bytes] = set()
+        #: frames of the current read, waiting to be converted together
+        self._pending: list[tuple[FrameOfData, codec.Records, int]] = []
         self._closed = False
 
     # -- MocapSource ------------------------------------------------------------------------
 
-    @property
-    def queue_overflows(self) -> int:
-        """Frames discarded because the consumer fell behind (also in ``health``)."""
-        return self._queue.overflows
-
     async def _connect(self) -> None:
-        loop = asyncio.get_running_loop()
         command_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         command_socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         try:
@@ -231,9 +238,10 @@ class NatNetSource(MocapSource):
             raise SourceError(
                 f"cannot open a NatNet socket on {self.local_address}: {exc}"
             ) from None
-        self._command, _ = await loop.create_datagram_endpoint(
-            lambda: _Channel(self), sock=command_socket
+        self._command = DatagramReader(
+            command_socket, self._on_command_datagram, self.label, on_drained=self._convert_pending
         )
+        self._command.start()
         self._watch_socket_drops(command_socket)  # unicast frames come on it
         try:
             await self._handshake()
@@ -263,6 +271,113 @@ class NatNetSource(MocapSource):
         self._use_models(models)
         if self.rate_hz is None:
             self.rate_hz = await self._ask_frame_rate()
+        self._tasks.append(asyncio.create_task(self._resubscribe_loop()))
+
+    async def _resubscribe_loop(self) -> None:
+        """While no frame comes, ask the server again (a restarted one forgot this client).
+
+        Waits use ``asyncio.timeout``, not ``asyncio.wait_for``: on Python 3.11 a wait_for
+        whose wait ends as the task is cancelled can swallow the cancellation, and this loop
+        then ran on while ``close`` waited for it (a session that never ended, seen under
+        load)."""
+        delay = self.resubscribe_after_s
+        unanswered = 0
+        told = False  # the operator was told about this silence
+        while True:
+            self._poke.clear()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(min(0.25, self.resubscribe_after_s)):
+                    await self._poke.wait()
+            age = self.health.snapshot().age_s()
+            if not self._server_gone and (age is None or age < self.resubscribe_after_s):
+                delay, unanswered, told = self.resubscribe_after_s, 0, False
+                continue
+            age = age or 0.0
+            sends = await self._resubscribe()
+            answered = sends > 0
+            if answered and not told:
+                told = True
+                if unanswered or sends > 1:
+                    self.note(
+                        f"NatNet: server {self.server}:{self.command_port} answers again "
+                        f"(bitstream {self.version}) after {age:.1f} s without frames; "
+                        "subscribed again"
+                    )
+                else:
+                    self.note(
+                        f"NatNet: server {self.server}:{self.command_port} answers but sent no "
+                        f"frame for {age:.1f} s (is Motive's live streaming paused?)"
+                    )
+            unanswered = 0 if answered else unanswered + 1
+            self._server_gone = not answered
+            if not answered:
+                self._poke.clear()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(delay):
+                        await self._poke.wait()
+            else:
+                await asyncio.sleep(delay)
+            delay = min(delay * 2, self.max_resubscribe_s)
+
+    async def _resubscribe(self) -> int:
+        """NAT_CONNECT (again every ``RESUBSCRIBE_RESEND_S`` for up to a second), then, when
+        answered, the model definitions again; how many were sent before the answer (0: no
+        answer; more than 1: the server was away when the first was sent)."""
+        loop = asyncio.get_running_loop()
+        self._server_info_future = loop.create_future()
+        hello = SenderInfo(MessageId.CONNECT, "mocapbench", (0, 1, 0, 0), CLIENT_NATNET_VERSION)
+        self._server_gone = True  # until it answers: its frames wait for its version
+        self._send(hello)
+        future = self._server_info_future
+        sends, sent = 1, time.monotonic()
+        deadline = sent + min(1.0, self.timeout_s)
+        while not future.done():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return 0
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(min(0.1, remaining)):
+                    await asyncio.shield(future)
+            resend = time.monotonic() - sent >= RESUBSCRIBE_RESEND_S
+            if (self._poke.is_set() or resend) and not future.done():
+                self._poke.clear()  # its frames came, or a while passed: ask again now
+                self._send(hello)
+                sends += 1
+                sent = time.monotonic()
+        self.resubscribes += 1
+        self.health.expect_restart()  # a restarted server numbers its frames anew
+        try:
+            if self.requested_bitstream is not None and self.requested_bitstream != self.version:
+                await self._switch_bitstream(self.requested_bitstream)
+            self._use_models(await self.request_model_definitions())
+        except (SourceError, NatNetError) as exc:
+            logger.warning("NatNet: after the server answered again: %s", exc)
+        return sends
+
+    def _server_answered(self, info: ServerInfo) -> None:
+        """A server info after the handshake (a resubscription): a new bitstream is used at
+        once, so the frames that follow it in the same read are decoded with it."""
+        old = self.server_info
+        self.server_info = info
+        if old is not None and info.natnet_version != old.natnet_version:
+            was, now = old.natnet_version, info.natnet_version
+            self.version_changes.append((was, now))
+            if self.requested_bitstream is None:
+                self.version = now
+            self.note(
+                f"NatNet: server {self.server}:{self.command_port} came back with bitstream "
+                f"{now} (was {was}; {info.app_name} {'.'.join(map(str, info.app_version))}): "
+                f"frames are decoded as {self.version}"
+            )
+        self._release_held()
+
+    def _release_held(self) -> None:
+        """The frames held for a server's answer, decoded now (with what it answered)."""
+        self._server_gone = False
+        held, self._held, self._held_since = self._held, [], None
+        for data, host_ns in held:
+            self._on_datagram(data, host_ns, replay=True)
+        self._convert_pending()
 
     async def _ask_frame_rate(self) -> float | None:
         try:
@@ -290,12 +405,8 @@ class NatNetSource(MocapSource):
         for future in (self._server_info_future, self._models_future, *self._responses):
             if future is not None and not future.done():
                 future.cancel()
-        self._queue.end()
-
-    async def _next_frame(self) -> Frame | None:
-        if self._closed and self._queue.empty():
-            return None
-        return await self._queue.get()
+        self._convert_pending()
+        self.end_stream()
 
     # -- requests ---------------------------------------------------------------------------
     def _send(self, message: codec.Message) -> None:
@@ -370,10 +481,10 @@ class NatNetSource(MocapSource):
                 f"cannot join NatNet multicast {group}:{port} on {self.local_address}: {exc}"
             ) from None
         self.multicast_group, self.data_port = group, port
-        loop = asyncio.get_running_loop()
-        self._data, _ = await loop.create_datagram_endpoint(
-            lambda: _Channel(self, data_socket=True), sock=sock
+        self._data = DatagramReader(
+            sock, self._on_data_datagram, self.label, on_drained=self._convert_pending
         )
+        self._data.start()
         self._watch_socket_drops(sock)
 
     def _watch_socket_drops(self, sock: socket.socket) -> None:
@@ -400,28 +511,63 @@ class NatNetSource(MocapSource):
             await asyncio.sleep(self.clock_sync_interval_s)
 
     # -- receiving --------------------------------------------------------------------------
-    def _on_datagram(self, data: bytes) -> None:
-        host_ns = time.monotonic_ns()
+    # The raw tap gets every datagram of the multicast data socket and the frame datagrams (and
+    # headerless scraps) of the command socket: the data, not the conversation.
+
+    def _on_data_datagram(self, data: bytes, address: tuple[Any, ...], host_ns: int) -> None:
+        if self.datagram_tap is not None and self._data is not None:
+            self.tap_datagram(data, address, self._data.local)
+        self._on_datagram(data, host_ns)
+
+    def _on_command_datagram(self, data: bytes, address: tuple[Any, ...], host_ns: int) -> None:
+        if self.datagram_tap is not None and self._command is not None and is_data_datagram(data):
+            self.tap_datagram(data, address, self._command.local)
+        self._on_datagram(data, host_ns)
+
+    def _on_datagram(self, data: bytes, host_ns: int, replay: bool = False) -> None:
         try:
             message_id, payload = codec.split_header(data)
             if message_id == MessageId.FRAMEOFDATA:
+                silence = self._after_silence(host_ns)
+                if not replay and (self._server_gone or silence) and self._hold(data, host_ns):
+                    return
                 if self.version is not None:
                     self._on_frame(codec.decode_frame(payload, self.version), host_ns)
                 return
             message = codec.decode(data, self.version)
         except NatNetError as exc:
-            self._count_malformed(exc)
+            self.count_malformed(exc)
             return
         self._on_message(message, host_ns)
 
-    def _count_malformed(self, exc: NatNetError) -> None:
-        self.health.observe_malformed()
-        if not self._malformed_logged:
-            self._malformed_logged = True
-            logger.warning("NatNet: malformed datagram skipped (%s); counting further ones", exc)
+    def _after_silence(self, host_ns: int) -> bool:
+        """The first frame after ``resubscribe_after_s`` without one: maybe a restarted server
+        (of another version), whose frames come before the client asked it."""
+        last, self._last_frame_ns = self._last_frame_ns, max(host_ns, self._last_frame_ns or 0)
+        return last is not None and (host_ns - last) * 1e-9 > self.resubscribe_after_s
+
+    def _hold(self, data: bytes, host_ns: int) -> bool:
+        """Keep a frame of a server that went away until it says its version (True: held)."""
+        now = time.monotonic()
+        if self._held_since is None:
+            self._held_since = now
+            self._server_gone = True
+            self._poke.set()  # ask it now, not at the next back-off
+        elif now - self._held_since > HOLD_UNANSWERED_S or len(self._held) >= HOLD_UNANSWERED_MAX:
+            logger.warning(
+                "NatNet: the server sends frames but does not answer on its command port; "
+                "decoding them as bitstream %s",
+                self.version,
+            )
+            self._release_held()
+            return False
+        self._held.append((data, host_ns))
+        return True
 
     def _on_message(self, message: codec.Message, host_ns: int) -> None:
         if isinstance(message, ServerInfo):
+            if self.server_info is not None and self.skeleton is not None:
+                self._server_answered(message)
             if self._server_info_future is not None and not self._server_info_future.done():
                 self._server_info_future.set_result(message)
         elif isinstance(message, ModelDefinitions):
@@ -477,6 +623,10 @@ class NatNetSource(MocapSource):
         self.skeleton_id = desc.id
         self._bone_order = np.array(order)
         self._bone_lookup = {bone_id: i for i, bone_id in enumerate(order)}
+        ids = np.array(order, dtype="<i4")
+        # the bone ids of a frame that lists every bone in skeleton order, with or without the
+        # skeleton id in the high bits: such a frame needs no reordering
+        self._ids_in_order = {ids.tobytes(), ((desc.id << 16) | ids).astype("<i4").tobytes()}
 
     def _on_frame(self, frame: FrameOfData, host_ns: int) -> None:
         if frame.tracked_models_changed and (
@@ -492,24 +642,42 @@ class NatNetSource(MocapSource):
         if bones is None or self.skeleton is None or self._bone_order is None:
             self.frames_without_skeleton += 1
             return
-        ids = bones["id"] & 0xFFFF  # bone ids travel as skeleton_id << 16 | bone_id
-        n = self.skeleton.n_joints
         rows: codec.Records | None = bones
-        if len(ids) != n or not np.array_equal(ids, self._bone_order):
-            rows = self._reorder(bones, ids, n)
+        if bones["id"].tobytes() not in self._ids_in_order:
+            ids = bones["id"] & 0xFFFF  # bone ids travel as skeleton_id << 16 | bone_id
+            rows = self._reorder(bones, ids, self.skeleton.n_joints)
         if rows is None:
             self.frames_without_skeleton += 1
             return
+        if self._pending and len(rows) != len(self._pending[0][1]):
+            self._convert_pending()  # the skeleton changed within one read
+        self._pending.append((frame, rows, host_ns))
+
+    def _convert_pending(self) -> None:
+        """The frames of one read, converted to the canonical frame together (a few array
+        operations per read instead of per frame) and delivered in arrival order."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        if len(pending) == 1:
+            rows = pending[0][1][None]
+        else:  # joined as bytes: np.stack would promote the record fields frame by frame
+            joined = b"".join([r.tobytes() for _, r, _ in pending])
+            rows = np.frombuffer(joined, codec.RIGID_BODY_DTYPE).reshape(len(pending), -1)
         positions, rotations = rows["position"], rows["rotation"]
         if self.up_axis == "y":
             positions, rotations = points_y_up_to_z_up(positions), quats_y_up_to_z_up(rotations)
         else:
             positions, rotations = positions.astype(np.float64), rotations.astype(np.float64)
-        valid = (rows["params"] & codec.TRACKING_VALID) != 0
         if self.version is not None and self.version < (2, 6):
-            valid = np.ones(n, dtype=bool)  # no tracking flag before 2.6
-        item = Frame(frame.frame_number, frame.timestamp, host_ns, positions, rotations, valid)
-        self._queue.put(item, self._latency_s(frame, host_ns))
+            valid = np.ones(rows.shape, dtype=bool)  # no tracking flag before 2.6
+        else:
+            valid = (rows["params"] & codec.TRACKING_VALID) != 0
+        for k, (frame, _, host_ns) in enumerate(pending):
+            item = Frame(
+                frame.frame_number, frame.timestamp, host_ns, positions[k], rotations[k], valid[k]
+            )
+            self.deliver(item, self._latency_s(frame, host_ns))
 
     def _reorder(self, bones: codec.Records, ids: np.ndarray, n: int) -> codec.Records | None:
         """Bones in skeleton order when the server sent them in another order or incomplete."""

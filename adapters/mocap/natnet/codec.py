@@ -27,7 +27,7 @@ from typing import ClassVar, NamedTuple, NoReturn
 import numpy as np
 from numpy.typing import NDArray
 
-from mocapbench.motion import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 logger = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ Records = NDArray[np.void]
 Float32Array = NDArray[np.float32]
 
 
-class NatNetError(MocapbenchError):
+class NatNetError(DecodeError):
     """A NatNet datagram that does not follow the protocol, or a message that cannot be sent."""
 
 

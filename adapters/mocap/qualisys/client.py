@@ -80,7 +80,7 @@ class _UdpReceiver(asyncio.DatagramProtocol):
         try:
             packet = decode_packet(data)
         except QtmDecodeError as exc:
-            self._source._malformed(exc)
+            self._source.count_malformed(exc)
             return
         self._source._on_packet(packet.type, packet.body, host_time_ns)
 
@@ -97,6 +97,7 @@ class QualisysSource(MocapSource):
     """
 
     name = "qualisys"
+    label = "QTM RT"
 
     def __init__(
         self,
@@ -113,7 +114,7 @@ class QualisysSource(MocapSource):
         queue_size: int = 4096,
         password: str = "",
     ) -> None:
-        super().__init__()
+        super().__init__(queue_size=queue_size)
         self.password = password
         self._take_control: QtmTakeControl | None = None
         self.host = host
@@ -128,7 +129,6 @@ class QualisysSource(MocapSource):
         self.parameters: QtmParameters | None = None
         self.bodies: BodyPoses | None = None
         self.connections = 0
-        self.queue_overflows = 0
         self.without_skeleton = 0
         self.measurement_restarts = 0
         self.no_more_data = 0  # NoMoreData packets: QTM was not measuring
@@ -136,13 +136,11 @@ class QualisysSource(MocapSource):
         self._last_frame: int | None = None
         self._session_started = False
         self._index: SegmentIndex | None = None
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._udp: asyncio.DatagramTransport | None = None
         self._task: asyncio.Task[None] | None = None
         self._failure: SourceError | None = None
-        self._warned_malformed = False
         self._splitter = PacketSplitter()
         self._pending: deque[Packet] = deque()
         self._skeleton_slot = 0
@@ -185,15 +183,12 @@ class QualisysSource(MocapSource):
             await self._take_control.close()
         self._finish()
 
-    async def _next_frame(self) -> Frame | None:
-        frame = await self._queue.get()
-        if frame is None and self._failure is not None:
+    async def _next_batch(self) -> list[Frame] | None:
+        batch = await super()._next_batch()
+        if batch is None and self._failure is not None:
             failure, self._failure = self._failure, None
-            self._queue.put_nowait(None)  # every later call ends too
-            raise failure
-        if frame is None:
-            self._queue.put_nowait(None)
-        return frame
+            raise failure  # once; every later call ends the stream quietly
+        return batch
 
     # -- the session ------------------------------------------------------------------------
 
@@ -353,7 +348,7 @@ class QualisysSource(MocapSource):
             except StreamDesyncError as exc:  # the stream cannot be resynchronised
                 for packet in exc.packets:
                     self._on_packet(packet.type, packet.body, host_time_ns)
-                self._malformed(exc)
+                self.count_malformed(exc)
                 return
             for packet in packets:
                 self._on_packet(packet.type, packet.body, host_time_ns)
@@ -364,6 +359,7 @@ class QualisysSource(MocapSource):
             await asyncio.sleep(delay)
             try:
                 await self._open_session()
+                self.note(f"QTM RT: reconnected to {self.address} (protocol {self.version})")
                 return
             except SkeletonChangedError:
                 raise
@@ -375,22 +371,14 @@ class QualisysSource(MocapSource):
         if self._udp is not None:
             self._udp.close()
             self._udp = None
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(None)
-
-    def _malformed(self, exc: QtmDecodeError) -> None:
-        self.health.observe_malformed()
-        if not self._warned_malformed:  # once: a bad sender would flood the log
-            logger.warning("QTM RT: malformed packet skipped (%s); counting the rest", exc)
-            self._warned_malformed = True
+        self.end_stream()
 
     def _on_packet(self, packet_type: int, body: bytes, host_time_ns: int) -> None:
         if packet_type == PacketType.DATA:
             try:
                 packet = decode_data(body)
             except QtmDecodeError as exc:
-                self._malformed(exc)
+                self.count_malformed(exc)
                 return
             self._on_data(packet, host_time_ns)
         elif packet_type == PacketType.NO_MORE_DATA:
@@ -424,15 +412,7 @@ class QualisysSource(MocapSource):
             packet.timestamp_us * 1e-6,
             host_time_ns,
         )
-        if not self.health.observe_frame(
-            frame.frame_number, host_time_ns, source_time=frame.source_time
-        ):
-            return
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            self.queue_overflows += 1
-            self.health.observe_queue_overflow()
-        self._queue.put_nowait(frame)
+        self.deliver_in_order(frame)
 
     def _source_frame_number(self, qtm_frame_number: int) -> int:
         """QTM's frame number, re-based after reconnecting to a restarted measurement (whose

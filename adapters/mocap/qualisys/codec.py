@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from mocapbench.motion import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 PACKET_HEADER = struct.Struct("<II")
 DATA_HEADER = struct.Struct("<qII")
@@ -36,7 +36,7 @@ BODY_6D_RESIDUAL = np.dtype([("position", "<f4", 3), ("rotation", "<f4", 9), ("r
 SEGMENT = np.dtype([("id", "<u4"), ("position", "<f4", 3), ("rotation", "<f4", 4)])
 
 
-class QtmDecodeError(MocapbenchError):
+class QtmDecodeError(DecodeError):
     """Bytes that are not a well-formed QTM RT packet (the message says what is wrong)."""
 
 

@@ -3,7 +3,7 @@
 ``async with ViconSource("192.168.1.10") as src: async for frame in src.frames(): ...``
 
 Server push (the default) asks the server to stream every frame; client pull asks for one
-frame per ``_next_frame`` (the SDK's ClientPull: the newest frame when asked, so a slow
+frame per ``_next_batch`` (the SDK's ClientPull: the newest frame when asked, so a slow
 consumer sees gaps instead of a growing delay). Frames are the global segment poses of one
 subject in metres; the skeleton comes from the server's SubjectInfo and SubjectTopology.
 When the server goes away the client reconnects with exponential back-off (``reconnect``).
@@ -95,6 +95,7 @@ class ViconSource(MocapSource):
     """
 
     name = "vicon"
+    label = "Vicon"
     no_take_control = (
         "Vicon DataStream carries no recording commands: start and name the recording of each "
         "stage in Nexus/Shogun yourself (<session>_<stage>)"
@@ -114,7 +115,7 @@ class ViconSource(MocapSource):
         markers: bool = False,
         queue_size: int = 4096,
     ) -> None:
-        super().__init__()
+        super().__init__(queue_size=queue_size)
         if host.count(":") == 1:  # "HOST:PORT", as the SDK's Connect takes it
             host, _, port_text = host.partition(":")
             try:
@@ -139,17 +140,14 @@ class ViconSource(MocapSource):
         self.repeated_pulls = 0
         self._outstanding = 0  # RequestNextFrame sent and not yet answered (pre-fetch mode)
         self._last_pulled: int | None = None
-        self.queue_overflows = 0
         self.unknown_object_types: set[int] = set()
         self._subjects: dict[int, SubjectInfo] = {}
         self._topologies: dict[int, SubjectTopology] = {}
-        self._queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=queue_size)
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._closing = False
         self._pull_answered = asyncio.Event()
-        self._warned_malformed = False
 
     # ------------------------------------------------------------------ connection
 
@@ -273,12 +271,10 @@ class ViconSource(MocapSource):
                 await task
         self._tasks = []
         await self._drop_connection()
-        self._end_stream()
+        self.end_stream()
 
-    def _end_stream(self) -> None:
-        if self._queue.full():
-            self._queue.get_nowait()
-        self._queue.put_nowait(None)
+    def end_stream(self) -> None:
+        super().end_stream()
         self._pull_answered.set()
 
     # ------------------------------------------------------------------ receiving
@@ -290,7 +286,7 @@ class ViconSource(MocapSource):
                 objects = await self._read_packet("a frame")
             except ViconDecodeError as exc:
                 # the length prefix is no longer trustworthy: count, then start afresh
-                self._note_malformed(exc)
+                self.count_malformed(exc)
             except (asyncio.IncompleteReadError, ConnectionError, OSError) as exc:
                 logger.warning("Vicon: connection to %s:%d lost (%s)", self.host, self.port, exc)
             else:
@@ -299,7 +295,7 @@ class ViconSource(MocapSource):
                 continue
             await self._drop_connection()
             if not self.reconnect or self._closing:
-                self._end_stream()
+                self.end_stream()
                 return
             backoff = await self._reconnect(backoff)
 
@@ -315,7 +311,9 @@ class ViconSource(MocapSource):
             self.reconnects += 1
             self.health.expect_restart()  # a restarted server numbers its frames anew
             self._outstanding = 0  # an order placed on the old connection is lost
-            logger.info("Vicon: reconnected to %s:%d", self.host, self.port)
+            self.note(
+                f"Vicon: reconnected to {self.host}:{self.port} (reconnect {self.reconnects})"
+            )
             self._pull_answered.set()  # a pull lost with the old connection: ask again
             return 0.1
         return backoff
@@ -324,12 +322,6 @@ class ViconSource(MocapSource):
         while True:
             await asyncio.sleep(self.keepalive_s)
             self._send([KeepAlive()])
-
-    def _note_malformed(self, exc: Exception) -> None:
-        self.health.observe_malformed()
-        if not self._warned_malformed:
-            logger.warning("Vicon: malformed packet (%s); counting the rest", exc)
-            self._warned_malformed = True
 
     def _handle_packet(self, objects: list[VObject], host_time_ns: int) -> None:
         packet = self.merge_packet(objects)
@@ -350,15 +342,7 @@ class ViconSource(MocapSource):
             self.repeated_pulls += 1  # asked before the server had a newer frame: not a fault
             return
         self._last_pulled = packet.frame_number
-        if not self.health.observe_frame(
-            frame.frame_number, host_time_ns, packet.latency_s, frame.source_time
-        ):
-            return
-        if self._queue.full():  # the consumer is too slow: keep the newest frames
-            self._queue.get_nowait()
-            self.queue_overflows += 1
-            self.health.observe_queue_overflow()
-        self._queue.put_nowait(frame)
+        self.deliver_in_order(frame, packet.latency_s)
 
     def merge_packet(self, objects: list[VObject]) -> FramePacket | None:
         """Fold one packet into the client's state; the frame it describes, if any."""
@@ -439,43 +423,43 @@ class ViconSource(MocapSource):
         try:
             model = subject_model(chosen, self._topologies.get(chosen.subject_id))
         except ViconDecodeError as exc:
-            self._note_malformed(exc)
+            self.count_malformed(exc)
             return
         if self.model is not None and model.skeleton.names != self.model.skeleton.names:
-            logger.warning("Vicon: subject %r changed its segments", chosen.name)
+            self.note(f"Vicon: subject {chosen.name!r} changed its segments")
         self.model = model
         self.skeleton = model.skeleton
 
     # ------------------------------------------------------------------ frames
 
-    async def _next_frame(self) -> Frame | None:
+    async def _next_batch(self) -> list[Frame] | None:
         if self.mode == "server-push":
-            return await self._queue.get()
+            return await super()._next_batch()
         if self.mode == "client-pull-prefetch":
             return await self._next_prefetched()
-        while self._queue.empty() and not self._closing:
+        while self._delivery.empty() and not self._closing:
             self._pull_answered.clear()
             self._send([RequestFrame(streaming=False)])
             await self._pull_answered.wait()
-            if self._queue.empty() and self.rate_hz:
+            if self._delivery.empty() and self.rate_hz:
                 # the server had nothing newer: ask again a quarter frame later
                 await asyncio.sleep(0.25 / self.rate_hz)
-        return await self._queue.get()
+        return await super()._next_batch()
 
-    async def _next_prefetched(self) -> Frame | None:
+    async def _next_prefetched(self) -> list[Frame] | None:
         """ClientPullPreFetch: one frame is always on order (RequestNextFrame), so the server
         sends it as soon as it is captured, and the next is ordered when one is handed out."""
-        while self._queue.empty() and not self._closing:
+        while self._delivery.empty() and not self._closing:
             self._pull_answered.clear()
             if self._outstanding == 0:
                 self._outstanding = 1
                 self._send([RequestNextFrame(1)])
             await self._pull_answered.wait()
-        frame = await self._queue.get()
-        if frame is not None and self._outstanding == 0:
+        batch = await super()._next_batch()
+        if batch is not None and self._outstanding == 0:
             self._outstanding = 1
             self._send([RequestNextFrame(1)])
-        return frame
+        return batch
 
     @property
     def subjects(self) -> list[str]:

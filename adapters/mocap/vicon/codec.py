@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from mocapbench.motion.errors import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 PACKET_ID = 0x1A2B0001
 HEADER = struct.Struct("<II")
@@ -37,7 +37,7 @@ FloatArray = npt.NDArray[np.float64]
 UIntArray = npt.NDArray[np.uint32]
 
 
-class ViconDecodeError(MocapbenchError, ValueError):
+class ViconDecodeError(DecodeError):
     """Bytes that are not a valid DataStream packet (the cause is in the message)."""
 
 

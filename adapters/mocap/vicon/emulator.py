@@ -135,6 +135,11 @@ class ViconEmulator:
         self.malformed_requests = 0
 
     @property
+    def client_count(self) -> int:
+        """DataStream clients connected now."""
+        return len(self._clients)
+
+    @property
     def dropped_for_slow_clients(self) -> int:
         """Frames not sent to connected push clients whose send buffer was full."""
         return sum(client.dropped for client in self._clients)

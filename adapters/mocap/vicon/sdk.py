@@ -190,13 +190,14 @@ class ViconSdkSource(MocapSource):
             except Exception as exc:  # the SDK's own error type; closing must not fail
                 logger.debug("Vicon SDK: disconnect: %s", exc)
 
-    async def _next_frame(self) -> Frame | None:
+    async def _next_batch(self) -> list[Frame] | None:
+        """The SDK is asked for each frame (GetFrame in a thread): one frame per batch."""
         while not self._closing and self._client is not None:
             frame = await asyncio.to_thread(self._read_frame)
             if frame is None:
                 continue
             if self.health.observe_frame(frame.frame_number, frame.host_time_ns, self._latency):
-                return frame
+                return [frame]
         return None
 
     _latency: float | None = None

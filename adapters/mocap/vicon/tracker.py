@@ -22,7 +22,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from mocapbench.motion.errors import MocapbenchError
+from mocapbench.motion.errors import DecodeError
 
 DEFAULT_PORT = 51001
 OBJECT_ITEM = 0
@@ -37,7 +37,7 @@ ITEM_BYTES = _ITEM_HEAD.size + OBJECT_DATA_BYTES  # 75
 OBJECTS_PER_DATAGRAM = (MAX_DATAGRAM_BYTES - _HEAD.size) // ITEM_BYTES
 
 
-class TrackerDecodeError(MocapbenchError, ValueError):
+class TrackerDecodeError(DecodeError):
     """A datagram that is not a valid UDP object stream packet (the cause is in the message)."""
 
 

@@ -66,9 +66,9 @@ class ViconTrackerSource(UdpMocapSource):
         self._pending: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None = None
 
     async def _close(self) -> None:
-        self._close_transport()
+        self._close_socket()
         self._flush()  # a frame still waiting for its last datagram
-        self._end_stream()
+        self.end_stream()
 
     def on_datagram(self, data: bytes, host_time_ns: int) -> None:
         try:

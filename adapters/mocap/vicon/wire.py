@@ -8,8 +8,8 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-from mocapbench.adapters.mocap.jsonable import to_jsonable
 from mocapbench.adapters.mocap.source import StreamHealth
+from mocapbench.motion.jsonable import to_jsonable
 
 from .codec import (
     HEADER,

@@ -8,7 +8,8 @@
   const PAUSABLE = new Set(["ramping", "settling", "recording"]);
   const STATE_TEXT = {
     idle: "idle", checking: "checking the stream and the belt", ready: "ready: waiting for your confirmation",
-    ramping: "belt ramping", settling: "belt settling", recording: "recording steps", pausing: "pausing: belt ramps down",
+    ramping: "belt ramping", settling: "belt settling", recording: "recording steps",
+    waiting: "mocap stream lost: waiting for it (the stage is repeated from zero once it is back)", pausing: "pausing: belt ramps down",
     paused: "paused", ramp_down: "all stages recorded: belt ramps down", scoring: "scoring", done: "done", aborted: "aborted",
   };
   const FIXES = [
@@ -143,6 +144,12 @@
     text("steps-counted", p.steps_counted || 0);
     text("steps-target", target === null || target === undefined ? "—" : target);
     text("stage-note", p.warmup_steps ? p.warmup_steps + " warm-up step(s) not counted" : "");
+    const gap = p.stream_gap;
+    if (gap) {
+      text("stage-note", "Mocap stream lost (" + gap.cause + "): waiting " + num(gap.waited_s, 0) + " of " +
+        num(gap.limit_s, 0) + " s for it" + (gap.stage === null ? "" : "; the stage is then repeated from zero steps") +
+        (gap.unhealthy ? " (frames back, not yet healthy: " + gap.unhealthy + ")" : ""));
+    }
     renderHealth(p.health);
     renderQuality(p.quality);
   }
@@ -296,7 +303,20 @@
         fix: "restart the daemon with this profile: mocapbench serve --config " + $("profile").value,
       });
     }
-    const list = $("checklist");
+    renderItems($("checklist"), items);
+    blocking = items.filter((i) => i.ok === false).map((i) => i.key);
+    const t = answer.treadmill;
+    if (t && (sessionId === null || MB.TERMINAL.has(state))) {
+      // no engine publishes the belt now: show it as the daemon reads it back
+      text("belt-actual", num(t.actual_kmh, 2));
+      text("belt-target", num(t.target_kmh === null || t.target_kmh === undefined ? 0 : t.target_kmh, 2));
+      text("belt-state", t.state || "—");
+    }
+    updateStart();
+  }
+
+  // one green/red list with the fix under each red item (pre-flight and diagnosis alike)
+  function renderItems(list, items) {
     list.innerHTML = "";
     for (const item of items) {
       const li = document.createElement("li");
@@ -315,15 +335,21 @@
       }
       list.appendChild(li);
     }
-    blocking = items.filter((i) => i.ok === false).map((i) => i.key);
-    const t = answer.treadmill;
-    if (t && (sessionId === null || MB.TERMINAL.has(state))) {
-      // no engine publishes the belt now: show it as the daemon reads it back
-      text("belt-actual", num(t.actual_kmh, 2));
-      text("belt-target", num(t.target_kmh === null || t.target_kmh === undefined ? 0 : t.target_kmh, 2));
-      text("belt-state", t.state || "—");
+  }
+
+  async function diagnose() {
+    $("diagnose").disabled = true;
+    text("diagnosis-state", "checking (a few seconds)…");
+    try {
+      const response = await fetch("/api/v1/sources/diagnosis", { cache: "no-store" });
+      const answer = await response.json();
+      renderItems($("diagnosis"), answer.steps || []);
+      text("diagnosis-state", answer.ok ? "every step is green" : "fix the first red step first");
+    } catch (e) {
+      text("diagnosis-state", "the daemon did not answer: " + e);
+    } finally {
+      $("diagnose").disabled = false;
     }
-    updateStart();
   }
 
   function updateStart() {
@@ -407,6 +433,7 @@
     $("setup-form").addEventListener("input", updateStart);
     $("setup-form").addEventListener("submit", (ev) => { ev.preventDefault(); start(); });
     $("start").addEventListener("click", start);
+    $("diagnose").addEventListener("click", diagnose);
     $("secured").addEventListener("change", () => { $("confirm").disabled = !$("secured").checked || state !== "ready"; });
     $("confirm").addEventListener("click", () => {
       if (!$("secured").checked) return;

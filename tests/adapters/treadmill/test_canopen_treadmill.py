@@ -13,7 +13,7 @@ import pytest
 from treadmill_helpers import SpeedSampler, max_acceleration_mps2, wait_for
 
 from mocapbench.adapters.treadmill.belt_model import BeltModel
-from mocapbench.adapters.treadmill.canopen_drive import (
+from mocapbench.adapters.treadmill.canopen import (
     CW_ENABLE_OPERATION,
     CW_QUICK_STOP,
     CanopenTreadmill,
@@ -41,7 +41,7 @@ async def emulated_drive(
     driver = open_treadmill("canopen", PROFILE, can_interface="virtual", can_channel=channel)
     assert isinstance(driver, CanopenTreadmill)
     if mode != "velocity":
-        from mocapbench.adapters.treadmill.canopen_drive import VelocityMode
+        from mocapbench.adapters.treadmill.canopen import VelocityMode
 
         driver.mode = VelocityMode.named(mode)
     try:
@@ -94,6 +94,51 @@ def test_master_silence_quick_stops_the_drive_within_its_consumer_time() -> None
     assert asyncio.run(scenario()) <= 0.5 + 0.05
 
 
+def test_a_read_only_look_sends_nothing_that_keeps_a_dead_masters_belt_enabled() -> None:
+    """After the master dies, ``treadmill status`` in a loop (its own bus connection each
+    time): no heartbeat, no NMT, no SDO write, so the drive still quick-stops in its consumer
+    time. (While a master runs, a second SDO client would share its SDO channel: a CANopen
+    look belongs to a bus the master has left.)"""
+
+    async def scenario() -> tuple[float, list[str], int]:
+        async with emulated_drive() as (emulator, driver):
+            belt = SafeTreadmill(driver, FAST)
+            await belt.connect()
+            await belt.start()
+            await belt.set_speed(4.0)
+            await wait_for(lambda: emulator.belt.actual_kmh > 3.9, timeout_s=2.0)
+            # the consumer counts from the first heartbeat heard after it was configured
+            await wait_for(lambda: emulator.last_master_heartbeat is not None, timeout_s=2.0)
+            assert belt._heartbeat_task is not None
+            belt._heartbeat_task.cancel()  # the master falls silent
+            silent_at = time.monotonic()
+            controlwords = len(emulator.controlwords)
+            seen: list[str] = []
+            while True:
+                look = open_treadmill(
+                    "canopen",
+                    PROFILE,
+                    can_interface=driver.bus_options["interface"],
+                    can_channel=driver.bus_options["channel"],
+                )
+                await look.connect_read_only()
+                try:
+                    status = await look.status()
+                finally:
+                    await look.close()
+                seen.append(status.state.value)
+                if status.state is not BeltState.RUNNING:
+                    break
+                assert time.monotonic() - silent_at < 3.0, "the looks kept the belt enabled"
+                await asyncio.sleep(0.05)
+            return time.monotonic() - silent_at, seen, len(emulator.controlwords) - controlwords
+
+    stopped_after, seen, written = asyncio.run(scenario())
+    assert seen[0] == "running" and seen[-1] != "running"
+    assert stopped_after <= 0.5 + 0.3
+    assert written == 0
+
+
 def test_drive_fault_latches_until_reset_and_stop_false_is_a_quick_stop() -> None:
     async def scenario() -> None:
         async with (
@@ -115,6 +160,27 @@ def test_drive_fault_latches_until_reset_and_stop_false_is_a_quick_stop() -> Non
             assert not emulator.belt.running
 
     asyncio.run(scenario())
+
+
+def test_a_gentler_ramp_than_the_drives_is_stepped_by_software() -> None:
+    """The drive ramps at the limit by itself; a protocol asking for less gets setpoints
+    stepped along its own line."""
+
+    async def scenario() -> tuple[float, list[tuple[float, float]]]:
+        async with emulated_drive() as (emulator, driver):
+            limits = SafetyLimits(accel_mps2=2.0, ramp_tick_s=0.02)
+            async with SafeTreadmill(driver, limits) as belt:
+                await belt.start()
+                async with SpeedSampler(lambda: emulator.belt.actual_kmh) as sampler:
+                    t0 = time.monotonic()
+                    await belt.set_speed(6.0, accel_mps2=0.5)
+                    ramp_s = time.monotonic() - t0
+                    await wait_for(lambda: emulator.belt.actual_kmh >= 6.0, 2.0)
+            return ramp_s, sampler.samples
+
+    ramp_s, samples = asyncio.run(scenario())
+    assert 3.2 < ramp_s < 4.0  # 0 -> 6 km/h at 0.5 m/s²; the drive alone takes 0.83 s
+    assert max_acceleration_mps2(samples, window_s=0.5) <= 0.5 * 1.2
 
 
 def test_vl_mode_hands_the_acceleration_limit_to_the_drive_ramp() -> None:

@@ -17,8 +17,9 @@ from mocapbench.adapters.treadmill.contract import (
     TreadmillError,
     TreadmillNoAnswer,
     TreadmillRefused,
+    TreadmillStatus,
 )
-from mocapbench.adapters.treadmill.modbus_driver import ModbusTreadmill
+from mocapbench.adapters.treadmill.modbus import ModbusTreadmill
 from mocapbench.adapters.treadmill.modbus_emulator import ModbusDriveEmulator
 from mocapbench.adapters.treadmill.modbus_map import ModbusRegisterMap
 from mocapbench.adapters.treadmill.registry import TreadmillProfile, load_profile, open_treadmill
@@ -132,6 +133,54 @@ def test_comm_loss_lets_the_drive_stop_the_belt_within_its_watchdog() -> None:
     stopped_after = asyncio.run(scenario())
     # watchdog 0.3 s, counted from the last heartbeat (at most one period before silence)
     assert stopped_after <= 0.3 + 0.05
+
+
+def test_a_read_only_monitor_never_keeps_a_belt_alive_whose_master_went_silent() -> None:
+    """``treadmill status`` run in a loop at 20 Hz beside a master that dies: the drive's
+    watchdog still trips (a look that armed the watchdog on connect would feed it forever)."""
+
+    async def look(where: dict[str, object]) -> TreadmillStatus:
+        monitor = open_treadmill("modbus-tcp", GENERIC, **where)
+        await monitor.connect_read_only()
+        try:
+            return await monitor.status()
+        finally:
+            await monitor.close()
+
+    async def scenario() -> tuple[float, list[float], str]:
+        async with emulated_drive(watchdog_s=0.3) as (emulator, driver):
+            belt = SafeTreadmill(driver, FAST)
+            await belt.connect()
+            await belt.start()
+            await belt.set_speed(4.0)
+            await wait_for(lambda: emulator.belt.actual_kmh > 3.9, timeout_s=2.0)
+            writes_before = len(emulator.writes)
+            assert belt._heartbeat_task is not None
+            belt._heartbeat_task.cancel()  # the master dies
+            silent_at = time.monotonic()
+            seen: list[float] = []
+            while (status := await look(_where(driver))).state is BeltState.RUNNING:
+                seen.append(status.actual_kmh)
+                assert time.monotonic() - silent_at < 3.0, "the monitor kept the belt alive"
+                await asyncio.sleep(0.05)
+            stopped_after = time.monotonic() - silent_at
+            monitor = open_treadmill("modbus-tcp", GENERIC, **_where(driver))
+            await monitor.connect_read_only()
+            with pytest.raises(TreadmillError) as refused:
+                await monitor.set_speed(1.0)
+            await monitor.close()
+            assert len(emulator.writes) == writes_before  # the monitor wrote nothing
+            return stopped_after, seen, str(refused.value)
+
+    stopped_after, seen, refusal = asyncio.run(scenario())
+    assert seen and min(seen) > 3.9  # it saw the belt running before the trip
+    assert stopped_after <= 0.3 + 0.1
+    assert "read-only" in refusal
+
+
+def _where(driver: ModbusTreadmill) -> dict[str, object]:
+    host, port = driver.where.rsplit(":", 1)
+    return {"host": host, "port": int(port)}
 
 
 def test_device_refusal_during_a_ramp_ends_in_stop_success_false() -> None:

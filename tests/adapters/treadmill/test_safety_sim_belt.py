@@ -89,6 +89,58 @@ def test_measured_acceleration_never_exceeds_the_limit() -> None:
     assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1
 
 
+def _timed_ramp(accel_mps2: float | None) -> tuple[float, list[tuple[float, float]]]:
+    """0 -> 6 km/h under RAMP (2 m/s²) asking for ``accel_mps2``: the ramp's wall time and
+    the belt's speed samples."""
+
+    async def scenario() -> tuple[float, list[tuple[float, float]]]:
+        sim = SimTreadmill(accel_mps2=10.0)
+        samples: list[tuple[float, float]] = []
+        async with SafeTreadmill(sim, RAMP) as belt:
+            await belt.start()
+
+            async def sample() -> None:
+                while True:
+                    samples.append((time.monotonic(), await sim.read_speed()))
+                    await asyncio.sleep(0.005)
+
+            sampler = asyncio.create_task(sample())
+            t0 = time.monotonic()
+            await belt.set_speed(6.0, accel_mps2=accel_mps2)
+            ramp_s = time.monotonic() - t0
+            sampler.cancel()
+            await belt.stop()
+        return ramp_s, samples
+
+    return asyncio.run(scenario())
+
+
+def test_a_gentler_acceleration_asked_for_is_followed() -> None:
+    ramp_s, samples = _timed_ramp(0.5)  # a protocol's ramp, a quarter of the limit
+    # 0 -> 6 km/h at 0.5 m/s² is 3.33 s (at the limit it would be 0.83 s)
+    assert 3.2 < ramp_s < 4.0
+    assert max_acceleration_mps2(samples, window_s=0.5) <= 0.5 * 1.15
+
+
+def test_a_faster_acceleration_asked_for_is_held_to_the_limit() -> None:
+    ramp_s, samples = _timed_ramp(20.0)
+    assert 0.8 < ramp_s < 1.2
+    assert max_acceleration_mps2(samples, window_s=0.25) <= 2.0 * 1.1
+
+
+def test_an_acceleration_that_is_not_positive_is_refused_before_anything_is_sent() -> None:
+    async def scenario() -> None:
+        sim = SimTreadmill()
+        async with SafeTreadmill(sim, RAMP) as belt:
+            await belt.start()
+            for bad in (0.0, -1.0, float("nan")):
+                with pytest.raises(TreadmillError, match="acceleration"):
+                    await belt.set_speed(4.0, accel_mps2=bad)
+            assert sim.belt.target_kmh == 0.0
+
+    asyncio.run(scenario())
+
+
 def test_speed_is_rounded_to_the_device_resolution_and_reported() -> None:
     async def scenario() -> None:
         sim = SimTreadmill(accel_mps2=20.0, resolution_kmh=0.1 * KMH_PER_MPH)

@@ -9,6 +9,8 @@ process), the app over a RemoteStation reaching it through the real loopback Zer
 
 from __future__ import annotations
 
+import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -213,6 +215,49 @@ def test_a_session_without_a_stream_fails_its_checks_and_the_belt_never_starts(
     assert client.get("/api/v1/treadmill").json()["state"] == "stopped"
 
 
+def test_a_new_session_right_after_the_last_one_ended_waits_for_its_results(
+    tmp_path: Path,
+) -> None:
+    """An ended session (its engine aborted or done) still closes its recording and writes its
+    results; a client that asks for the next session meanwhile gets it once they are written,
+    not a 409 naming a session that reads as over. The writes are held back by another
+    connection's lock on the SQLite file (a busy database), taken before the abort and
+    released 2 s later."""
+    settings = station_settings(tmp_path)
+    db = Database.from_url(settings.storage.url)
+    db.upgrade()
+    daemon = Daemon(settings, db, token=TOKEN, lease_s=30.0, source_retry_s=0.2)
+    locker = sqlite3.connect(
+        tmp_path / "api.db", timeout=10.0, isolation_level=None, check_same_thread=False
+    )
+    release = threading.Timer(2.0, locker.execute, args=("COMMIT",))
+    with TestClient(create_app(daemon), base_url="http://127.0.0.1:8765") as client:
+        lease = take_control(client)
+        body = {"subject": "S", "operator": "o"}
+        session = client.post("/api/v1/sessions", json=body, headers=lease).json()["id"]
+        assert client.post(f"/api/v1/sessions/{session}/start", headers=lease).status_code == 200
+        active = daemon.active
+        assert active is not None
+        while active.engine is None:
+            time.sleep(0.001)
+        ended = threading.Event()
+        active.engine.add_listener(
+            lambda event: ended.set() if event.data.get("target") == "aborted" else None
+        )
+        locker.execute("BEGIN EXCLUSIVE")  # what the ending session writes must wait
+        release.start()
+        try:
+            client.post(f"/api/v1/sessions/{session}/abort", json={"reason": "x"}, headers=AUTH)
+            assert ended.wait(10) and not active.finished
+            created = client.post("/api/v1/sessions", json=body, headers=lease)
+        finally:
+            release.join()
+            locker.close()
+    db.close()
+    assert created.status_code == 201, created.text
+    assert created.json()["id"] != session
+
+
 @pytest.mark.parametrize("layout", ["one process", "linked"])
 def test_a_held_belt_is_reset_by_the_operator_only(layout: str, tmp_path: Path) -> None:
     """A latched belt (here the sim's e-stop) stays held between sessions until an operator
@@ -251,3 +296,15 @@ def test_a_held_belt_is_reset_by_the_operator_only(layout: str, tmp_path: Path) 
             linked.stop()
             station.db.close()
         db.close()
+
+
+def test_the_diagnosis_says_why_nothing_arrives(client: TestClient) -> None:
+    """The source points at a port nobody serves: the NatNet hello is red with its fix, the
+    network steps before it are green, and the station's stream is not present."""
+    answer = client.get("/api/v1/sources/diagnosis").json()
+    steps = {step["key"]: step for step in answer["steps"]}
+    assert answer["source"] == "natnet" and answer["ok"] is False
+    assert steps["route"]["ok"] is True and steps["subnet"]["ok"] is True
+    assert steps["hello"]["ok"] is False and "nothing listens" in steps["hello"]["detail"]
+    assert "command_port" in steps["hello"]["fix"]
+    assert steps["stream"]["ok"] is False

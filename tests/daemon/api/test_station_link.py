@@ -16,7 +16,7 @@ import zmq.asyncio
 from link_testing import LinkedStation
 
 from mocapbench.daemon.api import Daemon
-from mocapbench.daemon.api.state import ApiError, Conflict, NotFound, Unavailable
+from mocapbench.daemon.api.errors import ApiError, Conflict, NotFound, Unavailable
 from mocapbench.daemon.emulated import free_port
 from mocapbench.daemon.settings import Settings, SourceSettings, StorageSettings, TreadmillSettings
 from mocapbench.daemon.storage import Database

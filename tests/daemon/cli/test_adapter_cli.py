@@ -20,7 +20,7 @@ import pytest
 import zmq
 
 from mocapbench.adapters.mocap.source import SourceError, source_factory
-from mocapbench.daemon.bus import ZmqSource
+from mocapbench.adapters.mocap.zmq import ZmqSource
 from mocapbench.daemon.cli.adapter_commands import parse_options
 from mocapbench.motion import MocapbenchError
 
@@ -93,8 +93,11 @@ def processes() -> Iterator[list[Process]]:
             process.stop()
 
 
-def emulator_and_adapter(vendor: str, started: list[Process]) -> tuple[Process, str]:
-    """A real vendor emulator and ``mocapbench adapter`` for it; returns the bus endpoint."""
+def emulator_and_adapter(
+    vendor: str, started: list[Process], extra: tuple[str, ...] = ()
+) -> tuple[Process, str]:
+    """A real vendor emulator and ``mocapbench adapter`` for it (with ``extra`` arguments);
+    returns the bus endpoint."""
     if vendor == "dtrack":
         port = free_udp_port()
         started.append(
@@ -108,7 +111,14 @@ def emulator_and_adapter(vendor: str, started: list[Process]) -> tuple[Process, 
         started[-1].wait_for("NatNet .* emulator on")
         options = ["-o", f"command_port={command}", "-o", "timeout_s=5"]
     adapter = Process(
-        "adapter", vendor, *options, "--publish", "tcp://127.0.0.1:*", "--status-every", "0.2"
+        "adapter",
+        vendor,
+        *options,
+        "--publish",
+        "tcp://127.0.0.1:*",
+        "--status-every",
+        "0.2",
+        *extra,
     )
     started.append(adapter)
     found = adapter.wait_for(r"on (tcp://127\.0\.0\.1:\d+)")

@@ -15,6 +15,9 @@ from typer.testing import CliRunner
 from mocapbench.daemon.storage import Database, MocapSystemInfo, ScoreRow
 
 PARAMS = {"event_method": "zeni"}
+#: the newest migration shipped, read from the folder's file names (NNNN_what.py)
+MIGRATIONS = Path(__file__).parents[3] / "daemon" / "storage" / "migrations" / "versions"
+HEAD = max(p.name[:4] for p in MIGRATIONS.glob("[0-9][0-9][0-9][0-9]_*.py"))
 
 
 def run_cli(
@@ -88,10 +91,10 @@ def test_upgrade_then_status_on_a_sqlite_file(tmp_path: Path) -> None:
     assert status["current_revision"] is None and status["up_to_date"] is False
     assert "out of date: run `mocapbench db upgrade`" in invoke("db", "status", "--url", url)
     upgraded = invoke("db", "upgrade", "--url", url)
-    assert "migrated from an empty database to revision 0003" in upgraded
-    assert "already at revision 0003" in invoke("db", "upgrade", "--url", url)
+    assert f"migrated from an empty database to revision {HEAD}" in upgraded
+    assert f"already at revision {HEAD}" in invoke("db", "upgrade", "--url", url)
     shown = invoke("db", "status", "--url", url)
-    assert "revision  0003; this software: 0003" in shown
+    assert f"revision  {HEAD}; this software: {HEAD}" in shown
     assert "mocap_system" in shown and "journal" in shown and "out of date" not in shown
 
 

@@ -3,17 +3,29 @@
 from __future__ import annotations
 
 import asyncio
+import re
 import signal
 import socket
 import subprocess
 import sys
-import time
 
 import pytest
 
 from mocapbench.adapters.mocap.natnet.client import NatNetSource
 
 CLI = [sys.executable, "-c", "from mocapbench.daemon.cli import main; main()"]
+
+
+def wait_for_banner(server: subprocess.Popen[str], pattern: str) -> str:
+    """Read the process's stderr up to the line that says it serves (start-up takes seconds
+    on a loaded machine; a fixed sleep would race it)."""
+    assert server.stderr is not None
+    seen = ""
+    while not re.search(pattern, seen):
+        line = server.stderr.readline()
+        assert line, f"the emulator ended before serving: {seen}"
+        seen += line
+    return seen
 
 
 def free_port() -> int:
@@ -53,7 +65,7 @@ def test_emulate_natnet_streams_the_walker_until_ctrl_c(mode):
         [*CLI, "emulate", "natnet", *args, *mode], stderr=subprocess.PIPE, text=True
     )
     try:
-        time.sleep(1.0)  # process start-up and imports
+        banner = wait_for_banner(server, r"NatNet .* emulator on")
 
         async def receive() -> tuple[int, int]:
             async with NatNetSource(command_port=command_port, timeout_s=5) as src:
@@ -70,6 +82,7 @@ def test_emulate_natnet_streams_the_walker_until_ctrl_c(mode):
         assert n == 48 and joints > 1
     finally:
         server.send_signal(signal.SIGINT)
-        _, stderr = server.communicate(timeout=10)
+        _, rest = server.communicate(timeout=10)
+    stderr = banner + rest
     assert server.returncode == 0, stderr
     assert "stopped after" in stderr and "Traceback" not in stderr

@@ -68,8 +68,16 @@ def serving_in_thread(
 
 
 async def _start_vicon(emulator: ViconEmulator) -> None:
+    """Streams from the first client on: a CLI that takes long to start (imports on a loaded
+    machine) must not find the 12 s of frames already over and the server closed."""
+
+    async def serve_from_the_first_client() -> None:
+        while emulator.client_count == 0:
+            await asyncio.sleep(0.01)
+        await emulator.run()
+
     await emulator.start()
-    asyncio.get_running_loop().create_task(emulator.run())
+    asyncio.get_running_loop().create_task(serve_from_the_first_client())
 
 
 @contextlib.contextmanager

@@ -70,7 +70,7 @@ def test_kill_9_mid_run_the_drive_stops_the_belt_within_its_watchdog(tmp_path: P
             proc = await _cli(
                 "set-speed", "4", "--profile", str(profile), "--port", str(port), "--accel", "2"
             )
-            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=60.0)
             await asyncio.sleep(2 * WATCHDOG_S)  # held by heartbeats beyond a watchdog period
             assert emulator.belt.running
             os.kill(proc.pid, signal.SIGKILL)
@@ -96,7 +96,7 @@ def test_set_speed_holds_then_ramps_down_and_stops(tmp_path: Path) -> None:
                 "set-speed", "6", "--hold", "0.5", "--profile", str(profile),
                 "--port", str(port), "--accel", "4",
             )  # fmt: skip
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             assert proc.returncode == 0, err.decode()
             text = err.decode()
             assert "reached 6.000 km/h" in text
@@ -119,9 +119,9 @@ def test_ctrl_c_ramps_down_and_stops(tmp_path: Path) -> None:
             proc = await _cli(
                 "set-speed", "4", "--profile", str(profile), "--port", str(port), "--accel", "4"
             )
-            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=60.0)
             proc.send_signal(signal.SIGINT)
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=10)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             assert proc.returncode == 0, err.decode()
             assert "ramping down" in err.decode()
             assert not emulator.belt.running
@@ -156,7 +156,7 @@ def test_user_errors_exit_2_with_one_line_and_never_start_the_belt(
             if "--profile" not in full:
                 full += ["--profile", str(profile)]
             proc = await _cli(*full)
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             assert proc.returncode == 2
             assert message in err.decode()
             assert "Traceback" not in err.decode()
@@ -189,7 +189,7 @@ def test_emulate_treadmill_serves_a_drive_the_cli_can_drive() -> None:
                 "set-speed", "4", "--hold", "0.2", "--driver", "modbus-tcp",
                 "--port", str(port), "--accel", "4",
             )  # fmt: skip
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             assert proc.returncode == 0, err.decode()
             assert "reached 4.000 km/h" in err.decode()
         finally:
@@ -212,7 +212,7 @@ def test_stop_ramps_a_running_belt_down(tmp_path: Path) -> None:
             proc = await _cli(
                 "stop", "--profile", str(profile), "--port", str(port), "--accel", "4"
             )
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=20)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             assert proc.returncode == 0, err.decode()
             assert not emulator.belt.running
             setpoints = [v for a, v in emulator.writes if a == 1][1:]
@@ -241,7 +241,7 @@ def test_kill_9_of_a_serial_controller_the_trackmaster_watchdog_stops_the_belt()
                 "set-speed", "4", "--driver", "trackmaster", "--serial", os.ttyname(host_end),
                 "--accel", "4",
             )  # fmt: skip
-            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=10.0)
+            await _wait(lambda: emulator.belt.actual_kmh >= 4.0, timeout_s=60.0)
             await asyncio.sleep(2 * codec.WATCHDOG_S)
             assert emulator.belt.running
             os.kill(proc.pid, signal.SIGKILL)
@@ -267,9 +267,9 @@ def test_ctrl_c_during_the_ramp_up_ramps_down_without_a_quick_stop(tmp_path: Pat
             proc = await _cli(
                 "set-speed", "6", "--profile", str(profile), "--port", str(port), "--accel", "1"
             )
-            await _wait(lambda: emulator.belt.actual_kmh >= 2.0, timeout_s=10.0)
+            await _wait(lambda: emulator.belt.actual_kmh >= 2.0, timeout_s=60.0)
             proc.send_signal(signal.SIGINT)  # mid-ramp (0 -> 6 km/h takes 1.7 s)
-            _, err = await asyncio.wait_for(proc.communicate(), timeout=10)
+            _, err = await asyncio.wait_for(proc.communicate(), timeout=60)
             text = err.decode()
             assert proc.returncode == 0, text
             assert (

@@ -137,6 +137,33 @@ def test_states_stamp_started_and_ended(db: Database) -> None:
         db.set_session_state(12345, "done")
 
 
+def test_an_abort_writes_the_state_and_its_journal_line_together(db: Database) -> None:
+    session_id = new_session(db)
+    db.set_session_state(session_id, "recording")
+    at = datetime(2026, 12, 21, 9, 30, tzinfo=UTC)
+    db.abort_session(session_id, source="recording", reason="belt drive lost", at=at, stage=1)
+    detail = db.session_detail(session_id)
+    assert detail["state"] == "aborted" and detail["ended_at"] is not None
+    last = detail["journal"][-1]
+    assert (last["source"], last["target"], last["reason"], last["stage"]) == (
+        "recording",
+        "aborted",
+        "belt drive lost",
+        1,
+    )
+    assert last["at"] == at
+    # a session that never started is stamped started and ended by its abort
+    idle = new_session(db, subject="S02")
+    db.abort_session(idle, source="idle", reason="recording volume full")
+    assert db.session_detail(idle)["started_at"] is not None
+    with pytest.raises(StorageError, match="no session 12345"):
+        db.abort_session(12345, source="idle", reason="x")
+    # nothing of a refused abort is written: no journal line without its state
+    with pytest.raises(StorageError, match="timezone"):
+        db.abort_session(idle, source="idle", reason="x", at=datetime(2026, 1, 1))
+    assert len(db.session_detail(idle)["journal"]) == 1
+
+
 def test_stages_and_attempts(db: Database) -> None:
     session_id = new_session(db)
     first = db.add_stage(session_id, 0, "4kmh", 4.0, 100)

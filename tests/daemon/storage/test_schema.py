@@ -26,6 +26,7 @@ TABLES = {
     "recording",
     "step",
     "score_set",
+    "score_document",
     "score",
     "journal",
 }
@@ -54,16 +55,11 @@ def test_migrated_schema_equals_the_models(db_url: str) -> None:
 
 
 def test_the_migration_downgrades_to_empty_and_up_again(db_url: str) -> None:
-    from alembic import command
 
     db = Database.from_url(db_url)
     try:
         db.upgrade()
-        config = db.alembic_config()
-        with db.engine.connect() as connection:
-            config.attributes["connection"] = connection
-            command.downgrade(config, "base")
-            connection.commit()
+        db.downgrade("base")
         assert set(inspect(db.engine).get_table_names()) <= {"alembic_version"}
         db.upgrade()
         assert set(inspect(db.engine).get_table_names()) == TABLES | {"alembic_version"}
@@ -189,4 +185,6 @@ def test_the_revision_tool_finds_nothing_to_migrate(capsys: pytest.CaptureFixtur
 
     assert main(["--check"]) == 0
     assert "match the models" in capsys.readouterr().out
-    assert next_revision_id() == "0004"
+    versions = REPO / "daemon" / "storage" / "migrations" / "versions"
+    newest = max(int(p.name[:4]) for p in versions.glob("[0-9]*_*.py"))
+    assert next_revision_id() == f"{newest + 1:04d}"

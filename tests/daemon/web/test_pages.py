@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from recorded_session import walked_recording
 
 from mocapbench.daemon.api import Daemon, create_app
 from mocapbench.daemon.emulated import free_port
@@ -191,6 +192,32 @@ def test_results_page_shows_measures_durations_health_and_journal(
     assert "checks passed" in page and "entropy_reading" in page and "cameras" in page
 
 
+def test_results_page_shows_table_1_measured_from_the_frames_recording(
+    app: FastAPI, daemon: Daemon
+) -> None:
+    without = stored_session(daemon.db, "ART", "S02", (0.987, 0.986))
+    assert "No timing table stored" in client(app).get(f"/sessions/{without}").text
+    session = stored_session(daemon.db, "Vicon", "S01", (0.987, 0.986))
+    timing = {
+        "frames": 1000, "duration_s": 10.0, "clock": "frame_number", "nominal_rate_hz": 100.0,
+        "source_period_s": 0.01, "drift_ppm": 12.5, "residual_mad_ms": 0.01,
+        "residual_max_ms": 0.05, "segments": [], "jumps": 0, "resets": 0,
+        "transport_jitter": None, "latency": None, "latency_floor_ms": None,
+        "latency_note": "no common epoch", "inter_arrival": None, "frames_per_wakeup_mean": 1.0,
+        "frames_per_wakeup_max": 1, "frames_in_bursts": 0.0, "measured_rate_hz": 100.00125,
+        "delivered_rate_hz": 100.0, "dropped": 3, "duplicated": 0, "out_of_order": 0,
+        "longest_gap_s": 0.04, "longest_gap_frames": 3, "notes": [],
+    }  # fmt: skip
+    row = daemon.db.add_recording(session, path="/data/frames.mcf", format="mcf")
+    daemon.db.finish_recording(
+        row, sha256="0" * 64, bytes=1, frames=1000, health={"frames": 1000, "timing": timing}
+    )
+    page = client(app).get(f"/sessions/{session}").text
+    section = page.split('<h2 id="timing">Table 1 (measured)</h2>')[1].split("<h2")[0]
+    assert '<th scope="row">drift (source vs host monotonic)</th><td>+12.50 ppm</td>' in section
+    assert "3 / 0 / 0" in section  # dropped / duplicated / out of order
+
+
 def test_results_page_sets_live_and_post_processed_side_by_side(
     app: FastAPI, daemon: Daemon
 ) -> None:
@@ -219,10 +246,12 @@ def test_compare_page_lists_candidates_and_names_errors(app: FastAPI, daemon: Da
     first = stored_session(daemon.db, "Vicon", "S01", (0.987, 0.986))
     page = client(app).get("/compare").text
     assert f'id="c-{first}"' in page
-    # stored scores without recordings cannot be rescored for the ranking: a clear 409
+    # sets stored without a document (as before revision 0004) and without a recording to
+    # score again: a clear 409
     second = stored_session(daemon.db, "OptiTrack", "S01", (0.981, 0.98))
     response = client(app).get("/compare", params={"sessions": [first, second]})
-    assert response.status_code == 409 and "cannot be scored" in response.text
+    assert response.status_code == 409
+    assert "cannot be scored again as it predates stored documents" in response.text
 
 
 def test_comparison_figure_from_stored_measures(app: FastAPI, daemon: Daemon) -> None:
@@ -251,3 +280,117 @@ def test_a_lab_can_bring_its_own_templates(tmp_path: Path, daemon: Daemon) -> No
     custom.include_router(web_router(own))
     custom.mount("/", create_app(daemon, manage=False))  # the API (and the shipped pages)
     assert TestClient(custom, client=LOOPBACK).get("/sessions").text == "our own history: 0"
+
+
+def _cells(page: str, row_marker: str) -> list[str]:
+    row = page.split(row_marker)[1].split("</tr>")[0]
+    return re.findall(r"<td>([^<]*)</td>", row)
+
+
+def test_results_and_compare_pages_show_intervals_and_the_comparison_statistics(
+    app: FastAPI, daemon: Daemon, tmp_path: Path
+) -> None:
+    """Two recorded systems, scored by salvage: the results page shows each stored measure
+    with its stored interval; the compare page shows the paper's selectivity, the
+    superiority of each pair and the intervals, as the API's comparison JSON has them."""
+    from mocapbench.daemon.salvage import salvage_recording
+    from mocapbench.daemon.web.data import fmt
+
+    ids = {}
+    for system, profile in (("ART", "art"), ("Captury", "captury")):
+        folder = walked_recording(tmp_path / "sessions" / system, system, profile)
+        ids[system] = salvage_recording(daemon.db, folder).session_id
+    http = client(app)
+    detail = http.get(f"/api/v1/sessions/{ids['ART']}").json()
+    stored = {
+        (s["measure"], s["side"]): s
+        for s in detail["score_sets"][-1]["scores"]
+        if s["stage_id"] is None
+    }
+    pca = stored[("pca_efficiency", "left")]
+    assert pca["low"] < pca["value"] < pca["high"]
+    page = http.get(f"/sessions/{ids['ART']}").text
+    pooled = page.split("<caption>all stages (pooled)</caption>")[1].split("</table>")[0]
+    left = _cells(pooled, 'data-measure="pca_efficiency">')[0]
+    assert (
+        left == f"{fmt(pca['value'], 'pct')} [{fmt(pca['low'], 'pct')}, {fmt(pca['high'], 'pct')}]"
+    )
+
+    sessions = [ids["ART"], ids["Captury"]]
+    comparison = http.get("/api/v1/results/compare", params={"sessions": sessions}).json()
+    page = http.get("/compare", params={"sessions": sessions}).text
+    for measure in ("pca_efficiency", "entropy_bits"):
+        for system in ("ART", "Captury"):
+            paper = comparison["selectivity_paper"][measure][system]
+            cells = _cells(page, f'data-measure="{measure}" data-system="{system}">')
+            low, high = paper["ratio_interval"]
+            assert cells[0] == system and cells[1] == paper["closest"]
+            assert cells[4] == f"{fmt(paper['ratio'])} [{fmt(low)}, {fmt(high)}]"
+            assert cells[6] == ("yes" if paper["selective"] else "no")
+        pair = comparison["superiority"][measure]["ART"]["Captury"]
+        cells = _cells(page, f'data-measure="{measure}" data-a="ART" data-b="Captury">')
+        assert cells[2] == fmt(pair["probability"])
+        low, high = pair["difference_interval"]
+        assert cells[3] == f"{fmt(pair['difference'])} [{fmt(low)}, {fmt(high)}]"
+    assert "Pair statistic (ours)" in page and "Selectivity (the paper's statistic)" in page
+    # Table 1 side by side: these recordings were written without receive times, which it says
+    timing = page.split('<h2 id="timing">Table 1 (measured)</h2>')[1].split("<h2")[0]
+    for system in ("ART", "Captury"):
+        assert f'<th scope="col">{system} (session {ids[system]})</th>' in timing
+    assert timing.count("the host receive times do not advance") == 2
+    # the figure's error bars: one per bar, left and right, both measures, both systems
+    figure = http.get("/compare/figure.svg", params={"sessions": sessions}).text
+    assert figure.count('id="LineCollection_') >= 4
+
+
+def test_the_report_reads_the_stored_set_and_verify_says_whether_it_reproduces_it(
+    app: FastAPI, daemon: Daemon, tmp_path: Path
+) -> None:
+    """By default the report reads the newest stored set; ``verify`` scores the recording
+    again and says whether that reproduces the set, naming each measure that does not (here:
+    a set stored with another value, and without a document, so read by scoring again)."""
+    from mocapbench.daemon.salvage import salvage_recording
+    from mocapbench.daemon.stored_scores import PREDATES_DOCUMENTS
+
+    folder = walked_recording(tmp_path / "sessions" / "one", "ART", "art")
+    salvaged = salvage_recording(daemon.db, folder)
+    http = client(app)
+    url = f"/api/v1/sessions/{salvaged.session_id}/report"
+    assert f"read from stored score set {salvaged.score_set} (salvage)" in http.get(url).text
+    report = http.get(url, params={"verify": True}).text
+    assert f"reproduces stored score set {salvaged.score_set} (salvage)" in report
+    stored = http.get(f"/api/v1/sessions/{salvaged.session_id}").json()["score_sets"][-1]
+    parameters = stored["scores"][0]["parameters"]
+    pooled = [s for s in stored["scores"] if s["stage_id"] is None and s["measure"] != "steps"]
+    rows = [
+        ScoreRow(s["measure"], s["side"], s["value"], None, parameters, "0.1.0")
+        for s in pooled
+        if (s["measure"], s["side"]) != ("pca_efficiency", "left")
+    ]
+    rows.append(ScoreRow("pca_efficiency", "left", 0.5, None, parameters, "0.1.0"))
+    other = daemon.db.add_scores(salvaged.session_id, rows, origin="rescore", parameters=parameters)
+    assert PREDATES_DOCUMENTS in http.get(url).text
+    report = http.get(url, params={"verify": True}).text
+    assert (
+        f"differs from stored score set {other} (rescore): pca_efficiency left: stored 0.5,"
+        in report
+    )
+    assert "entropy_bits" not in report.split("differs from stored score set")[1].split("</td>")[0]
+    picked = http.get(url, params={"score_set": salvaged.score_set}).text
+    assert f"read from stored score set {salvaged.score_set} (salvage)" in picked
+
+
+def test_step_durations_group_the_measured_speeds_by_their_stage() -> None:
+    from mocapbench.daemon.web.data import step_durations
+
+    stages = [{"id": 1, "speed_kmh": 4.0}, {"id": 2, "speed_kmh": 6.0}]
+    steps = [
+        {"stage_id": 1, "side": "left", "start_s": 0.0, "stop_s": 0.5, "belt_kmh": 3.97},
+        {"stage_id": 1, "side": "left", "start_s": 0.5, "stop_s": 1.1, "belt_kmh": 4.02},
+        {"stage_id": 2, "side": "left", "start_s": 9.0, "stop_s": 9.4, "belt_kmh": 6.01},
+    ]
+    rows = step_durations(steps, stages)
+    assert [(r["speed_kmh"], r["side"], r["n"], r["mean"]) for r in rows] == [
+        ("4", "left", 2, "0.550"),
+        ("6", "left", 1, "0.400"),
+    ]

@@ -15,6 +15,12 @@ from mocapbench.daemon.web.preflight import (
 )
 from mocapbench.motion.skeletons import skeleton_names, skeleton_template
 
+#: what the station's hub reports when every coordinate check of its frames is green
+GREEN_COORDINATES = [
+    {"key": key, "label": label, "ok": True, "detail": "", "fix": ""}
+    for key, label in (("up_axis", "Up axis"), ("units", "Units"), ("handedness", "Handedness"))
+]
+
 
 def source(skeleton: Any = "optitrack", **health: Any) -> dict[str, Any]:
     if isinstance(skeleton, str):
@@ -25,6 +31,7 @@ def source(skeleton: Any = "optitrack", **health: Any) -> dict[str, Any]:
         "connected": True,
         "error": None,
         "skeleton": skeleton,
+        "coordinates": GREEN_COORDINATES,
         "health": {
             "frames": 1000,
             "dropped": 2,
@@ -54,6 +61,7 @@ def test_every_vendor_skeleton_is_all_green(name: str) -> None:
         "drops",
         "skeleton",
         "feet",
+        "coordinates",
         "treadmill",
         "belt",
     ]
@@ -143,3 +151,26 @@ def test_treadmill_items(
 )
 def test_loopback(host: str | None, loopback: bool) -> None:
     assert is_loopback(host) is loopback
+
+
+def test_a_red_coordinate_check_blocks_with_its_fix_unless_overridden() -> None:
+    units = {
+        "key": "units",
+        "label": "Units",
+        "ok": False,
+        "detail": "the stream is in centimetres, mocapbench reads metres",
+        "fix": "set the mocap software's streaming units to metres",
+    }
+    red = by_key(preflight([source() | {"coordinates": [*GREEN_COORDINATES, units]}], TREADMILL))
+    item = red["coordinates"]
+    assert item.ok is False and "Units: the stream is in centimetres" in item.detail
+    assert item.fix == units["fix"]
+    overridden = by_key(
+        preflight(
+            [source() | {"coordinates": [units]}], TREADMILL, Limits(coordinate_override=True)
+        )
+    )
+    assert overridden["coordinates"].ok is None
+    assert "coordinate_override" in overridden["coordinates"].detail
+    unjudged = by_key(preflight([source() | {"coordinates": None}], TREADMILL))
+    assert unjudged["coordinates"].ok is None

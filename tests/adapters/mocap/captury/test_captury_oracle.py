@@ -4,8 +4,10 @@ against our emulated CapturyLive, side by side with our client on the same emula
 from __future__ import annotations
 
 import asyncio
+import json
+import subprocess
+import sys
 import threading
-import time
 from typing import Any
 
 import numpy as np
@@ -16,13 +18,54 @@ from mocapbench.adapters.mocap.captury import CapturyEmulator, CapturySource
 from mocapbench.adapters.mocap.captury.codec import Pose, compress_values, decompress_values
 from mocapbench.adapters.mocap.captury.frames import pose_to_frame, pose_values
 
-remotecaptury = pytest.importorskip("remotecaptury", reason="the oracle needs remotecaptury")
+pytest.importorskip("remotecaptury", reason="the oracle needs remotecaptury")
 
 RATE_HZ = 100.0
+ORACLE_TIMEOUT_S = 60.0
+
+# The vendor's client runs in a process of its own: remotecaptury's disconnect joins its
+# receiving thread while holding the GIL, and a pose callback pending in that thread waits for
+# the GIL, so a disconnect can deadlock the interpreter (seen under load, and once it hung a
+# whole CI run). In a child process that deadlock costs a kill, not the test suite. The child
+# prints what it received as one JSON line (after the library's own chatter) before it
+# disconnects.
+_ORACLE_CLIENT = r"""
+import json, sys, time
+import remotecaptury
+
+host, port = sys.argv[1], int(sys.argv[2])
+poses = []
+client = remotecaptury.RemoteCaptury()
+assert client.connect(host, port), "connect failed"
+client.register_pose_callback(lambda actor_id, pose: poses.append((actor_id, pose)))
+deadline = time.monotonic() + 20
+while not client.get_actors() and time.monotonic() < deadline:
+    time.sleep(0.02)
+actors = client.get_actors()
+
+def collect(flags):
+    poses.clear()
+    assert client.start_streaming(flags), "start_streaming failed"
+    end = time.monotonic() + 20
+    while len(poses) < 50 and time.monotonic() < end:
+        time.sleep(0.02)
+    # stopStreaming(wait=1) blocks, holding the GIL, for the server's answer, which the
+    # receiving thread handles only after the pose callback it holds got the GIL: a deadlock.
+    # Not waiting for that answer is the library's other way.
+    client.stop_streaming(wait=0)
+    time.sleep(0.2)  # GIL released: poses in flight are delivered
+    return [(actor_id, pose) for actor_id, pose in list(poses)]
+
+plain = collect(client.CAPTURY_STREAM_POSES)
+# the Python wrapper's default: compressed poses, unpacked by The Captury's C++ code
+packed = collect(client.CAPTURY_STREAM_POSES | client.CAPTURY_STREAM_COMPRESSED)
+print("REPORT", json.dumps({"actors": actors, "plain": plain, "packed": packed}), flush=True)
+client.disconnect()
+"""
 
 
 class _EmulatorThread:
-    """The emulator on its own event loop, so the oracle's blocking calls cannot stall it."""
+    """The emulator on its own event loop, beside the oracle's process."""
 
     def __init__(self) -> None:
         self.skeleton, self.sent = walker()
@@ -55,41 +98,46 @@ class _EmulatorThread:
         self.thread.join(10)
 
 
+def _run_oracle(port: int) -> dict[str, Any]:
+    """What remotecaptury received from 127.0.0.1:port; a hang in its disconnect after the
+    report is the library's own (see _ORACLE_CLIENT) and is killed."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", _ORACLE_CLIENT, "127.0.0.1", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    report: list[str] = []
+
+    def read_report() -> None:
+        assert child.stdout is not None
+        for line in child.stdout:
+            if line.startswith("REPORT "):
+                report.append(line.removeprefix("REPORT "))
+                return
+
+    reader = threading.Thread(target=read_report, daemon=True)
+    reader.start()
+    reader.join(ORACLE_TIMEOUT_S)
+    try:
+        child.wait(10)
+    except subprocess.TimeoutExpired:
+        child.kill()
+    _, stderr = child.communicate()
+    assert report, f"remotecaptury reported nothing (exit {child.returncode}): {stderr[-2000:]}"
+    result: dict[str, Any] = json.loads(report[0])
+    return result
+
+
 def test_remotecaptury_receives_our_actor_and_poses() -> None:
     server = _EmulatorThread()
     server.thread.start()
     assert server.ready.wait(20)
-    poses: list[tuple[int, dict[str, Any]]] = []
-    client = remotecaptury.RemoteCaptury()
     try:
-        assert client.connect("127.0.0.1", server.port)
-        client.register_pose_callback(lambda actor_id, pose: poses.append((actor_id, pose)))
-        deadline = time.monotonic() + 10
-        while not client.get_actors() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        actors = client.get_actors()
-        assert client.start_streaming(client.CAPTURY_STREAM_POSES)
-        while len(poses) < 50 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        client.stop_streaming()
-        plain = list(poses)
-        # the Python wrapper's default: compressed poses, unpacked by The Captury's C++ code
-        poses.clear()
-        assert client.start_streaming(
-            client.CAPTURY_STREAM_POSES | client.CAPTURY_STREAM_COMPRESSED
-        )
-        while len(poses) < 50 and time.monotonic() < deadline + 5:
-            time.sleep(0.02)
-        client.stop_streaming()
-        packed = list(poses)
+        received = _run_oracle(server.port)
     finally:
-        # remotecaptury's disconnect joins its receiving thread while holding the GIL; a pose
-        # callback still pending in that thread waits for the GIL: a deadlock (seen under
-        # load). So the server goes first, and this thread sleeps (GIL released) until the
-        # receiving thread has delivered what was in flight.
         server.stop()
-        time.sleep(0.5)
-        client.disconnect()
+    actors, plain, packed = received["actors"], received["plain"], received["packed"]
 
     assert [(a["id"], a["name"], a["numJoints"]) for a in actors] == [(1000, "walker", 29)]
     assert len(plain) >= 50

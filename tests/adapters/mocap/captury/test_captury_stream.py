@@ -284,4 +284,4 @@ def test_the_clients_packet_path_counts_garbage_and_never_raises(
     for data in [*garbage, good[:cut], good]:
         source._on_packet(data, 1)
     health = source.health.snapshot()
-    assert health.frames == 1 and source._queue.qsize() == 1
+    assert health.frames == 1 and source._delivery.qsize() == 1

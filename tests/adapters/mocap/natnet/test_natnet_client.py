@@ -277,3 +277,64 @@ def test_discovery_finds_the_emulated_server():
         assert info.app_name == "Motive" and info.natnet_version == codec.Version(3, 1)
 
     run(main())
+
+
+@pytest.mark.parametrize("multicast", [False, True], ids=["unicast", "multicast"])
+def test_a_restarted_server_is_subscribed_again_and_its_new_bitstream_is_used(multicast):
+    """Motive restarted on the same ports, now streaming bitstream 3.1, its frames numbered
+    from 0 again. Before: a unicast client got nothing more (the new server did not know it:
+    keep-alives do not subscribe), and a multicast client decoded 3.1 frames as 4.1."""
+    group = "239.255.42.99" if multicast else None
+
+    async def main() -> None:
+        first = NatNetEmulator(
+            toy_skeleton(),
+            toy_frames(first=5_000),
+            rate_hz=200,
+            command_port=0,
+            data_port=0,
+            multicast_group=group,
+        )
+        await first.start()
+        port, data_port = first.command_port, first.data_port
+        notes: list[str] = []
+        src = NatNetSource(command_port=port, resubscribe_after_s=0.2, max_resubscribe_s=0.4)
+        src.on_note = notes.append
+        async with src:
+            before = await collect(src, 10)
+            assert src.version == codec.Version(4, 1)
+            await first.stop()  # the server goes away ...
+            await asyncio.sleep(0.6)
+            second = NatNetEmulator(  # ... and comes back on the same ports, another version
+                toy_skeleton(),
+                toy_frames(first=0, seed=5),
+                bitstream="3.1",
+                rate_hz=200,
+                command_port=port,
+                data_port=data_port,
+                multicast_group=group,
+            )
+            async with second:
+                after = []
+                async for frame in src.frames():
+                    if frame.frame_number < 1000:
+                        after.append(frame)
+                    if len(after) == 20:
+                        break
+        assert before[-1].frame_number >= 5_009
+        assert src.version == codec.Version(3, 1)
+        assert src.version_changes == [(codec.Version(4, 1), codec.Version(3, 1))]
+        assert src.resubscribes >= 1
+        assert src.health.snapshot().segments == 2
+        assert src.health.snapshot().malformed == 0  # no 3.1 frame decoded as 4.1
+        assert any("came back with bitstream 3.1 (was 4.1" in note for note in notes), notes
+        # the new server's frames are what it sent (poses of seed 5), in order
+        expected = itertools.islice(toy_frames(first=0, seed=5), 5_000)
+        by_number = {f.frame_number: f for f in expected}
+        for frame in after:
+            np.testing.assert_allclose(frame.position, by_number[frame.frame_number].position,
+                                       atol=1e-5)  # fmt: skip
+        numbers = [f.frame_number for f in after]
+        assert numbers == sorted(numbers)
+
+    run(main())

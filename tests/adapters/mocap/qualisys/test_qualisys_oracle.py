@@ -38,8 +38,9 @@ async def stream(connection, components, count=20, frames="allframes"):
     packets: list = []
     done = asyncio.get_running_loop().create_future()
 
-    def on_packet(packet):
-        packets.append(packet)
+    def on_packet(packet):  # packets keep coming until the stop is answered: keep ``count``
+        if len(packets) < count:
+            packets.append(packet)
         if len(packets) == count and not done.done():
             done.set_result(None)
 

@@ -187,4 +187,4 @@ def test_mutated_datagrams_are_counted_or_used_by_the_client_never_raised(
     source.on_datagram(bytes(seed[: data.draw(st.integers(0, len(seed)))]), 0)
     source.on_datagram(bytes(seed), 0)
     snapshot = source.health.snapshot()
-    assert snapshot.malformed + source._queue.qsize() + (source._pending is not None) >= 1
+    assert snapshot.malformed + source._delivery.qsize() + (source._pending is not None) >= 1

@@ -3,7 +3,7 @@
 ``synthesize`` follows a belt-speed schedule (e.g. 100 steps at 4 km/h, then 100 at 6 km/h,
 with ramps between), ``stream_frames`` walks for ever at a speed that may change while it runs.
 Both produce the canonical frame (metres, Z up), walking towards +X on a belt that carries the
-feet towards -X, floor at z = 0. The gait model is in :mod:`mocapbench.motion.gait`, the
+feet towards -X, floor at z = 0. The gait model is in :mod:`mocapbench.motion.walker.gait`, the
 skeletons in :mod:`mocapbench.motion.skeletons`, the per-system degradations in
 :mod:`mocapbench.motion.degrade`.
 """
@@ -18,11 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from .degrade import DegradationProfile, Degrader, degradation_profile, profile_names
-from .gait import LEFT, SIDES, GaitEngine, Pose, cadence_steps_per_min
-from .kinematics import forward_kinematics
-from .skeleton import Skeleton
-from .skeletons import (
+from ..degrade import DegradationProfile, Degrader, degradation_profile, profile_names
+from ..kinematics import forward_kinematics
+from ..skeleton import SIDES, Skeleton
+from ..skeletons import (
     Template,
     WalkerError,
     skeleton_names,
@@ -30,7 +29,8 @@ from .skeletons import (
     template,
     template_for,
 )
-from .take import Frame, Take, TakeMeta
+from ..take import Frame, Take, TakeMeta
+from .gait import LEFT, GaitEngine, Pose, cadence_steps_per_min
 
 __all__ = [
     "BeltSchedule",

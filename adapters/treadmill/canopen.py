@@ -176,6 +176,7 @@ class CanopenTreadmill(Treadmill):
         self.resolution_kmh = 1.0 / rpm_per_kmh
         self.bus_options = bus_options or {}
         self.network = network
+        self._read_only = False
         self._own_network = network is None
         self.sdo_timeout_s = sdo_timeout_s
         self.node: canopen.RemoteNode | None = None
@@ -223,6 +224,8 @@ class CanopenTreadmill(Treadmill):
         await asyncio.to_thread(self._write_blocking, index, value, subindex)
 
     def _write_blocking(self, index: int, value: int, subindex: int | None) -> None:
+        if self._read_only:
+            raise TreadmillError(f"canopen node {self.node_id}: connected read-only, no writes")
         node = self._node()
         try:
             entry = node.sdo[index] if subindex is None else node.sdo[index][subindex]
@@ -267,6 +270,23 @@ class CanopenTreadmill(Treadmill):
     # -- contract -------------------------------------------------------------------------
 
     async def connect(self) -> None:
+        await self._open()
+        self._read_only = False
+        assert self.network is not None and self.node is not None
+        self.node.nmt.send_command(0x80)  # this node only: pre-operational for configuration
+        await self._write(MODES_OF_OPERATION, self.mode.code)
+        await self._arm_watchdog()
+        self.node.nmt.send_command(0x01)  # operational
+        state = await self._state()
+        if state in (Cia402State.SWITCH_ON_DISABLED, Cia402State.SWITCHED_ON):
+            await self._write(CONTROLWORD, CW_SHUTDOWN)  # ready to switch on; motor off
+
+    async def connect_read_only(self) -> None:
+        # SDO reads only: no NMT command, no heartbeat, so a running belt's drive sees nothing
+        await self._open()
+        self._read_only = True
+
+    async def _open(self) -> None:
         if self.network is None:
             self.network = canopen.Network()
             self.network.NOTIFIER_CYCLE = 0.1  # close within 0.1 s, not the default 1 s
@@ -280,13 +300,6 @@ class CanopenTreadmill(Treadmill):
         self.node = canopen.RemoteNode(self.node_id, cia402_object_dictionary())
         self.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
         self.network.add_node(self.node)
-        self.node.nmt.send_command(0x80)  # this node only: pre-operational for configuration
-        await self._write(MODES_OF_OPERATION, self.mode.code)
-        await self._arm_watchdog()
-        self.node.nmt.send_command(0x01)  # operational
-        state = await self._state()
-        if state in (Cia402State.SWITCH_ON_DISABLED, Cia402State.SWITCHED_ON):
-            await self._write(CONTROLWORD, CW_SHUTDOWN)  # ready to switch on; motor off
 
     async def _arm_watchdog(self) -> None:
         await self.heartbeat()  # the drive starts monitoring on the first heartbeat it hears

@@ -20,6 +20,7 @@ from pymodbus.exceptions import ModbusException
 from .contract import (
     BeltState,
     Treadmill,
+    TreadmillError,
     TreadmillNoAnswer,
     TreadmillRefused,
     TreadmillStatus,
@@ -40,6 +41,7 @@ class ModbusTreadmill(Treadmill):
         self.client = client
         self.map = register_map
         self.where = where
+        self._read_only = False
         self.resolution_kmh = register_map.resolution_kmh
         self.watchdog_s = (
             register_map.watchdog_s if register_map.watchdog_address is not None else None
@@ -49,6 +51,8 @@ class ModbusTreadmill(Treadmill):
     # -- raw access -----------------------------------------------------------------------
 
     async def _write(self, address: int, value: int) -> None:
+        if self._read_only:
+            raise TreadmillError(f"{self.name} {self.where}: connected read-only, no writes")
         try:
             reply = await self.client.write_register(address, value, device_id=self.map.unit_id)
         except ModbusException as exc:
@@ -95,13 +99,21 @@ class ModbusTreadmill(Treadmill):
     # -- contract -------------------------------------------------------------------------
 
     async def connect(self) -> None:
+        await self._open()
+        self._read_only = False
+        await self._arm_watchdog()
+
+    async def connect_read_only(self) -> None:
+        await self._open()
+        self._read_only = True
+
+    async def _open(self) -> None:
         try:
             connected = await self.client.connect()
         except (OSError, ModbusException) as exc:
             raise TreadmillNoAnswer(f"{self.name} {self.where}: cannot connect ({exc})") from None
         if not connected:
             raise TreadmillNoAnswer(f"{self.name} {self.where}: cannot connect")
-        await self._arm_watchdog()
         setpoint = await self._read_many([(self.map.setpoint.table, self.map.setpoint.address)])
         self._last_setpoint_raw = next(iter(setpoint.values()))
 

@@ -30,13 +30,12 @@ from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation
 
-from .skeleton import Skeleton
-from .skeletons import SkeletonRoles, Template, WalkerError
+from ..skeleton import Skeleton
+from ..skeletons import SkeletonRoles, Template, WalkerError
 
 FloatArray = NDArray[np.float64]
 
 LEFT, RIGHT = 0, 1
-SIDES = ("left", "right")
 
 # -- published gait relations --------------------------------------------------------------
 
@@ -477,10 +476,6 @@ class Wander:
         """(N, 3): x, y, heading at times ``t``."""
         angle = 2 * math.pi * t[:, None, None] * self.frequency + self.phase
         return (self.amplitude * np.sin(angle)).sum(axis=2)
-
-
-def _rotate_y(v: FloatArray, angle: float) -> FloatArray:
-    return Rotation.from_rotvec([0.0, angle, 0.0]).apply(v)
 
 
 # -- foot paths ----------------------------------------------------------------------------
