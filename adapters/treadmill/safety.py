@@ -305,6 +305,9 @@ class SafeTreadmill:
         inflight = self._status_inflight
         if inflight is None or inflight.done():
             inflight = self._status_inflight = asyncio.ensure_future(self._fetch_status())
+            # a caller cancelled while it waited leaves the read to finish unawaited: its
+            # failure is the callers' to see (if any still wait), not asyncio's to log
+            inflight.add_done_callback(_consume_outcome)
         return await asyncio.shield(inflight)
 
     async def _fetch_status(self) -> TreadmillStatus:
@@ -617,3 +620,8 @@ class SafeTreadmill:
                 # take the run command away too, so clearing the e-stop cannot restart the belt
                 stopped_for = self._latched
                 await self._emergency_stop(self._latched)
+
+
+def _consume_outcome(future: asyncio.Future[TreadmillStatus]) -> None:
+    if not future.cancelled():
+        future.exception()

@@ -53,6 +53,7 @@ MAX_WALKING_KMH = 9.0  # faster than this people run; the model has no flight ph
 LEAD_IN_S = 2.0  # walking before the first counted step, so detectors see whole strides
 TAIL_S = 1.2  # walking after the last counted step, so its closing toe-off is detectable
 CHUNK_S = 2.0
+LIVE_CHUNK_S = 0.5  # frames a live stream poses at once (see _stream)
 
 
 @dataclass(frozen=True)
@@ -307,7 +308,7 @@ def stream_frames(
             raise WalkerError(f"stream speed must be within 0..{MAX_WALKING_KMH} km/h, got {value}")
         return value * KMH
 
-    engine = GaitEngine(chosen, skel, belt_ms, rate_hz, seed, forget=True)
+    engine = GaitEngine(chosen, skel, belt_ms, rate_hz, seed, forget=True, follow_live_belt=True)
     degrader = _degrader(prof, chosen, skel, rate_hz, seed)
     return _stream(engine, skel, degrader, rate_hz)
 
@@ -315,9 +316,9 @@ def stream_frames(
 def _stream(
     engine: GaitEngine, skel: Skeleton, degrader: Degrader, rate_hz: float
 ) -> Iterator[Frame]:
-    chunk = max(
-        1, round(1.0 * rate_hz)
-    )  # per-chunk cost dominates; the plan looks ~1 s ahead anyway
+    # the walker hears of a new belt speed once per chunk; shorter chunks cost more per frame
+    # (193 us/frame at 1 s, 242 at 0.5 s, 329 at 0.25 s of 250 Hz frames)
+    chunk = max(1, round(LIVE_CHUNK_S * rate_hz))
     start = 0
     while True:
         frame_numbers = np.arange(start, start + chunk)

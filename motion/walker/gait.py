@@ -21,6 +21,7 @@ motion however the frames are requested (one take or chunk by chunk).
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -198,6 +199,22 @@ class BeltTrack:
             self._s.append(self._s[-1] + 0.5 * (v + self._v[-1]) * self.dt)
             self._v.append(v)
 
+    def sampled_speed(self, t: float) -> float | None:
+        """The speed kept for the grid step at ``t``, or None when it was not read yet."""
+        index = math.floor((t - self.t0) / self.dt) - self._first
+        return self._v[index] if 0 <= index < len(self._v) else None
+
+    def read_now(self, t: float) -> float:
+        """The speed source read again for ``t`` (a live belt answers with its speed now)."""
+        return self._read(t)
+
+    def resample_after(self, t: float) -> None:
+        """Forget the samples after ``t`` (read ahead from a live belt whose speed has changed
+        since); they are read again when needed. The distance up to ``t`` stays as it was."""
+        keep = math.ceil((t - self.t0) / self.dt) + 2 - self._first
+        if 2 <= keep < len(self._v):
+            del self._v[keep:], self._s[keep:]
+
     def distance(self, t: FloatArray | float) -> FloatArray:
         t_arr = np.atleast_1d(np.asarray(t, dtype=np.float64))
         self._extend(float(t_arr.max()))
@@ -308,6 +325,8 @@ class GaitPlan:
         self.stance: list[float] = [stance_fraction(float(belt.speed(start)[0]))]
         self.contacts: tuple[list[Contact], list[Contact]] = ([], [])
         self.forgotten = 0  # toe-offs dropped from the front of the lists (live use)
+        # landings a swinging foot already aims at, kept through a re-plan (live use)
+        self._in_flight: dict[int, Contact] = {}
         self.noise = StepNoise()
         self.wander = Wander(rng)
         self._draw_step_noise()
@@ -359,9 +378,42 @@ class GaitPlan:
         self.noise.posture.append(posture)
 
     # -- contacts --------------------------------------------------------------------------
+    def replan_after(self, t: float) -> float:
+        """Plan the steps after ``t`` again (a live belt changed speed since they were planned),
+        keeping what the frames from ``t`` on are committed to: the toe-off of the foot on the
+        belt, and the strike a swinging foot aims at (the end of its stance is planned again).
+
+        Returns the time up to which the belt's distance must stay as sampled: that strike, or
+        ``t`` when no foot is in the air."""
+        k = bisect.bisect_right(self.toe_offs, t) - 1
+        if k < 0 or k + 2 >= len(self.toe_offs):
+            return t
+        swinging = self.sides[k]
+        landing = next((c for c in self.contacts[swinging] if c.strike > self.toe_offs[k]), None)
+        in_flight = landing is not None and landing.strike > t
+        keep = k + 1 if in_flight else k + 2
+        if keep + 1 >= len(self.toe_offs):
+            return t
+        end = self.toe_offs[keep]
+        for rows in (self.toe_offs, self.sides, self.stance, self.noise.latent):
+            del rows[keep + 1 :]
+        del self.noise.amplitude[keep + 1 :], self.noise.posture[keep + 1 :]
+        for contacts in self.contacts:
+            contacts[:] = [c for c in contacts if c.toe_off <= end]
+        if not in_flight:
+            return t
+        assert landing is not None
+        self._in_flight[swinging] = landing
+        return landing.strike
+
     def _add_contact(self, n: int) -> None:
         """The stance that follows toe-off ``n`` of the same foot (it ends at toe-off n+2)."""
         tau, tau_end = self.toe_offs[n], self.toe_offs[n + 2]
+        landing = self._in_flight.pop(self.sides[n], None)
+        if landing is not None:  # its strike stays; its stance ends where the new plan says
+            landing.toe_off = max(tau_end, landing.strike + 0.05)
+            self.contacts[self.sides[n]].append(landing)
+            return
         stance = self.stance[n]
         strike = tau + (1.0 - stance) * (tau_end - tau)
         self.contacts[self.sides[n]].append(
@@ -755,6 +807,7 @@ def _fraction(rotation: Rotation, share: float) -> Rotation:
 
 
 DEG = math.pi / 180.0
+REPLAN_SPEED_MS = 0.02  # a live belt this much off the speed a plan was made for: plan again
 REACH_LIMIT = 0.998  # the hip-ankle distance stays below this share of the leg length
 
 
@@ -772,9 +825,13 @@ class GaitEngine:
         start: float = -3.0,
         on_toe_off: Callable[[float, int], None] | None = None,
         forget: bool = False,
+        follow_live_belt: bool = False,
     ) -> None:
         self.body = body_from(template, skeleton)
         self.forget = forget  # live streams drop the past; a take keeps it for its ground truth
+        # a live belt's speed is read when a step is planned, up to two steps ahead: re-read
+        # it at every call and plan again when it changed, as a person adapts within a step
+        self.follow_live_belt = follow_live_belt
         self.rate_hz = rate_hz
         self.belt = BeltTrack(speed_ms, 1.0 / rate_hz, start - 3.0)
         self.rng = np.random.default_rng(seed)
@@ -794,6 +851,8 @@ class GaitEngine:
         if self.forget:
             plan.forget_before(float(t[0]))
             self.belt.forget_before(float(t[0]) - 4.0)
+        if self.follow_live_belt:
+            self._follow_belt(float(t[0]))
         plan.extend_until(float(t[-1]) + 0.5)
         speed = self.belt.speed(t)
         psi = plan.phase(t)
@@ -843,6 +902,14 @@ class GaitEngine:
             translation[:, body.index[body.roles.pelvis]] = pelvis
             return Pose(t, np.zeros((len(t), 3)), rotation, translation, speed)
         return Pose(t, pelvis, rotation, None, speed)
+
+    def _follow_belt(self, now: float) -> None:
+        sampled = self.belt.sampled_speed(now)
+        if sampled is None or abs(self.belt.read_now(now) - sampled) <= REPLAN_SPEED_MS:
+            return
+        committed = self.plan.replan_after(now)
+        # past the strike too: the landing's speed is taken over the millisecond after it
+        self.belt.resample_after(max(now, committed + 0.01))
 
     def _synergies(
         self, globals_: dict[str, Rotation], locals_: dict[str, Rotation], factors: FloatArray

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from mocapbench.motion.skeletons import template
-from mocapbench.motion.walker.gait import BeltTrack, GaitEngine, stance_fraction, two_link_ik
+from mocapbench.motion.walker.gait import (
+    BeltTrack,
+    FloatArray,
+    GaitEngine,
+    foot_path,
+    stance_fraction,
+    two_link_ik,
+)
 
 
 def test_two_link_ik_reaches_the_target_with_the_knee_forward() -> None:
@@ -69,3 +79,74 @@ def test_streaming_engine_forgets_the_past_without_changing_the_motion() -> None
     assert len(forgetting.plan.toe_offs) < 20 < len(keeping.plan.toe_offs)
     assert max(len(c) for c in forgetting.plan.contacts) < 10
     assert len(forgetting.belt._v) < 600
+
+
+def _walk_on_a_live_belt(
+    belt_ms: Callable[[float], float], follow: bool, seconds: float = 24.0, rate: float = 250.0
+) -> tuple[list[float], FloatArray, FloatArray]:
+    """Toe-off times, ankle positions (frame, side, xyz) and frame times of a walker posed in
+    half-second chunks, as a live stream is; ``belt_ms(now)`` is the belt when a chunk starts."""
+    chosen = template("optitrack")
+    live = {"speed": belt_ms(0.0)}
+    engine = GaitEngine(
+        chosen,
+        chosen.skeleton,
+        lambda _t: live["speed"],  # a live belt: read now, whatever time the plan asks for
+        rate,
+        3,
+        forget=True,
+        follow_live_belt=follow,
+    )
+    toe_offs: set[float] = set()
+    ankles, times = [], []
+    chunk = round(0.5 * rate)
+    for start in range(0, round(seconds * rate), chunk):
+        t = np.arange(start, start + chunk) / rate
+        live["speed"] = belt_ms(float(t[0]))
+        engine.pose(t)
+        feet = [foot_path(engine.body, engine.plan, s, t, engine.belt.distance) for s in (0, 1)]
+        ankles.append(np.stack([f.ankle for f in feet], axis=1))
+        times.append(t)
+        toe_offs.update(x for x in engine.plan.toe_offs if x <= t[-1])
+    return sorted(toe_offs), np.concatenate(ankles), np.concatenate(times)
+
+
+def _ramp(start_s: float, from_kmh: float, to_kmh: float, accel_ms2: float = 0.2) -> Callable:
+    def speed(now: float) -> float:
+        v = from_kmh / 3.6 + accel_ms2 * max(0.0, now - start_s)
+        return min(v, to_kmh / 3.6)
+
+    return speed
+
+
+@pytest.mark.parametrize(("from_kmh", "to_kmh"), [(0.6, 4.0), (4.0, 6.0)])
+def test_a_walker_on_a_live_belt_adapts_within_a_step_of_the_belt_reaching_speed(
+    from_kmh: float, to_kmh: float
+) -> None:
+    # a live belt answers with its speed now, while the plan asks up to two steps ahead: the
+    # walker must re-plan when the belt changed, as a person does, not walk on at the old
+    # cadence for seconds (from a standing shuffle that was 3.4 s after the belt was steady)
+    ramp_start = 10.0
+    ramp_end = ramp_start + (to_kmh - from_kmh) / 3.6 / 0.2
+    steady, _, _ = _walk_on_a_live_belt(lambda _now: to_kmh / 3.6, follow=True, seconds=20.0)
+    reference = float(np.median(np.diff(steady[5:])))
+    for follow, adapts in ((False, from_kmh < 1.0), (True, True)):
+        toe_offs, _, _ = _walk_on_a_live_belt(_ramp(ramp_start, from_kmh, to_kmh), follow)
+        after = [b - a for a, b in itertools.pairwise(toe_offs) if a >= ramp_end + 1.0]
+        off = max(abs(d - reference) / reference for d in after[:6])
+        if follow:
+            assert off < 0.08, (follow, after[:6], reference)
+        elif adapts:  # the old behaviour, shown to be what this test catches
+            assert off > 0.5, (after[:6], reference)
+
+
+def test_re_planning_keeps_the_feet_smooth() -> None:
+    # the landing a swinging foot aims at, and the belt under it, stay as planned: no foot
+    # jumps when the plan changes (ankle accelerations no larger than at a steady 4 km/h)
+    _, steady, _ = _walk_on_a_live_belt(lambda _now: 4.0 / 3.6, follow=True, seconds=20.0)
+    _, ramped, times = _walk_on_a_live_belt(_ramp(10.0, 0.6, 4.0), follow=True)
+    rate = 250.0
+    steady_peak = np.abs(np.diff(steady, 2, axis=0)).max() * rate**2
+    accel = np.abs(np.diff(ramped, 2, axis=0)).max(axis=(1, 2)) * rate**2
+    during = accel[(times[2:] >= 10.0) & (times[2:] < 20.0)]
+    assert during.max() < 1.3 * steady_peak

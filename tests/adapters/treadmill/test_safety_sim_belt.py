@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import re
 import time
 from dataclasses import replace
@@ -373,3 +374,40 @@ def test_reports_running_at_rest_comes_from_the_profile() -> None:
     wrong = TreadmillProfile("sim", "sim", settings={"reports_running_at_rest": "no"})
     with pytest.raises(TreadmillError, match="reports_running_at_rest"):
         open_treadmill("sim", wrong)
+
+
+class _FailingStatus(SimTreadmill):
+    """A belt whose read-back fails slowly once told to (a link that has just gone)."""
+
+    failing = False
+
+    async def status(self) -> TreadmillStatus:
+        if self.failing:
+            await asyncio.sleep(0.05)
+            raise TreadmillError("sim: not connected")
+        return await super().status()
+
+
+def test_a_read_back_whose_caller_was_cancelled_fails_without_an_unretrieved_error() -> None:
+    # the engine's poll is cancelled at the end of a session while the shared read is on the
+    # wire; that read failing afterwards must not reach asyncio's "never retrieved" log
+    unhandled: list[dict[str, object]] = []
+
+    async def scenario() -> None:
+        asyncio.get_running_loop().set_exception_handler(lambda _loop, ctx: unhandled.append(ctx))
+        sim = _FailingStatus()
+        async with SafeTreadmill(sim, FAST) as belt:
+            sim.failing = True
+            poll = asyncio.ensure_future(belt.status())
+            await asyncio.sleep(0.01)
+            poll.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await poll
+            await asyncio.sleep(0.1)  # the shared read fails meanwhile
+            sim.failing = False
+            del poll
+            gc.collect()
+            await asyncio.sleep(0)
+
+    asyncio.run(scenario())
+    assert [c.get("message") for c in unhandled] == []
