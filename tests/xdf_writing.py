@@ -2,7 +2,7 @@
 (sccn/xdf wiki, "Specifications"): magic ``XDF:``, then chunks of [length-byte count][length]
 [tag uint16][content]; FileHeader (1), StreamHeader (2), Samples (3), ClockOffset (4) and
 StreamFooter (6). Numeric samples only, each with its time stamp. Checked against pyxdf in
-tests/adapters/test_xdf.py: what is written here is what pyxdf reads."""
+tests/adapters/lsl/test_xdf.py: what is written here is what pyxdf reads."""
 
 from __future__ import annotations
 
