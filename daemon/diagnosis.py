@@ -59,9 +59,15 @@ async def station_diagnosis(
     name = settings.source.name
     options = {**settings.sources.get(name, {}), **settings.source.options}
     station_pids = frozenset({os.getpid(), os.getppid()})  # the API may be the station's child
+    sender = sources[0].get("sender") if sources else None
     try:
         network = await diagnose(
-            name, options, timeout_s=timeout_s, passive=True, own_pids=station_pids
+            name,
+            options,
+            timeout_s=timeout_s,
+            passive=True,
+            own_pids=station_pids,
+            seen_sender=sender,
         )
         steps = network.steps
     except MocapbenchError as exc:

@@ -195,6 +195,8 @@ class UdpMocapSource(MocapSource):
         self.host, self.port = parse_udp_url(listen)
         self.interface = interface
         self._reader: DatagramReader | None = None
+        #: the host the newest datagram came from (a push stream names its server only so)
+        self.last_sender: str | None = None
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -234,6 +236,7 @@ class UdpMocapSource(MocapSource):
             self._reader = None
 
     def _received(self, data: bytes, address: tuple[Any, ...], host_time_ns: int) -> None:
+        self.last_sender = address[0]
         if self.datagram_tap is not None and self._reader is not None:
             self.tap_datagram(data, address, self._reader.local)
         self.on_datagram(data, host_time_ns)

@@ -87,6 +87,7 @@ class _Context:
     server_ip: str | None = None
     facing: Interface | None = None  # the interface that routes to the server
     hello: Hello | None = None
+    seen_sender: str | None = None  # where a running station's datagrams come from
 
 
 async def diagnose(
@@ -98,13 +99,16 @@ async def diagnose(
     rate_tolerance: float = 0.05,
     passive: bool = False,
     own_pids: frozenset[int] = frozenset(),
+    seen_sender: str | None = None,
 ) -> Diagnosis:
     """Every step for ``source`` opened with ``options``; raises only for a source name or
     options that cannot be used at all (a SourceError the CLI shows in one line).
 
     ``passive``: beside a station that has the source open (the API), nothing that would take
     its data is done: no listening on its ports, no stream of our own (the station's own
-    stream health tells those); ``own_pids`` hold its ports without being "another process".
+    stream health tells those); ``own_pids`` hold its ports without being "another process";
+    ``seen_sender`` is the host the station's datagrams come from, the server of a push stream
+    configured without one (DTrack without ``controller``).
     """
     diagnosis = Diagnosis(source)
     probe = _probe(source)
@@ -114,7 +118,7 @@ async def diagnose(
             await _stream_steps(diagnosis, source, options, stream_s, rate_tolerance)
         return diagnosis
     plan: WirePlan = probe.wire_plan(source_options(source, options))
-    ctx = _Context(plan, local_interfaces())
+    ctx = _Context(plan, local_interfaces(), seen_sender=seen_sender)
     data_only = getattr(probe, "DATA_ONLY", False)
     if data_only and not passive:  # its sender is learned from the data
         ctx.hello = await probe.hello(plan, timeout_s)
@@ -170,7 +174,7 @@ def _listing(interfaces: list[Interface]) -> str:
 
 def _route_step(ctx: _Context) -> Step:
     key, label = "route", "Interface that routes to the server"
-    server = ctx.plan.server or (ctx.hello.sender if ctx.hello else None)
+    server = ctx.plan.server or (ctx.hello.sender if ctx.hello else None) or ctx.seen_sender
     if server is None:
         return Step(
             key,
@@ -203,11 +207,12 @@ def _route_step(ctx: _Context) -> Step:
         )
     ctx.facing = interface_with_address(source_address, ctx.interfaces)
     name = ctx.facing.describe() if ctx.facing else source_address
+    learned = "" if server != ctx.seen_sender else " (the sender of the station's datagrams)"
     return Step(
         key,
         label,
         True,
-        f"{name} routes to {ctx.server_ip}; interfaces: {_listing(ctx.interfaces)}",
+        f"{name} routes to {ctx.server_ip}{learned}; interfaces: {_listing(ctx.interfaces)}",
     )
 
 

@@ -125,6 +125,8 @@ class SourceOut(BaseModel):
     name: str
     connected: bool
     error: str | None
+    #: the host the newest datagram came from (UDP sources; None: none yet, or not UDP)
+    sender: str | None = None
     skeleton: dict[str, Any] | None
     health: dict[str, Any] | None
     #: the coordinate and anatomy checks of the newest frames (None: not judged yet)

@@ -335,6 +335,7 @@ class SourceHub:
             "open": self.connected,
             "last_frame_at": self.last_frame_at,
             "error": self.error,
+            "sender": getattr(source, "last_sender", None),
             "skeleton": None
             if skeleton is None
             else {"joints": list(skeleton.names), "parents": list(skeleton.parents)},
