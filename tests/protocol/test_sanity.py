@@ -92,6 +92,36 @@ def test_centimetres_are_named(system: str) -> None:
 
 
 @pytest.mark.parametrize("system", SYSTEMS)
+def test_positions_converted_but_orientations_not_are_named(system: str) -> None:
+    """The driver bug of ros-drivers/mocap_optitrack#56: positions turned from the server's
+    Y-up axes into ours, orientations left in the server's axes (R_server = C R C^T). A
+    subject facing the lab's Y axis (a treadmill along it): every segment is turned 90 deg
+    about the vertical, which the unconverted orientations turn about a horizontal axis."""
+    skeleton, frames = walker(system)
+    facing_y = Rotation.from_euler("z", 90, degrees=True)
+    turned = [
+        dataclasses.replace(
+            f,
+            position=facing_y.apply(f.position),
+            orientation=(facing_y * Rotation.from_quat(f.orientation)).as_quat(),
+        )
+        for f in frames
+    ]
+    assert red_keys(skeleton, turned) == []  # facing another way is no fault
+    to_y_up = Rotation.from_euler("x", -90, degrees=True)
+    unconverted = [
+        dataclasses.replace(
+            f,
+            orientation=(to_y_up * Rotation.from_quat(f.orientation) * to_y_up.inv()).as_quat(),
+        )
+        for f in turned
+    ]
+    items = {i.key: i for i in check_coordinates(skeleton, unconverted)}
+    assert red_keys(skeleton, unconverted) == ["frames_consistent"]
+    assert "different axis conventions" in items["frames_consistent"].detail
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
 def test_mirrored_axes_are_a_handedness_fault(system: str) -> None:
     """A stream whose x axis is flipped: positions, orientations and its skeleton alike."""
     skeleton, frames = walker(system)
