@@ -173,10 +173,22 @@ def _up_and_units(up: FloatArray | None, limits: SanityLimits) -> list[SanityIte
             "Up axis",
             False,
             f"the head is above the feet along {axis} of the stream, not +Z ({tilt:.0f}° off)",
-            f"the stream is {axis[1]}-up: set the source's up axis (NatNet: -o up_axis="
-            f"{axis[1].lower()}; or the server's streaming Up Axis to Z)",
+            _up_axis_fix(axis),
         )
     return [up_item, _units_item(height, limits)]
+
+
+def _up_axis_fix(axis: str) -> str:
+    """What to change for a stream that is ``axis``-up (``axis`` like "+Y" or "-X")."""
+    if axis == "+Y":  # Motive's default: the one convention a client setting converts
+        return (
+            "the stream is Y-up: set the source's up axis (NatNet: -o up_axis=y) or the "
+            "server's streaming up axis to Z"
+        )
+    return (
+        f"the stream is {axis}-up, which no source setting converts: set the server's "
+        "streaming up axis to Z"
+    )
 
 
 def _units_item(height: float, limits: SanityLimits) -> SanityItem:

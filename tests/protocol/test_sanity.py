@@ -187,3 +187,22 @@ def test_real_walking_fixtures_are_green() -> None:
             translating = [j for j in range(1, take.skeleton.n_joints) if spread[j] > 1e-6]
         items = check_coordinates(take.skeleton, frames, translating_joints=translating)
         assert all(item.ok for item in items), (path.name, [i for i in items if not i.ok])
+
+
+def test_an_up_axis_no_setting_converts_names_the_servers_setting() -> None:
+    skeleton, frames = walker("optitrack")
+    to_x_up = Rotation.from_euler("y", 90, degrees=True)  # canonical +Z becomes +X
+    turned = [
+        dataclasses.replace(
+            f,
+            position=to_x_up.apply(f.position),
+            orientation=(to_x_up * Rotation.from_quat(f.orientation)).as_quat(),
+        )
+        for f in frames
+    ]
+    items = {i.key: i for i in check_coordinates(skeleton, turned)}
+    assert "+X" in items["up_axis"].detail
+    assert (
+        "up_axis=" not in items["up_axis"].fix
+        and "server's streaming up axis" in items["up_axis"].fix
+    )
