@@ -83,7 +83,8 @@ def test_wrong_port_another_vendors_server_is_not_datastream() -> None:
 
     ok, detail, fix = steps(asyncio.run(run()))["hello"]
     assert ok is False
-    assert "does not speak Vicon DataStream" in detail or "answer did not come" in detail
+    # QTM greets first, so its answer is read and is no DataStream packet
+    assert "does not speak Vicon DataStream" in detail and "not a DataStream packet" in detail
     assert "801" in fix
 
 
