@@ -248,18 +248,57 @@ def _forward(
     ]
 
 
+#: feet that travel less than this (metres, horizontally, each) in the frames judged are
+#: standing: the subject's forward is then where the toes point
+WALKING_TRAVEL_M = 0.5
+
+
+def _walking_direction(joints: GaitJoints, poses: _Poses, up_unit: FloatArray) -> FloatArray | None:
+    """Where the subject walks, from the feet alone: a foot moves forward while it is off
+    the floor (on a treadmill as over ground), so its horizontal steps weighted by its height
+    above its lowest point add up forward. None while the feet stand (or barely move)."""
+    total = np.zeros(3)
+    for side in ("left", "right"):
+        foot = joints.foot[side]
+        ok = poses.valid[1:, foot] & poses.valid[:-1, foot]
+        if not ok.any():
+            return None
+        position = poses.position[:, foot]
+        step = np.diff(position, axis=0)
+        step = step - np.outer(step @ up_unit, up_unit)
+        if float(np.linalg.norm(step[ok], axis=1).sum()) < WALKING_TRAVEL_M:
+            return None
+        height = position @ up_unit
+        lift = np.maximum(0.0, 0.5 * (height[1:] + height[:-1]) - float(height[1:][ok].min()))
+        total += (step[ok] * lift[ok, None]).sum(axis=0)
+    norm = float(np.linalg.norm(total))
+    return None if norm < 1e-9 else total / norm
+
+
 def _left_side_score(
     skeleton: Skeleton, joints: GaitJoints, poses: _Poses, up: FloatArray | None
-) -> float | None:
-    """> 0: the left foot lies on the subject's left (up x forward); < 0: on its right."""
+) -> tuple[float, str] | None:
+    """> 0: the left foot lies on the subject's left (up x forward); < 0: on its right; with
+    what "forward" was (the walking direction, or where the toes point while standing)."""
     if up is None:
         return None
     up_unit = up / (np.linalg.norm(up) + 1e-12)
+    walking = _walking_direction(joints, poses, up_unit)
+    if walking is not None:
+        score = _left_of(joints, poses, up_unit, walking)
+        return None if score is None else (score, "its walking direction")
     forwards = [_forward(skeleton, joints, poses, side) for side in ("left", "right")]
     both = forwards[0][1] & forwards[1][1]
     forward = _mean_over_valid(forwards[0][0] + forwards[1][0], both)
     if forward is None:
         return None
+    score = _left_of(joints, poses, up_unit, forward)
+    return None if score is None else (score, "where its toes point (standing)")
+
+
+def _left_of(
+    joints: GaitJoints, poses: _Poses, up_unit: FloatArray, forward: FloatArray
+) -> float | None:
     forward = forward - up_unit * float(forward @ up_unit)
     if np.linalg.norm(forward) < 1e-6:
         return None
@@ -272,12 +311,13 @@ def _left_side_score(
 
 def _handedness_and_sides(
     skeleton: Skeleton,
-    side_score: float | None,
+    side: tuple[float, str] | None,
     consistent: bool,
     inconsistent: list[int],
     angles: dict[int, float],
 ) -> list[SanityItem]:
     worst = ", ".join(f"{skeleton.names[j]} {angles[j]:.0f}°" for j in inconsistent[:4])
+    side_score, forward = side if side is not None else (None, "")
     consistent_item = SanityItem(
         "frames_consistent",
         "Orientations agree with positions",
@@ -294,7 +334,10 @@ def _handedness_and_sides(
     sides_ok = side_score > 0
     handed_ok = SanityItem("handedness", "Handedness", True, "right-handed axes")
     labels_ok = SanityItem(
-        "left_right", "Left and right not swapped", True, "the left foot is on the subject's left"
+        "left_right",
+        "Left and right not swapped",
+        True,
+        f"the left foot is on the subject's left of {forward}",
     )
     if sides_ok and consistent:
         return [handed_ok, labels_ok, consistent_item]
@@ -318,7 +361,7 @@ def _handedness_and_sides(
                 "handedness",
                 "Handedness",
                 False,
-                "the subject's left foot lies to the right of its walking direction while every "
+                f"the subject's left foot lies to the right of {forward} while every "
                 "segment agrees with its skeleton: the stream's axes are left-handed (mirrored)",
                 "fix the axis convention of the stream (one axis is flipped: the server's "
                 "export axes, or the source's axis option)",
@@ -332,8 +375,8 @@ def _handedness_and_sides(
             "left_right",
             "Left and right not swapped",
             False,
-            f"the left foot's data lies on the subject's right and the segments do not match the "
-            f"skeleton ({worst}): left and right labels are swapped",
+            f"the left foot's data lies on the subject's right of {forward} and the segments "
+            f"do not match the skeleton ({worst}): left and right labels are swapped",
             "fix the labelling in the mocap software (re-label the markers or re-calibrate the "
             "skeleton) so left data streams as left",
         ),

@@ -206,3 +206,39 @@ def test_an_up_axis_no_setting_converts_names_the_servers_setting() -> None:
         "up_axis=" not in items["up_axis"].fix
         and "server's streaming up axis" in items["up_axis"].fix
     )
+
+
+def test_left_and_right_are_judged_against_the_walking_direction_once_walking() -> None:
+    skeleton = skeleton_template("optitrack")
+    walking = list(itertools.islice(stream_frames(4.0, skeleton="optitrack", rate_hz=60.0), 180))
+    standing = [dataclasses.replace(walking[0], frame_number=k) for k in range(60)]
+    verdicts = {
+        name: {i.key: i for i in check_coordinates(skeleton, frames)}
+        for name, frames in (("walking", walking), ("standing", standing))
+    }
+    assert verdicts["walking"]["left_right"].ok is True
+    assert "walking direction" in verdicts["walking"]["left_right"].detail
+    assert verdicts["standing"]["left_right"].ok is True
+    assert "toes point" in verdicts["standing"]["left_right"].detail
+    swap = left_right_pairs(skeleton)
+    swapped = [
+        dataclasses.replace(
+            f, position=f.position[swap], orientation=f.orientation[swap], valid=f.valid[swap]
+        )
+        for f in walking
+    ]
+    item = {i.key: i for i in check_coordinates(skeleton, swapped)}["left_right"]
+    assert item.ok is False and "walking direction" in item.detail
+
+
+def test_where_the_toes_and_the_walk_disagree_the_walk_decides() -> None:
+    # positions turned 180 deg about the vertical, orientations not: the subject walks
+    # towards -X with its left foot at -Y (its left), while its toes, through the unturned
+    # orientations, still point +X (which would put that foot on its right)
+    skeleton = skeleton_template("optitrack")
+    frames = list(itertools.islice(stream_frames(4.0, skeleton="optitrack", rate_hz=60.0), 180))
+    turned = Rotation.from_euler("z", 180, degrees=True)
+    moved = [dataclasses.replace(f, position=turned.apply(f.position)) for f in frames]
+    items = {i.key: i for i in check_coordinates(skeleton, moved)}
+    assert items["left_right"].ok is True and "walking direction" in items["left_right"].detail
+    assert items["frames_consistent"].ok is False  # the orientations are what is wrong
