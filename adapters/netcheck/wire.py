@@ -64,7 +64,7 @@ async def tcp_read(reader: asyncio.StreamReader, endpoint: Endpoint, timeout_s: 
         return await asyncio.wait_for(reader.read(RECEIVE_BYTES), timeout_s)
     except TimeoutError:
         raise NoAnswer(
-            "silent", f"{endpoint} accepted the connection but sent nothing in {timeout_s:g} s"
+            "silent", f"{endpoint} accepted the connection but sent nothing in {timeout_s:.2g} s"
         ) from None
     except OSError as exc:
         raise _unreachable(endpoint, exc) from None

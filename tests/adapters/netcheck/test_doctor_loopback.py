@@ -72,6 +72,22 @@ def test_no_vicon_server_names_the_datastream_port() -> None:
     assert "801" in fix
 
 
+def test_a_server_that_accepts_and_stays_silent_is_told_from_one_that_refuses() -> None:
+    """A TCP port that accepts and never answers (a hung server, or something else holding the
+    port): "silent", not "nothing listens", with the time waited."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        port = listener.getsockname()[1]
+        diagnosis = asyncio.run(
+            diagnose("vicon", {"host": "127.0.0.1", "port": port}, timeout_s=0.5)
+        )
+    ok, detail, _fix = steps(diagnosis)["hello"]
+    assert ok is False
+    assert "accepted the connection but sent nothing in 0.5 s" in detail
+    assert "nothing listens" not in detail
+
+
 def test_wrong_port_another_vendors_server_is_not_datastream() -> None:
     """Vicon's client pointed at a QTM RT port (a real server of another protocol)."""
 
