@@ -1,7 +1,9 @@
 """mocapbench doctor in network namespaces the test creates: a client with two interfaces
 where only one faces the emulated NatNet server (Motive emulator streaming multicast), a
 multicast route on the wrong one, a server behind a router, an nftables rule dropping the
-data port. Each case must name its exact cause. Skipped without root, ip netns or nft."""
+data port; and an emulated A.R.T. DTrack controller pushing to the client (no hello to ask:
+its sender is learned from its datagrams), with a rule dropping its port. Each case must name
+its exact cause. Skipped without root, ip netns or nft."""
 
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import pytest
 GROUP = "239.255.42.99"
 SERVER, GOOD, OTHER, OTHER_GW = "10.77.1.1", "10.77.1.2", "10.77.2.2", "10.77.2.1"
 ROUTED_SERVER = "10.77.9.1"  # on the server side of the other link, behind a gateway
+DTRACK_PORT = 5071  # the emulated DTrack controller sends to GOOD on this port
 
 
 def _require_privilege() -> None:
@@ -39,9 +42,11 @@ class Lab:
     client: str
     server: str
 
-    def doctor(self, *options: str) -> tuple[int, dict[str, dict[str, object]]]:
+    def doctor(
+        self, *options: str, source: str = "natnet"
+    ) -> tuple[int, dict[str, dict[str, object]]]:
         args = ["ip", "netns", "exec", self.client, sys.executable, "-m", "mocapbench.daemon.cli"]
-        args += ["doctor", "natnet", "--json", "--timeout", "1.5", "--stream-seconds", "1.5"]
+        args += ["doctor", source, "--json", "--timeout", "1.5", "--stream-seconds", "1.5"]
         for option in options:
             args += ["-o", option]
         run = subprocess.run(args, capture_output=True, text=True, timeout=120)
@@ -78,6 +83,7 @@ def lab() -> Iterator[Lab]:
         pytest.skip(f"cannot create a network namespace: {exc.stderr.decode().strip()}")
     sh("ip", "netns", "add", server)
     emulator: subprocess.Popen[bytes] | None = None
+    dtrack: subprocess.Popen[bytes] | None = None
     try:
         for name, peer in ((f"a{tag}", f"sa{tag}"), (f"b{tag}", f"sb{tag}")):
             sh(
@@ -127,11 +133,29 @@ def lab() -> Iterator[Lab]:
             stderr=subprocess.PIPE,
         )
         _wait_for_command_port(server, emulator)
+        dtrack = subprocess.Popen(
+            [
+                *inside,
+                server,
+                sys.executable,
+                "-m",
+                "mocapbench.daemon.cli",
+                "emulate",
+                "dtrack",
+                "--to",
+                f"udp://{GOOD}:{DTRACK_PORT}",
+                "--rate",
+                "60",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
         yield Lab(client, server)
     finally:
-        if emulator is not None:
-            emulator.terminate()
-            emulator.wait(timeout=10)
+        for process in (emulator, dtrack):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=10)
         for ns in (client, server):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
 
@@ -189,3 +213,41 @@ def test_nftables_dropping_the_data_port_is_named(lab: Lab) -> None:
     step = steps["datagrams"]
     assert step["ok"] is False
     assert "firewall" in step["fix"] and "udp dport 1511 drop" in step["fix"]
+
+
+def _dtrack_doctor(lab: Lab) -> tuple[int, dict[str, dict[str, object]]]:
+    """The DTrack emulator needs a few seconds to plan its walker before it sends."""
+    deadline = time.monotonic() + 60.0
+    while True:
+        status, steps = lab.doctor(
+            f"listen=udp://0.0.0.0:{DTRACK_PORT}", "rate_hz=60", source="dtrack"
+        )
+        if "no datagram" not in str(steps["hello"]["detail"]) or time.monotonic() > deadline:
+            return status, steps
+        time.sleep(1.0)
+
+
+def test_a_dtrack_push_stream_is_green_with_its_sender_routed(lab: Lab) -> None:
+    status, steps = _dtrack_doctor(lab)
+    assert status == 0, {k: v for k, v in steps.items() if v["ok"] is not True}
+    assert f"DTrack ASCII from {SERVER}" in str(steps["hello"]["detail"])
+    assert SERVER in str(steps["route"]["detail"]) and steps["subnet"]["ok"] is True
+
+
+def test_nftables_dropping_the_dtrack_port_is_named(lab: Lab) -> None:
+    _dtrack_doctor(lab)  # the emulator sends
+    nft = ["ip", "netns", "exec", lab.client, "nft"]
+    table = "mocapbench_dtrack"
+    sh(*nft, "add", "table", "inet", table)
+    sh(*nft, "add", "chain", "inet", table, "input", "{ type filter hook input priority 0 ; }")
+    sh(*nft, "add", "rule", "inet", table, "input", "udp", "dport", str(DTRACK_PORT), "drop")
+    try:
+        status, steps = lab.doctor(
+            f"listen=udp://0.0.0.0:{DTRACK_PORT}", "rate_hz=60", source="dtrack"
+        )
+    finally:
+        sh(*nft, "delete", "table", "inet", table)
+    assert status == 1
+    step = steps["hello"]
+    assert step["ok"] is False and "no datagram" in str(step["detail"])
+    assert f"udp dport {DTRACK_PORT} drop" in str(step["fix"]) and "firewall" in str(step["fix"])
