@@ -53,7 +53,7 @@ MAX_WALKING_KMH = 9.0  # faster than this people run; the model has no flight ph
 LEAD_IN_S = 2.0  # walking before the first counted step, so detectors see whole strides
 TAIL_S = 1.2  # walking after the last counted step, so its closing toe-off is detectable
 CHUNK_S = 2.0
-LIVE_CHUNK_S = 0.5  # frames a live stream poses at once (see _stream)
+LIVE_CHUNK_S = 1.0  # frames a live stream poses at once (see _stream)
 
 
 @dataclass(frozen=True)
@@ -316,8 +316,9 @@ def stream_frames(
 def _stream(
     engine: GaitEngine, skel: Skeleton, degrader: Degrader, rate_hz: float
 ) -> Iterator[Frame]:
-    # the walker hears of a new belt speed once per chunk; shorter chunks cost more per frame
-    # (193 us/frame at 1 s, 242 at 0.5 s, 329 at 0.25 s of 250 Hz frames)
+    # the walker hears of a new belt speed once per chunk (it then adapts within a step);
+    # shorter chunks cost more per frame (193 us/frame at 1 s, 242 at 0.5 s, 329 at 0.25 s
+    # of 250 Hz frames), CPU a station beside a browser and a daemon on 2 cores lacks
     chunk = max(1, round(LIVE_CHUNK_S * rate_hz))
     start = 0
     while True:
