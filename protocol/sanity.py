@@ -286,14 +286,14 @@ def _left_side_score(
     walking = _walking_direction(joints, poses, up_unit)
     if walking is not None:
         score = _left_of(joints, poses, up_unit, walking)
-        return None if score is None else (score, "its walking direction")
+        return None if score is None else (score, "the subject's walking direction")
     forwards = [_forward(skeleton, joints, poses, side) for side in ("left", "right")]
     both = forwards[0][1] & forwards[1][1]
     forward = _mean_over_valid(forwards[0][0] + forwards[1][0], both)
     if forward is None:
         return None
     score = _left_of(joints, poses, up_unit, forward)
-    return None if score is None else (score, "where its toes point (standing)")
+    return None if score is None else (score, "where the subject's toes point (standing)")
 
 
 def _left_of(
@@ -337,7 +337,7 @@ def _handedness_and_sides(
         "left_right",
         "Left and right not swapped",
         True,
-        f"the left foot is on the subject's left of {forward}",
+        f"the left foot is on the left of {forward}",
     )
     if sides_ok and consistent:
         return [handed_ok, labels_ok, consistent_item]
@@ -361,7 +361,7 @@ def _handedness_and_sides(
                 "handedness",
                 "Handedness",
                 False,
-                f"the subject's left foot lies to the right of {forward} while every "
+                f"the left foot lies to the right of {forward} while every "
                 "segment agrees with its skeleton: the stream's axes are left-handed (mirrored)",
                 "fix the axis convention of the stream (one axis is flipped: the server's "
                 "export axes, or the source's axis option)",
@@ -375,7 +375,7 @@ def _handedness_and_sides(
             "left_right",
             "Left and right not swapped",
             False,
-            f"the left foot's data lies on the subject's right of {forward} and the segments "
+            f"the left foot's data lies to the right of {forward} and the segments "
             f"do not match the skeleton ({worst}): left and right labels are swapped",
             "fix the labelling in the mocap software (re-label the markers or re-calibrate the "
             "skeleton) so left data streams as left",
