@@ -296,9 +296,14 @@ def test_the_http_process_can_die_and_the_session_goes_on(tmp_path: Path) -> Non
                  "a new HTTP process")  # fmt: skip
         # the new HTTP process's imports take seconds on a slow PC: the session may end first
         wait_for(lambda: _health(daemon) is not False, 60, "the API to answer again")
-        if _health(daemon) == session:  # still walking: the belt never stopped for it
-            assert belt_status(station.treadmill).state.value == "running"
         operator = Operator(daemon, "after the restart")  # leases lived in the old process
+        # still walking (read before and after the belt): the belt never stopped for it. An
+        # active session may be past its stages already (ramp down, scoring: belt stopped)
+        before = (operator.detail(session).get("live") or {}).get("state")
+        belt = belt_status(station.treadmill).state.value
+        after = (operator.detail(session).get("live") or {}).get("state")
+        if before == after and before in ("ramping", "settling", "recording"):
+            assert belt == "running", before
         detail = operator.wait_state(session, {"done", "aborted"}, SESSION_TIMEOUT_S)
         log = daemon.stderr()
     assert detail["state"] == "done", (detail["journal"][-1], log[-3000:])
