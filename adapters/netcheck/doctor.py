@@ -22,7 +22,7 @@ from mocapbench.motion import Frame, MocapbenchError, Skeleton
 
 from .host import (
     Interface,
-    firewall_rules_for,
+    firewall_fix,
     interface_with_address,
     local_interfaces,
     port_owners,
@@ -298,7 +298,7 @@ def _hello_step(hello: Hello, plan: WirePlan) -> Step:
     label = f"{plan.vendor} server hello" + (f" (version {hello.version})" if hello.version else "")
     fix = hello.fix
     if not hello.ok and "no datagram" in hello.detail:
-        fix = _firewall_fix(plan.local_udp_ports[0]) or fix
+        fix = firewall_fix(plan.local_udp_ports[0]) or fix
     return Step("hello", label, hello.ok, hello.detail, fix)
 
 
@@ -364,17 +364,10 @@ async def _datagram_step(ctx: _Context, group: str, port: int, timeout_s: float)
         False,
         f"no datagram in {timeout_s:g} s on {group}:{port}, joined on "
         f"{ctx.facing.name if ctx.facing else 'any interface'}",
-        _firewall_fix(port)
+        firewall_fix(port)
         or "the server does not send to this group and port: check the multicast group and data "
         "port in its streaming settings, and IGMP snooping on the switch",
     )
-
-
-def _firewall_fix(port: int) -> str:
-    rules = firewall_rules_for(port) or []
-    if not rules:
-        return ""
-    return f"this PC's firewall drops udp port {port} (nftables: {rules[0]!r}): remove the rule"
 
 
 # -- the stream -----------------------------------------------------------------------------

@@ -182,6 +182,14 @@ def firewall_rules_for(port: int) -> list[str] | None:
     return rules
 
 
+def firewall_fix(port: int) -> str:
+    """The fix naming the first nftables rule that drops ``port``, or "" when none does."""
+    rules = firewall_rules_for(port) or []
+    if not rules:
+        return ""
+    return f"this PC's firewall drops udp port {port} (nftables: {rules[0]!r}): remove the rule"
+
+
 def _mentions_port(words: list[str], port: int) -> bool:
     for at, word in enumerate(words[:-1]):
         if word not in ("dport", "sport"):

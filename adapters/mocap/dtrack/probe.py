@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from mocapbench.adapters.net import EndpointError, is_multicast, open_udp_receiver, parse_udp_url
-from mocapbench.adapters.netcheck.host import firewall_rules_for
+from mocapbench.adapters.netcheck.host import firewall_fix
 from mocapbench.adapters.netcheck.model import Hello, WirePlan
 from mocapbench.adapters.netcheck.wire import receive_datagrams
 
@@ -50,13 +50,11 @@ async def hello(plan: WirePlan, timeout_s: float, *, interface: str | None = Non
     with sock:
         received = await receive_datagrams(sock, timeout_s, limit=5)
     if not received:
-        rules = firewall_rules_for(port) or []
         return Hello(
             False,
             f"DTrack: no datagram on {where} in {timeout_s:g} s",
-            f"this PC's firewall drops udp port {port} (nftables: {rules[0]!r}): remove the rule"
-            if rules
-            else "in DTrack's Output settings, send to this PC's address (or the group) and port "
+            firewall_fix(port)
+            or "in DTrack's Output settings, send to this PC's address (or the group) and port "
             f"{port} and start the measurement",
         )
     data, sender = received[-1]
